@@ -1,0 +1,156 @@
+"""Controllers: pure functions of `(t, x, z)`, where `z` is the controller's own state.
+
+A controller gives the plant input `u`, the auxiliary input `u*`, the velocity it
+commands (`G u`, or `P u*` where that is better behaved) and `z'`. The closed loop is
+then `x' = velocity + xi(t, x)`, `z' = zdot`. For the FAT controller `z` is `dhat`,
+shape `(N + 1, m)`, and the augmented state is the pytree `(x, dhat)`.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._checks import check_nonnegative, check_positive, check_vector, concrete
+from .basis import AbstractBasis, Polynomial
+from .gains import AbstractGain, ConstantGain
+from .systems import AbstractSystem
+
+__all__ = ["AbstractController", "FATController", "Feedback", "ROBUST_TERMS"]
+
+ROBUST_TERMS = ("sign", "saturation", "tanh")
+
+
+class Feedback(NamedTuple):
+    u: Float[Array, " n"]  # plant input, eq. (18)
+    ustar: Float[Array, " m"]  # auxiliary input, eq. (12)
+    xdot: Float[Array, " m"]  # commanded velocity G u (= P u*), without the disturbance
+    zdot: Any  # derivative of the controller state
+
+
+class AbstractController(eqx.Module):
+    """The interface `simulate`, `montecarlo` and `tune` drive."""
+
+    @abc.abstractmethod
+    def init(self, system: AbstractSystem, x0: Float[Array, " m"]) -> Any:
+        """The controller state at the initial time (a pytree of arrays)."""
+
+    @abc.abstractmethod
+    def __call__(self, t, x, z, system: AbstractSystem) -> Feedback:
+        """Inputs and derivatives at `(t, x, z)`."""
+
+    def check(self, system: AbstractSystem) -> None:
+        """Raise `ValueError` if this controller's shapes do not fit `system`."""
+
+
+def robust_term(x, delta, shape: str, width):
+    """`-delta sgn(x)` (eq. 15), or its boundary-layer versions `saturation` and `tanh`."""
+    if shape == "sign":
+        return -delta * jnp.sign(x)
+    if shape == "saturation":
+        return -delta * jnp.clip(x / width, -1, 1)
+    return -delta * jnp.tanh(x / width)
+
+
+def _as_float(value) -> Array:
+    return jnp.asarray(value, dtype=jnp.result_type(float))
+
+
+class FATController(AbstractController):
+    """The function-approximation-technique controller, eqs. (2)-(3), (11)-(13), (15), (18).
+
+    - `u* = -K(t) x - sum_i dhat_i psi_i(t, x) - delta * robust(x)` (eqs. 12, 13, 15);
+    - `u = G* u*`, `G* = (G^T W G)^-1 G^T W` (eqs. 2, 3, 18);
+    - `dhat_i' = Gamma x psi_i(t, x)` (eq. 11; the paper's `Gamma = 1`).
+
+    Arguments:
+    - `basis`: an `AbstractBasis` (default `Polynomial(order=2)`, eq. 19).
+    - `gain`: an `AbstractGain` giving `diag K(t)`; a number or array means `ConstantGain`.
+    - `delta`: robust-term bound, scalar or per state, `>= 0` (default 0, as in the paper).
+    - `gamma`: adaptation gain, scalar or per state, `> 0` (default 1).
+    - `robust`: `"sign"` (eq. 15), `"saturation"` or `"tanh"` (boundary layer `width`).
+    - `weight`: the SPD matrix `W` of eq. (3); `None` means `I` and lets plants use their
+      closed forms.
+    - `dhat0`: initial `dhat`, shape `(basis.size, m)`; `None` means zeros.
+    """
+
+    basis: AbstractBasis
+    gain: AbstractGain
+    delta: Float[Array, "*m"]
+    gamma: Float[Array, "*m"]
+    width: Float[Array, "*m"]
+    weight: Float[Array, "m m"] | None
+    dhat0: Float[Array, "size m"] | None
+    robust: str = eqx.field(static=True)
+
+    def __init__(
+        self,
+        basis: AbstractBasis | None = None,
+        gain: AbstractGain | Any = 1.0,
+        *,
+        delta=0.0,
+        gamma=1.0,
+        robust: str = "sign",
+        width=0.05,
+        weight=None,
+        dhat0=None,
+    ):
+        basis = Polynomial(order=2) if basis is None else basis
+        if not isinstance(basis, AbstractBasis):
+            raise TypeError(f"basis must be a fatjax basis (e.g. Polynomial(order=2)), got {basis!r}")
+        if not isinstance(gain, AbstractGain):
+            gain = ConstantGain(gain)
+        if robust not in ROBUST_TERMS:
+            raise ValueError(f"robust must be one of {ROBUST_TERMS}, got {robust!r}")
+        check_nonnegative("delta", delta)
+        check_positive("gamma", gamma)
+        check_positive("width", width)
+        if weight is not None:
+            array = concrete(weight)
+            if array is not None and (
+                array.ndim != 2
+                or array.shape[0] != array.shape[1]
+                or not np.allclose(array, array.T)
+                or np.any(np.linalg.eigvalsh(array) <= 0)
+            ):
+                raise ValueError("weight (W) must be a symmetric positive definite matrix")
+            weight = _as_float(weight)
+        self.basis = basis
+        self.gain = gain
+        self.delta, self.gamma, self.width = map(_as_float, (delta, gamma, width))
+        self.weight = weight
+        self.dhat0 = None if dhat0 is None else _as_float(dhat0)
+        self.robust = robust
+
+    def check(self, system):
+        m = system.state_dim
+        gain_shape = eqx.filter_eval_shape(self.gain, 0.0).shape
+        if gain_shape not in ((), (m,)):
+            raise ValueError(f"gain gives diag K(t) of shape {gain_shape}, expected () or ({m},) for {type(system).__name__}")
+        for name in ("delta", "gamma", "width"):
+            check_vector(name, getattr(self, name), m)
+        if self.weight is not None and self.weight.shape != (m, m):
+            raise ValueError(f"weight (W) must have shape ({m}, {m}), got {self.weight.shape}")
+        if self.dhat0 is not None and self.dhat0.shape != (self.basis.size, m):
+            raise ValueError(f"dhat0 must have shape ({self.basis.size}, {m}), got {self.dhat0.shape}")
+
+    def init(self, system, x0):
+        shape = (self.basis.size, system.state_dim)
+        if self.dhat0 is None:
+            return jnp.zeros(shape, x0.dtype)
+        return self.dhat0.astype(x0.dtype)
+
+    def __call__(self, t, x, dhat, system):
+        dtype = x.dtype
+        psi = self.basis(t, x)
+        k = self.gain(t).astype(dtype)
+        ustar = -k * x - psi @ dhat + robust_term(x, self.delta.astype(dtype), self.robust, self.width.astype(dtype))
+        u = system.pseudoinverse(x, self.weight) @ ustar
+        xdot = system.projector(x, self.weight) @ ustar
+        dhat_dot = self.gamma.astype(dtype) * psi[:, None] * x[None, :]
+        return Feedback(u=u, ustar=ustar, xdot=xdot, zdot=dhat_dot)

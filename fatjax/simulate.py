@@ -1,0 +1,180 @@
+"""One closed-loop rollout: a single `diffrax.diffeqsolve` of the augmented state.
+
+The augmented state is the pytree `(x, z)` (for FAT, `z = dhat`). Inputs along the
+trajectory are recomputed from the saved states, not carried in the ODE. The solve runs
+with `throw=False` by default: a failure travels as the rollout's result code, so that a
+batch never aborts because one member failed.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ._checks import check_finite, check_int, check_positive, concrete
+from .controller import AbstractController
+from .systems import AbstractSystem
+
+__all__ = ["Rollout", "closed_loop", "default_solver", "result_name", "simulate"]
+
+_RESULT_NAMES = {int(item._value): name for name, item in diffrax.RESULTS._name_to_item.items()}
+
+
+def result_name(code) -> str:
+    """The name of a result code (`"successful"`, `"max_steps_reached"`, ...)."""
+    return _RESULT_NAMES.get(int(code), f"unknown({int(code)})")
+
+
+class Rollout(eqx.Module):
+    """A closed-loop trajectory saved at `ts`. Batched rollouts carry leading axes."""
+
+    ts: Float[Array, "*batch T"]
+    xs: Float[Array, "*batch T m"]
+    dhat: Any  # controller state along the trajectory (FAT: `(*batch, T, N + 1, m)`)
+    us: Float[Array, "*batch T n"]
+    ustar: Float[Array, "*batch T m"]
+    result: Int[Array, "*batch"]  # diffrax result code; see `result_name`
+    num_steps: Int[Array, "*batch"]
+
+    @property
+    def final_state(self) -> Float[Array, "*batch m"]:
+        return self.xs[..., -1, :]
+
+    @property
+    def successful(self):
+        return self.result == 0
+
+
+def closed_loop(system: AbstractSystem, controller: AbstractController):
+    """The vector field `(t, (x, z)) -> (x', z')` of the closed loop (eqs. 1, 11, 18)."""
+
+    def vector_field(t, state, args):
+        x, z = state
+        feedback = controller(t, x, z, system)
+        return feedback.xdot + system.xi(t, x), feedback.zdot
+
+    return vector_field
+
+
+def default_solver() -> diffrax.AbstractSolver:
+    """Tsit5: on the paper's setups it needs fewer steps and less time than the implicit
+    solvers tried (see the README's solver table); the loop is stiff only late, when the
+    gains are large, and the error controller handles that by shortening steps."""
+    return diffrax.Tsit5()
+
+
+@eqx.filter_jit
+def _simulate(system, controller, x0, t0, t1, ts, n_points, solver, stepsize_controller, dt0, max_steps, adjoint, throw):
+    if ts is None:
+        ts = jnp.linspace(t0, t1, n_points).at[-1].set(t1)
+    z0 = controller.init(system, x0)
+    solution = diffrax.diffeqsolve(
+        diffrax.ODETerm(closed_loop(system, controller)),
+        solver,
+        t0=t0,
+        t1=t1,
+        dt0=dt0,
+        y0=(x0, z0),
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=stepsize_controller,
+        max_steps=max_steps,
+        adjoint=adjoint,
+        throw=throw,
+    )
+    xs, zs = solution.ys
+    feedback = jax.vmap(lambda t, x, z: controller(t, x, z, system))(solution.ts, xs, zs)
+    return Rollout(
+        ts=solution.ts,
+        xs=xs,
+        dhat=zs,
+        us=feedback.u,
+        ustar=feedback.ustar,
+        result=solution.result._value,
+        num_steps=solution.stats["num_steps"],
+    )
+
+
+def simulate(
+    system: AbstractSystem,
+    controller: AbstractController,
+    x0,
+    t1,
+    *,
+    t0=0.0,
+    ts=None,
+    n_points: int = 501,
+    solver: diffrax.AbstractSolver | None = None,
+    rtol: float = 1e-6,
+    atol: float = 1e-8,
+    dt0=None,
+    max_steps: int = 100_000,
+    adjoint: diffrax.AbstractAdjoint | None = None,
+    throw: bool = False,
+) -> Rollout:
+    """Simulate the closed loop of `system` under `controller` from `x0` over `[t0, t1]`.
+
+    Saves at `ts` (default: `n_points` evenly spaced times including both ends). `solver`
+    defaults to `default_solver()` with a PID step-size controller at `rtol`/`atol`.
+    `throw=True` raises if the solve fails; otherwise check `rollout.result`.
+
+    Compiled once per structure: new values of `x0`, `t1`, gains, `delta`, ... reuse the
+    compiled program. Works under `jax.vmap` (over `x0`, gains, ...) and `jax.grad`.
+    """
+    if not isinstance(system, AbstractSystem):
+        raise TypeError(f"system must be a fatjax system (e.g. fatjax.Unicycle()), got {system!r}")
+    if not isinstance(controller, AbstractController):
+        raise TypeError(f"controller must be a fatjax controller (e.g. fatjax.FATController()), got {controller!r}")
+    controller.check(system)
+    x0 = jnp.asarray(x0)
+    if not jnp.issubdtype(x0.dtype, jnp.floating):
+        x0 = x0.astype(jnp.result_type(float))
+    if x0.shape != (system.state_dim,):
+        raise ValueError(
+            f"x0 must have shape ({system.state_dim},) for {type(system).__name__} "
+            f"(states {', '.join(system.state_names)}), got shape {x0.shape}"
+        )
+    check_finite("x0", x0)
+    check_finite("t0", t0)
+    check_finite("t1", t1)
+    t0_value, t1_value = concrete(t0), concrete(t1)
+    if t0_value is not None and t1_value is not None and not t1_value > t0_value:
+        raise ValueError(f"t1 must be > t0 = {float(t0_value)}, got {float(t1_value)}")
+    check_int("n_points", n_points, minimum=2)
+    check_int("max_steps", max_steps, minimum=1)
+    check_positive("rtol", rtol)
+    check_positive("atol", atol)
+    if ts is not None:
+        ts = jnp.asarray(ts, dtype=x0.dtype)
+        values = concrete(ts)
+        if ts.ndim != 1 or ts.shape[0] < 1:
+            raise ValueError(f"ts must be a non-empty 1-d array of times, got shape {ts.shape}")
+        if values is not None and (
+            np.any(np.diff(values) < 0)
+            or (t0_value is not None and values[0] < t0_value)
+            or (t1_value is not None and values[-1] > t1_value)
+        ):
+            raise ValueError("ts must be non-decreasing and lie within [t0, t1]")
+    solver = default_solver() if solver is None else solver
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    stepsize_controller = diffrax.PIDController(rtol=rtol, atol=atol)
+    return _simulate(
+        system,
+        controller,
+        x0,
+        jnp.asarray(t0, x0.dtype),
+        jnp.asarray(t1, x0.dtype),
+        ts,
+        n_points,
+        solver,
+        stepsize_controller,
+        dt0,
+        max_steps,
+        adjoint,
+        throw,
+    )

@@ -1,0 +1,262 @@
+"""Control-affine plants `xdot = G(x) u + xi(t, x)` (the paper's eq. 1).
+
+A system knows its input matrix `G(x)` (m x n, m > n), its names and units, and an
+optional bounded disturbance `xi(t, x)`. It also gives the weighted pseudoinverse
+`G* = (G^T W G)^-1 G^T W` (eq. 3) and the projection `P = G G*` that the restructured
+plant (eqs. 4-6) moves along; plants with closed forms (the unicycle, the rolling ball)
+override these because the generic ones are slower or, for the ball, singular.
+
+Systems know nothing of controllers.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+from jaxtyping import Array, Float
+
+from ._checks import check_positive
+
+__all__ = [
+    "AbstractSystem",
+    "ControlAffine",
+    "RollingBall",
+    "Unicycle",
+    "weighted_pseudoinverse",
+]
+
+
+def weighted_pseudoinverse(
+    G: Float[Array, "m n"], weight: Float[Array, "m m"] | None = None
+) -> Float[Array, "n m"]:
+    """`G* = (G^T W G)^-1 G^T W` (eq. 3), by a Cholesky solve, never an explicit inverse.
+
+    `weight=None` means `W = I`. `G^T W G` is symmetric positive definite whenever `G`
+    has full column rank and `W` is SPD, which is what makes Cholesky the right factor.
+    """
+    GtW = G.T if weight is None else G.T @ weight
+    factor = jsl.cho_factor(GtW @ G, lower=True)
+    return jsl.cho_solve(factor, GtW)
+
+
+class AbstractSystem(eqx.Module):
+    """A plant `xdot = G(x) u + xi(t, x)` with `x` in R^m and `u` in R^n, m > n."""
+
+    state_names: eqx.AbstractVar[tuple[str, ...]]
+    input_names: eqx.AbstractVar[tuple[str, ...]]
+    state_units: eqx.AbstractVar[tuple[str, ...]]
+    input_units: eqx.AbstractVar[tuple[str, ...]]
+    disturbance: eqx.AbstractVar[Callable | None]
+
+    @abc.abstractmethod
+    def input_matrix(self, x: Float[Array, " m"]) -> Float[Array, "m n"]:
+        """`G(x)` of eq. (1)."""
+
+    @property
+    def state_dim(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def input_dim(self) -> int:
+        return len(self.input_names)
+
+    def pseudoinverse(
+        self, x: Float[Array, " m"], weight: Float[Array, "m m"] | None = None
+    ) -> Float[Array, "n m"]:
+        """`G*(x)` of eq. (3)."""
+        return weighted_pseudoinverse(self.input_matrix(x), weight)
+
+    def projector(
+        self, x: Float[Array, " m"], weight: Float[Array, "m m"] | None = None
+    ) -> Float[Array, "m m"]:
+        """`P(x) = G G*`: the rank-n projection the restructured plant (4) moves along."""
+        return self.input_matrix(x) @ self.pseudoinverse(x, weight)
+
+    def xi(self, t, x: Float[Array, " m"]) -> Float[Array, " m"]:
+        """The disturbance `xi(t, x)` of eq. (1); zero when none was given."""
+        if self.disturbance is None:
+            return jnp.zeros_like(x)
+        return jnp.broadcast_to(self.disturbance(t, x), x.shape).astype(x.dtype)
+
+
+def _names(given, default_prefix: str, count: int, argument: str) -> tuple[str, ...]:
+    if given is None:
+        return tuple(f"{default_prefix}{i}" for i in range(count))
+    names = tuple(str(n) for n in given)
+    if len(names) != count:
+        raise ValueError(f"{argument} has {len(names)} names, expected {count}")
+    return names
+
+
+class ControlAffine(AbstractSystem):
+    """A user's plant given as a function `G(x) -> (state_dim, input_dim)` array.
+
+    ```python
+    car = fatjax.ControlAffine(
+        input_matrix=lambda x: jnp.array([[jnp.cos(x[2]), 0.0], [jnp.sin(x[2]), 0.0], [0.0, 1.0]]),
+        state_dim=3, input_dim=2)
+    ```
+    `disturbance`, if given, is a function `xi(t, x) -> (state_dim,)` (eq. 1).
+    """
+
+    fn: Callable
+    state_names: tuple[str, ...] = eqx.field(static=True)
+    input_names: tuple[str, ...] = eqx.field(static=True)
+    state_units: tuple[str, ...] = eqx.field(static=True)
+    input_units: tuple[str, ...] = eqx.field(static=True)
+    disturbance: Callable | None
+
+    def __init__(
+        self,
+        input_matrix: Callable,
+        state_dim: int,
+        input_dim: int,
+        *,
+        disturbance: Callable | None = None,
+        state_names=None,
+        input_names=None,
+        state_units=None,
+        input_units=None,
+    ):
+        if not callable(input_matrix):
+            raise TypeError(f"input_matrix must be a function x -> G(x), got {input_matrix!r}")
+        if disturbance is not None and not callable(disturbance):
+            raise TypeError(f"disturbance must be a function (t, x) -> xi, got {disturbance!r}")
+        for name, value in (("state_dim", state_dim), ("input_dim", input_dim)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if input_dim >= state_dim:
+            raise ValueError(
+                f"input_dim ({input_dim}) must be smaller than state_dim ({state_dim}): "
+                "the FAT method squares up an underactuated plant (m > n)"
+            )
+        shape = jax.eval_shape(input_matrix, jax.ShapeDtypeStruct((state_dim,), jnp.result_type(float))).shape
+        if shape != (state_dim, input_dim):
+            raise ValueError(
+                f"input_matrix(x) returns shape {shape}, expected (state_dim, input_dim) = "
+                f"({state_dim}, {input_dim})"
+            )
+        self.fn = input_matrix
+        self.disturbance = disturbance
+        self.state_names = _names(state_names, "x", state_dim, "state_names")
+        self.input_names = _names(input_names, "u", input_dim, "input_names")
+        self.state_units = _names(state_units or ("",) * state_dim, "", state_dim, "state_units")
+        self.input_units = _names(input_units or ("",) * input_dim, "", input_dim, "input_units")
+
+    def input_matrix(self, x):
+        return jnp.asarray(self.fn(x), dtype=x.dtype)
+
+
+class Unicycle(AbstractSystem):
+    """The unicycle, eqs. (20)-(22): `x = (x, y, theta)`, `u = (v, omega)`.
+
+    `G = [[cos th, 0], [sin th, 0], [0, 1]]` has orthonormal columns, so with `W = I`
+    `G* = G^T` and `P = G G^T`: both are used in closed form.
+    """
+
+    disturbance: Callable | None = None
+    state_names: tuple[str, ...] = eqx.field(static=True, default=("x", "y", "theta"))
+    input_names: tuple[str, ...] = eqx.field(static=True, default=("v", "omega"))
+    state_units: tuple[str, ...] = eqx.field(static=True, default=("m", "m", "rad"))
+    input_units: tuple[str, ...] = eqx.field(static=True, default=("m/s", "rad/s"))
+
+    def input_matrix(self, x):
+        c, s = jnp.cos(x[2]), jnp.sin(x[2])
+        zero, one = jnp.zeros_like(c), jnp.ones_like(c)
+        return jnp.stack([jnp.stack([c, zero]), jnp.stack([s, zero]), jnp.stack([zero, one])])
+
+    def pseudoinverse(self, x, weight=None):
+        if weight is not None:
+            return super().pseudoinverse(x, weight)
+        return self.input_matrix(x).T
+
+    def projector(self, x, weight=None):
+        if weight is not None:
+            return super().projector(x, weight)
+        G = self.input_matrix(x)
+        return G @ G.T
+
+
+class RollingBall(AbstractSystem):
+    """A ball rolling on a plane, eqs. (25)-(28): `x = (u_b, v_b, u_o, v_o, psi)`,
+    `u = (omega_x, omega_y, omega_z)`, radius `R`.
+
+    `G` (eq. 28) has `1/cos v_o` entries and is singular at `v_o = pi/2`, but `G*` and
+    `P = G G*` for `W = I` are smooth there: both are written in closed form (`P` is the
+    repaired eq. 30; `G*` was derived the same way) with no division by `cos v_o`, so the
+    closed loop stays finite through the singularity.
+    """
+
+    radius: Float[Array, ""]
+    disturbance: Callable | None = None
+    state_names: tuple[str, ...] = eqx.field(static=True, default=("u_b", "v_b", "u_o", "v_o", "psi"))
+    input_names: tuple[str, ...] = eqx.field(static=True, default=("omega_x", "omega_y", "omega_z"))
+    state_units: tuple[str, ...] = eqx.field(static=True, default=("m", "m", "rad", "rad", "rad"))
+    input_units: tuple[str, ...] = eqx.field(static=True, default=("rad/s", "rad/s", "rad/s"))
+
+    def __init__(self, radius=1.0, *, disturbance: Callable | None = None):
+        check_positive("radius", radius)
+        self.radius = jnp.asarray(radius, dtype=jnp.result_type(float))
+        self.disturbance = disturbance
+
+    def input_matrix(self, x):
+        R = self.radius.astype(x.dtype)
+        sp, cp = jnp.sin(x[4]), jnp.cos(x[4])
+        cv, tv = jnp.cos(x[3]), jnp.tan(x[3])
+        zero = jnp.zeros_like(sp)
+        return jnp.stack(
+            [
+                jnp.stack([zero, R + zero, zero]),
+                jnp.stack([-R + zero, zero, zero]),
+                jnp.stack([-sp / cv, -cp / cv, zero]),
+                jnp.stack([-cp, sp, zero]),
+                jnp.stack([-sp * tv, -cp * tv, zero - 1]),
+            ]
+        )
+
+    def _trig(self, x):
+        R = self.radius.astype(x.dtype)
+        sp, cp = jnp.sin(x[4]), jnp.cos(x[4])
+        s, c = jnp.sin(x[3]), jnp.cos(x[3])
+        gamma1 = 1 + R**2
+        e = 1 + R**2 * c**2  # gamma2 / 2 in the paper's notation
+        return R, sp, cp, s, c, gamma1, e
+
+    def pseudoinverse(self, x, weight=None):
+        if weight is not None:
+            return super().pseudoinverse(x, weight)
+        R, sp, cp, s, c, gamma1, e = self._trig(x)
+        D = gamma1 * e
+        zero = jnp.zeros_like(sp)
+        return jnp.stack(
+            [
+                jnp.stack([-R * sp * cp * s**2 / D, -R * (gamma1 * c**2 + cp**2 * s**2) / D, -sp * c / e, -cp / gamma1, zero]),
+                jnp.stack([R * (1 + R**2 * c**2 - cp**2 * s**2) / D, R * sp * cp * s**2 / D, -cp * c / e, sp / gamma1, zero]),
+                jnp.stack([-R * cp * s * c / e, R * sp * s * c / e, s / e, zero, zero - 1]),
+            ]
+        )
+
+    def projector(self, x, weight=None):
+        if weight is not None:
+            return super().projector(x, weight)
+        R, sp, cp, s, c, gamma1, e = self._trig(x)
+        D = gamma1 * e
+        zero, one = jnp.zeros_like(sp), jnp.ones_like(sp)
+        off = R**2 * sp * cp * s**2 / D
+        p13, p23 = -R * cp * c / e, R * sp * c / e
+        p14, p24 = R * sp / gamma1, R * cp / gamma1
+        # P is symmetric (an orthogonal projection for W = I): rows equal columns g_i*.
+        return jnp.stack(
+            [
+                jnp.stack([R**2 * (R**2 * c**2 + sp**2 + cp**2 * c**2) / D, off, p13, p14, zero]),
+                jnp.stack([off, R**2 * (1 + R**2 - R**2 * s**2 - sp**2 * s**2) / D, p23, p24, zero]),
+                jnp.stack([p13, p23, 1 / e, zero, zero]),
+                jnp.stack([p14, p24, zero, 1 / gamma1 + zero, zero]),
+                jnp.stack([zero, zero, zero, zero, one]),
+            ]
+        )
