@@ -57,7 +57,7 @@ class Polynomial(AbstractBasis):
 
 def _window_coordinate(t, window, dtype) -> Array:
     """Map `t` in `[0, window]` to `s` in `[-1, 1]`, held at 1 after the window ends."""
-    return jnp.clip(2 * jnp.asarray(t, dtype) / window.astype(dtype) - 1, -1, 1)
+    return jnp.clip(2 * jnp.asarray(t, dtype) / window - 1, -1, 1)
 
 
 class Legendre(AbstractBasis):
@@ -129,7 +129,7 @@ class Fourier(AbstractBasis):
         return 2 * self.harmonics + 1
 
     def __call__(self, t, x):
-        angle = 2 * jnp.pi * jnp.asarray(t, x.dtype) / self.period.astype(x.dtype)
+        angle = 2 * jnp.pi * jnp.asarray(t, x.dtype) / self.period
         k = jnp.arange(1, self.harmonics + 1, dtype=x.dtype)
         waves = jnp.stack([jnp.cos(k * angle), jnp.sin(k * angle)], axis=-1).reshape(-1)
         return jnp.concatenate([jnp.ones(1, x.dtype), waves])
@@ -162,7 +162,7 @@ class GaussianBumps(AbstractBasis):
         return self.centers.shape[0]
 
     def __call__(self, t, x):
-        z = (jnp.asarray(t, x.dtype) - self.centers.astype(x.dtype)) / self.width.astype(x.dtype)
+        z = (jnp.asarray(t, x.dtype) - self.centers) / self.width
         return jnp.exp(-0.5 * z**2)
 
 

@@ -141,16 +141,12 @@ class FATController(AbstractController):
 
     def init(self, system, x0):
         shape = (self.basis.size, system.state_dim)
-        if self.dhat0 is None:
-            return jnp.zeros(shape, x0.dtype)
-        return self.dhat0.astype(x0.dtype)
+        return jnp.zeros(shape, x0.dtype) if self.dhat0 is None else self.dhat0
 
     def __call__(self, t, x, dhat, system):
-        dtype = x.dtype
         psi = self.basis(t, x)
-        k = self.gain(t).astype(dtype)
-        ustar = -k * x - psi @ dhat + robust_term(x, self.delta.astype(dtype), self.robust, self.width.astype(dtype))
+        ustar = -self.gain(t) * x - psi @ dhat + robust_term(x, self.delta, self.robust, self.width)
         u = system.pseudoinverse(x, self.weight) @ ustar
         xdot = system.projector(x, self.weight) @ ustar
-        dhat_dot = self.gamma.astype(dtype) * psi[:, None] * x[None, :]
+        dhat_dot = self.gamma * psi[:, None] * x[None, :]
         return Feedback(u=u, ustar=ustar, xdot=xdot, zdot=dhat_dot)

@@ -21,7 +21,7 @@ from ._checks import check_finite, check_int, check_positive, concrete
 from .controller import AbstractController
 from .systems import AbstractSystem
 
-__all__ = ["Rollout", "closed_loop", "default_solver", "result_name", "simulate"]
+__all__ = ["Rollout", "cast_floats", "closed_loop", "default_solver", "result_name", "simulate"]
 
 _RESULT_NAMES = {int(item._value): name for name, item in diffrax.RESULTS._name_to_item.items()}
 
@@ -69,8 +69,15 @@ def default_solver() -> diffrax.AbstractSolver:
     return diffrax.Tsit5()
 
 
+def cast_floats(tree, dtype):
+    """Every floating array leaf of `tree` in `dtype`: the closed loop runs in the dtype
+    of `x0`, whatever dtype the parameters were built in."""
+    return jax.tree.map(lambda leaf: leaf.astype(dtype) if eqx.is_inexact_array(leaf) else leaf, tree)
+
+
 @eqx.filter_jit
 def _simulate(system, controller, x0, t0, t1, ts, n_points, solver, stepsize_controller, dt0, max_steps, adjoint, throw):
+    system, controller = cast_floats((system, controller), x0.dtype)
     if ts is None:
         ts = jnp.linspace(t0, t1, n_points).at[-1].set(t1)
     z0 = controller.init(system, x0)

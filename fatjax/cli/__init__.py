@@ -24,7 +24,8 @@ def main(argv=None) -> int:
         jax.config.update("jax_enable_x64", True)
         return modules[args.command].run(args) or 0
     except (UsageError, ValueError, TypeError) as error:
-        print(f"fatjax: error: {error}", file=sys.stderr)
+        prog = getattr(error, "prog", "fatjax")
+        print(f"{prog}: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("fatjax: interrupted", file=sys.stderr)

@@ -17,10 +17,14 @@ from ..basis import BASIS_NAMES, make_basis
 class UsageError(Exception):
     """Bad command-line input: printed as one line on stderr, exit code 2."""
 
+    def __init__(self, message: str, prog: str = "fatjax"):
+        super().__init__(message)
+        self.prog = prog
+
 
 class ArgumentParser(argparse.ArgumentParser):
     def error(self, message):
-        raise UsageError(f"{self.prog}: {message}")
+        raise UsageError(message, self.prog)
 
 
 def finite_float(text: str) -> float:

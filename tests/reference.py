@@ -1,0 +1,57 @@
+"""An independent numpy/scipy implementation of the FAT closed loop (eqs. 1-18).
+
+Written from the paper's equations with plain numpy; it imports nothing of fatjax's
+math, so agreement with it checks fatjax rather than fatjax against itself.
+"""
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+
+def unicycle_G(x):
+    c, s = np.cos(x[2]), np.sin(x[2])
+    return np.array([[c, 0.0], [s, 0.0], [0.0, 1.0]])
+
+
+def rolling_ball_G(x, R):
+    sp, cp, cv, tv = np.sin(x[4]), np.cos(x[4]), np.cos(x[3]), np.tan(x[3])
+    return np.array(
+        [[0.0, R, 0.0], [-R, 0.0, 0.0], [-sp / cv, -cp / cv, 0.0], [-cp, sp, 0.0], [-sp * tv, -cp * tv, -1.0]]
+    )
+
+
+def pseudoinverse(G, W=None):
+    """Weighted pseudoinverse (eq. 3); for W = I by SVD (numpy's pinv), which stays
+    accurate near the ball's singularity where the normal equations would not."""
+    if W is None:
+        return np.linalg.pinv(G)
+    return np.linalg.solve(G.T @ W @ G, G.T @ W)
+
+
+def paper_gain(kind):
+    if kind == "unicycle":
+        return lambda t: np.array([5.0, 5.0, np.exp(t + 0.5) / 50])
+    return lambda t: np.exp(t + 0.5) * np.array([1 / 10, 1 / 10, 1 / 10, 1 / 2, 1 / 25])
+
+
+def fat_closed_loop(G_of_x, gain, order, m, *, delta=0.0, gamma=1.0, W=None, xi=None):
+    """The right-hand side of the augmented state `(x, dhat)` flattened for scipy."""
+
+    def rhs(t, state):
+        x, dhat = state[:m], state[m:].reshape(order + 1, m)
+        psi = t ** np.arange(order + 1)
+        ustar = -gain(t) * x - psi @ dhat - delta * np.sign(x)
+        G = G_of_x(x)
+        u = pseudoinverse(G, W) @ ustar
+        xdot = G @ u + (0.0 if xi is None else xi(t, x))
+        return np.concatenate([xdot, (gamma * np.outer(psi, x)).ravel()])
+
+    return rhs
+
+
+def simulate(rhs, x0, order, t1, ts, rtol=1e-10, atol=1e-12):
+    m = len(x0)
+    y0 = np.concatenate([np.asarray(x0, float), np.zeros((order + 1) * m)])
+    sol = solve_ivp(rhs, (0.0, t1), y0, t_eval=ts, method="DOP853", rtol=rtol, atol=atol)
+    assert sol.success, sol.message
+    return sol.y[:m].T

@@ -1,0 +1,173 @@
+"""simulate's contract: compiles once per structure, vmaps, differentiates, fails loudly
+on bad input and quietly (by result code) on a failed solve."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fatjax
+
+
+class CountingBasis(fatjax.AbstractBasis):
+    """Legendre polynomials that count how often they are traced: Python code runs only
+    while tracing, and the basis is evaluated only inside the compiled solve."""
+
+    inner: fatjax.Legendre
+    traces = [0]
+
+    @property
+    def size(self):
+        return self.inner.size
+
+    def __call__(self, t, x):
+        CountingBasis.traces[0] += 1
+        return self.inner(t, x)
+
+
+def test_new_values_do_not_retrace():
+    system = fatjax.Unicycle()
+
+    def run(k, x0, delta, t1, gamma, window=3.0):
+        basis = CountingBasis(fatjax.Legendre(2, window))
+        controller = fatjax.FATController(basis, jnp.asarray(k), delta=delta, gamma=gamma, robust="tanh")
+        return fatjax.simulate(system, controller, jnp.asarray(x0), t1, n_points=11)
+
+    run([1.0, 2.0, 3.0], [1.0, 1.0, 0.5], 0.0, 2.0, 1.0)
+    traced = CountingBasis.traces[0]
+    assert traced > 0
+    run([2.0, 1.0, 0.5], [0.3, -1.0, 2.0], 0.1, 3.5, 0.5, window=4.0)
+    run(3.0, [2.0, 0.0, 0.0], [0.2, 0.1, 0.0], 1.0, 2.0)  # scalar gain and per-state delta are other shapes...
+    assert CountingBasis.traces[0] > traced  # ...so they do retrace: the counter can fail
+    traced = CountingBasis.traces[0]
+    run(1.5, [1.0, 0.0, 0.0], [0.3, 0.2, 0.1], 1.5, 0.2, window=2.0)
+    assert CountingBasis.traces[0] == traced
+
+
+def test_vmap_over_x0_matches_loop():
+    setup = fatjax.paper.unicycle(order=1, t1=3.0)
+    x0s = jnp.array([[5.0, 5.0, jnp.pi], [1.0, -2.0, 0.3], [-3.0, 0.5, -1.0]])
+    batched = jax.vmap(lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, n_points=21))(x0s)
+    assert batched.xs.shape == (3, 21, 3) and batched.result.shape == (3,)
+    for i, x0 in enumerate(x0s):
+        single = fatjax.simulate(setup.system, setup.controller, x0, setup.t1, n_points=21)
+        np.testing.assert_allclose(batched.xs[i], single.xs, atol=1e-7)
+
+
+def test_grad_wrt_gain_matches_finite_differences():
+    system = fatjax.Unicycle()
+    x0 = jnp.array([1.0, 0.5, 0.4])
+
+    def loss(k):
+        controller = fatjax.FATController(fatjax.Polynomial(1), fatjax.ConstantGain(k), delta=0.1, robust="tanh", width=0.2)
+        rollout = fatjax.simulate(system, controller, x0, 2.0, n_points=2, rtol=1e-11, atol=1e-12)
+        return jnp.sum(rollout.final_state**2)
+
+    k = jnp.array([1.0, 1.5, 2.0])
+    grad = jax.grad(loss)(k)
+    h = 1e-5
+    fd = np.array([(loss(k.at[i].add(h)) - loss(k.at[i].add(-h))) / (2 * h) for i in range(3)])
+    np.testing.assert_allclose(grad, fd, rtol=1e-5)
+    assert np.all(np.isfinite(grad)) and np.any(np.abs(grad) > 1e-6)
+
+
+def test_float32_runs_and_stays_close_to_float64():
+    for setup in (fatjax.paper.unicycle(), fatjax.paper.rolling_ball()):
+        r64 = fatjax.simulate(*setup, rtol=1e-5, atol=1e-7)
+        r32 = fatjax.simulate(setup.system, setup.controller, setup.x0.astype(jnp.float32), setup.t1, rtol=1e-5, atol=1e-7)
+        assert r32.xs.dtype == jnp.float32 and r32.us.dtype == jnp.float32
+        assert r32.result == 0
+        np.testing.assert_allclose(np.asarray(r32.xs, float), np.asarray(r64.xs), atol=2e-3)
+
+
+def test_failed_solve_is_a_result_code_or_an_error_on_request():
+    setup = fatjax.paper.unicycle(order=2)
+    rollout = fatjax.simulate(*setup, max_steps=5)
+    assert fatjax.result_name(rollout.result) == "max_steps_reached"
+    assert not rollout.successful
+    with pytest.raises(Exception, match="max_steps|maximum number"):
+        fatjax.simulate(*setup, max_steps=5, throw=True)
+
+
+def test_rollout_fields():
+    setup = fatjax.paper.rolling_ball(order=3, t1=2.0)
+    rollout = fatjax.simulate(*setup, n_points=17)
+    assert rollout.ts.shape == (17,) and float(rollout.ts[-1]) == 2.0 and float(rollout.ts[0]) == 0.0
+    assert rollout.xs.shape == (17, 5) and rollout.us.shape == (17, 3) and rollout.ustar.shape == (17, 5)
+    assert rollout.dhat.shape == (17, 4, 5)
+    np.testing.assert_array_equal(rollout.dhat[0], 0.0)  # dhat(0) = 0, the paper's
+    np.testing.assert_allclose(rollout.xs[0], setup.x0)
+    assert int(rollout.num_steps) > 0
+    custom = fatjax.simulate(*setup, ts=jnp.array([0.5, 1.0, 2.0]))
+    np.testing.assert_allclose(custom.xs[-1], rollout.xs[-1], atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("change", "error", "match"),
+    [
+        (dict(x0=jnp.ones(4)), ValueError, "x0 must have shape \\(3,\\)"),
+        (dict(x0=jnp.array([1.0, jnp.nan, 0.0])), ValueError, "x0 must be finite"),
+        (dict(t1=0.0), ValueError, "t1 must be > t0"),
+        (dict(t1=jnp.inf), ValueError, "t1 must be finite"),
+        (dict(rtol=-1.0), ValueError, "rtol"),
+        (dict(max_steps=0), ValueError, "max_steps"),
+        (dict(n_points=1), ValueError, "n_points"),
+        (dict(ts=jnp.array([2.0, 1.0])), ValueError, "ts must be non-decreasing"),
+        (dict(system="unicycle"), TypeError, "system must be a fatjax system"),
+        (dict(controller=None), TypeError, "controller must be a fatjax controller"),
+    ],
+)
+def test_bad_simulate_arguments(change, error, match):
+    setup = fatjax.paper.unicycle(order=1, t1=1.0)
+    arguments = dict(system=setup.system, controller=setup.controller, x0=setup.x0, t1=setup.t1) | change
+    positional = [arguments.pop(name) for name in ("system", "controller", "x0", "t1")]
+    with pytest.raises(error, match=match):
+        fatjax.simulate(*positional, **arguments)
+
+
+@pytest.mark.parametrize(
+    ("build", "error", "match"),
+    [
+        (lambda: fatjax.FATController(delta=-0.1), ValueError, "delta must be"),
+        (lambda: fatjax.FATController(gamma=0.0), ValueError, "gamma must be"),
+        (lambda: fatjax.FATController(robust="sigmoid"), ValueError, "robust must be one of"),
+        (lambda: fatjax.FATController(basis="poly"), TypeError, "basis must be"),
+        (lambda: fatjax.FATController(weight=-jnp.eye(3)), ValueError, "symmetric positive definite"),
+        (lambda: fatjax.Polynomial(order=-1), ValueError, "order must be >= 0"),
+        (lambda: fatjax.Polynomial(order=1.5), TypeError, "order must be an integer"),
+        (lambda: fatjax.Legendre(2, window=0.0), ValueError, "window"),
+        (lambda: fatjax.paper.unicycle(t1=-1.0), ValueError, "t1"),
+    ],
+)
+def test_bad_controller_arguments(build, error, match):
+    with pytest.raises(error, match=match):
+        build()
+
+
+def test_controller_shapes_checked_against_the_plant():
+    system = fatjax.Unicycle()
+    for controller, match in (
+        (fatjax.FATController(gain=jnp.ones(5)), "gain gives diag K"),
+        (fatjax.FATController(delta=jnp.ones(2)), "delta must be"),
+        (fatjax.FATController(weight=jnp.eye(5)), "weight"),
+        (fatjax.FATController(fatjax.Polynomial(1), dhat0=jnp.zeros((3, 3))), "dhat0 must have shape \\(2, 3\\)"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            fatjax.simulate(system, controller, jnp.ones(3), 1.0)
+
+
+def test_dhat0_and_weight_are_used():
+    system = fatjax.Unicycle()
+    x0 = jnp.array([1.0, 1.0, 0.5])
+    plain = fatjax.simulate(system, fatjax.FATController(fatjax.Polynomial(0)), x0, 1.0)
+    started = fatjax.simulate(system, fatjax.FATController(fatjax.Polynomial(0), dhat0=jnp.ones((1, 3))), x0, 1.0)
+    weighted = fatjax.simulate(system, fatjax.FATController(fatjax.Polynomial(0), weight=jnp.diag(jnp.array([1.0, 4.0, 1.0]))), x0, 1.0)
+    assert not np.allclose(plain.xs, started.xs) and not np.allclose(plain.xs, weighted.xs)
+    np.testing.assert_allclose(started.dhat[0], jnp.ones((1, 3)))
+
+
+def test_jit_of_simulate_under_user_jit():
+    setup = fatjax.paper.unicycle(order=1, t1=1.0)
+    final = eqx.filter_jit(lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1).final_state)
+    np.testing.assert_allclose(final(setup.x0), fatjax.simulate(*setup).final_state, atol=1e-10)
