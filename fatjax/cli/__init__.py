@@ -7,7 +7,7 @@ import sys
 
 from ._common import ArgumentParser, UsageError
 
-COMMANDS = ("paper", "simulate")
+COMMANDS = ("paper", "simulate", "montecarlo")
 
 
 def main(argv=None) -> int:

@@ -5,6 +5,23 @@ when you want figures.
 Every function draws into `ax=` when given one (or makes a new figure) and returns the
 axes it drew on, so figures compose."""
 
+from .animation import animate
+from .montecarlo import convergence, final_histogram, region_of_attraction, settling_times, study_overview
 from .rollout import dhat, inputs, overview, states, trace
+from .tuning import final_errors, loss_curve
 
-__all__ = ["dhat", "inputs", "overview", "states", "trace"]
+__all__ = [
+    "animate",
+    "convergence",
+    "dhat",
+    "final_errors",
+    "final_histogram",
+    "inputs",
+    "loss_curve",
+    "overview",
+    "region_of_attraction",
+    "settling_times",
+    "states",
+    "study_overview",
+    "trace",
+]

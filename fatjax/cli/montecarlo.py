@@ -1,0 +1,152 @@
+"""`fatjax montecarlo SYSTEM --n N ...`: a Monte-Carlo stability study, as a table or JSON,
+and a figure."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ._common import (
+    UsageError,
+    add_setup_arguments,
+    nonnegative_float,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+    print_json,
+    setup_from_args,
+)
+
+SAMPLERS = ("box", "gauss", "grid")
+GAUSS_SPREAD = 0.1  # default std of --sampler gauss, as a fraction of the default box's width
+
+
+def add_parser(subparsers):
+    parser = subparsers.add_parser("montecarlo", help="a Monte-Carlo stability study over many initial conditions")
+    add_setup_arguments(parser, x0=False)
+    parser.add_argument("--n", type=positive_int, required=True, help="number of members (for --sampler grid, a square: 1681 = 41^2)")
+    parser.add_argument("--seed", type=nonnegative_int, default=0, help="root random seed (default %(default)s)")
+    parser.add_argument("--chunk", type=positive_int, default=512, help="members per compiled chunk (default %(default)s)")
+    parser.add_argument("--tol", type=positive_float, default=1e-2, help="converged means max_j |x_j(t1)| < tol (default %(default)s)")
+    parser.add_argument("--n-points", type=positive_int, default=101, help="save times over [0, t1] for settling time and peaks (default %(default)s)")
+    parser.add_argument("--max-steps", type=positive_int, default=20_000, help="solver steps per member before it counts as failed (default %(default)s)")
+    parser.add_argument("--retry", action="store_true", help="re-run failed members with Kvaerno5 and 10x --max-steps")
+    parser.add_argument(
+        "--sampler",
+        choices=SAMPLERS,
+        default="box",
+        help="box: uniform on the default box; gauss: normal around the paper's x0 (--std); "
+        "grid: a square grid over two states (--grid-states), the others at the paper's x0",
+    )
+    parser.add_argument("--std", type=nonnegative_float, nargs="+", metavar="S", help=f"--sampler gauss std, one or one per state (default {GAUSS_SPREAD:g} x the box width)")
+    parser.add_argument("--grid-states", type=nonnegative_int, nargs=2, default=(0, 1), metavar=("I", "J"), help="--sampler grid: the two states spanned (default 0 1)")
+    parser.add_argument("--bias", type=nonnegative_float, metavar="B", help="add a constant disturbance, uniform in [-B, B] per state and member")
+    parser.add_argument("--sinusoid", type=nonnegative_float, metavar="A", help="add a 1 Hz sinusoidal disturbance of amplitude A and random phase")
+    parser.add_argument("--radius-spread", type=nonnegative_float, metavar="S", help="rolling-ball: scale the radius by a factor uniform in [1-S, 1+S]")
+    parser.add_argument("--cpu-devices", type=positive_int, metavar="K", help="split the host CPU into K devices (before JAX starts; e.g. one per core)")
+    parser.add_argument("--out", metavar="DIR", help="write each finished chunk to DIR; resume a study found there")
+    parser.add_argument("--plot", metavar="FILE", help="write an overview figure (PNG, PDF, ...)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object (and no progress bar)")
+
+
+def _sampler(args, setup):
+    from ..samplers import Box, Gaussian, Grid, default_box
+
+    m = setup.system.state_dim
+    if args.sampler == "box":
+        return Box.default(setup.system)
+    if args.sampler == "gauss":
+        std = GAUSS_SPREAD * np.subtract(*default_box(setup.system)[::-1]) if args.std is None else np.asarray(args.std)
+        if std.shape not in ((1,), (m,)):
+            raise UsageError(f"--std takes 1 or {m} numbers for {args.system}, got {std.size}")
+        return Gaussian(setup.x0, std)
+    side = math.isqrt(args.n)
+    if side * side != args.n:
+        raise UsageError(f"--sampler grid needs --n to be a square number (e.g. {side * side} or {(side + 1) ** 2}), got {args.n}")
+    if max(args.grid_states) >= m or args.grid_states[0] == args.grid_states[1]:
+        raise UsageError(f"--grid-states takes two different state indices below {m} for {args.system}")
+    return Grid.default(setup.system, setup.x0, states=args.grid_states, shape=(side, side))
+
+
+def _perturbations(args):
+    from ..samplers import RandomBias, RandomSinusoid, ScaleParameter
+
+    perturbations = []
+    if args.bias is not None:
+        perturbations.append(RandomBias(args.bias))
+    if args.sinusoid is not None:
+        perturbations.append(RandomSinusoid(args.sinusoid, 1.0))
+    if args.radius_spread is not None:
+        if args.system != "rolling-ball":
+            raise UsageError("--radius-spread applies only to rolling-ball")
+        if args.radius_spread >= 1:
+            raise UsageError(f"--radius-spread must be below 1, got {args.radius_spread}")
+        perturbations.append(ScaleParameter("radius", args.radius_spread))
+    return perturbations
+
+
+def _table(info: dict) -> str:
+    lines = [
+        f"{info['system']}: {info['n']} members, t1 = {info['t1']:g} s, tol = {info['tol']:g}, sampler {info['sampler']}",
+        f"  failed: {info['n_failed']} ({', '.join(f'{k} {v}' for k, v in info['failures'].items()) or 'none'}), retried: {info['n_retried']}",
+        f"  every state within tol at t1: {info['n_converged']} of {info['n'] - info['n_failed']} successful members "
+        f"({100 * info['converged_fraction']:.2f} %)",
+        f"  {'state':>8} {'p50 |x(t1)|':>12} {'p90':>12} {'p99':>12}",
+    ]
+    for name, q in info["final_abs_quantiles"].items():
+        lines.append(f"  {name:>8} {q['p50']:>12.3e} {q['p90']:>12.3e} {q['p99']:>12.3e}")
+    st = info["settling_time_quantiles"]
+    lines.append(f"  settling time [s]: p50 {st['p50']:.3g}, p90 {st['p90']:.3g}, p99 {st['p99']:.3g} (inf: never within tol to t1)")
+    lines.append(
+        f"  {info['computed']} simulated on {info['devices']} device(s) in {info['seconds']:.1f} s "
+        f"(compile {info['compile_seconds']:.1f} s): {info['throughput_traj_per_s']:.0f} trajectories/s"
+    )
+    return "\n".join(lines)
+
+
+def run(args):
+    if args.cpu_devices is not None:
+        import jax
+
+        # Must happen before JAX creates its CPU backend, i.e. before any array exists.
+        jax.config.update("jax_num_cpu_devices", args.cpu_devices)
+    setup = setup_from_args(args)
+    sampler = _sampler(args, setup)
+    perturbations = _perturbations(args)
+
+    import diffrax
+    import jax
+
+    from ..montecarlo import montecarlo
+
+    result = montecarlo(
+        setup.system,
+        setup.controller,
+        sampler,
+        args.n,
+        key=jax.random.key(args.seed),
+        t1=setup.t1,
+        chunk_size=args.chunk,
+        tol=args.tol,
+        n_points=args.n_points,
+        perturbations=perturbations,
+        out=args.out,
+        max_steps=args.max_steps,
+        retry_solver=diffrax.Kvaerno5() if args.retry else None,
+        retry_max_steps=10 * args.max_steps if args.retry else None,
+        quiet=args.json,
+    )
+    info = {"system": args.system, "sampler": args.sampler, "seed": args.seed, "order": args.order, "basis": args.basis, "delta": args.delta}
+    info |= result.summary()
+    if args.plot:
+        from .. import plot
+
+        shape = sampler.shape if args.sampler == "grid" else None
+        states = tuple(args.grid_states) if args.sampler == "grid" else (0, 1)
+        plot.study_overview(result, states=states, shape=shape).savefig(args.plot, dpi=120)
+    if args.json:
+        print_json(info)
+    else:
+        print(_table(info))
+    return 0

@@ -1,0 +1,317 @@
+"""What a Monte-Carlo member is drawn from: its initial state and, optionally, its plant.
+
+A sampler maps `(key, index) -> x0` for one member, where `key` is the member's own key
+(`fold_in(root_key, index)`) and `index` its global index. Drawing per member, never per
+batch, is what makes a study independent of chunk size and device count. Random samplers
+use the key; the grid and user arrays use the index.
+
+A perturbation maps `(key, system) -> system`: a random disturbance `xi` (eq. 1) or a
+scaled plant parameter (the ball's radius). Both only ever see one member at a time, so
+under `vmap` they give a batch of plants.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._checks import check_finite, check_int, check_nonnegative, concrete
+from .disturbances import ConstantBias, Sinusoid, Sum
+from .systems import AbstractSystem, RollingBall, Unicycle
+
+__all__ = [
+    "AbstractPerturbation",
+    "AbstractSampler",
+    "Box",
+    "Gaussian",
+    "Grid",
+    "InitialStates",
+    "RandomBias",
+    "RandomSinusoid",
+    "ScaleParameter",
+    "default_box",
+    "register_default_box",
+]
+
+
+def _as_float(value) -> Array:
+    return jnp.asarray(value, dtype=jnp.result_type(float))
+
+
+# The boxes the paper's initial conditions sit at the corners of (Figs. 2 and 4).
+_DEFAULT_BOXES: dict[type, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    Unicycle: ((-5.0, -5.0, -np.pi), (5.0, 5.0, np.pi)),
+    RollingBall: ((-1.0, -1.0, -np.pi, -np.pi, -np.pi), (1.0, 1.0, np.pi, np.pi, np.pi)),
+}
+
+
+def register_default_box(system_type: type, low, high) -> None:
+    """Give a plant class the box `Box.default` (and the CLI) samples from."""
+    if not (isinstance(system_type, type) and issubclass(system_type, AbstractSystem)):
+        raise TypeError(f"system_type must be a subclass of fatjax.AbstractSystem, got {system_type!r}")
+    low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+    _check_box(low, high)
+    _DEFAULT_BOXES[system_type] = (tuple(low.tolist()), tuple(high.tolist()))
+
+
+def default_box(system: AbstractSystem) -> tuple[np.ndarray, np.ndarray]:
+    """`(low, high)` of the default initial-state box for `system` (found along its class's MRO)."""
+    for cls in type(system).__mro__:
+        if cls in _DEFAULT_BOXES:
+            low, high = _DEFAULT_BOXES[cls]
+            return np.asarray(low), np.asarray(high)
+    raise ValueError(
+        f"no default box for {type(system).__name__}: pass fatjax.Box(low, high) as the sampler, "
+        "or register one with fatjax.register_default_box"
+    )
+
+
+def _check_box(low, high) -> None:
+    if low.shape != high.shape or low.ndim != 1:
+        raise ValueError(f"low and high must be 1-d arrays of one shape, got shapes {low.shape} and {high.shape}")
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(low <= high)):
+        raise ValueError(f"need finite low <= high in every state, got low {low.tolist()}, high {high.tolist()}")
+
+
+def _check_state_dim(name: str, size: int, system: AbstractSystem) -> None:
+    if size != system.state_dim:
+        raise ValueError(
+            f"{name} draws states of size {size}, but {type(system).__name__} has {system.state_dim} "
+            f"({', '.join(system.state_names)})"
+        )
+
+
+class AbstractSampler(eqx.Module):
+    """Initial states: `sampler(key, index) -> x0` for the member with global `index`."""
+
+    @abc.abstractmethod
+    def __call__(self, key, index) -> Float[Array, " m"]:
+        """The initial state of member `index`, drawn with its own `key`."""
+
+    @abc.abstractmethod
+    def check(self, system: AbstractSystem) -> None:
+        """Raise `ValueError` if the states drawn do not fit `system`."""
+
+    @property
+    def size(self) -> int | None:
+        """How many distinct members there are (`None`: as many as asked for)."""
+        return None
+
+
+class Box(AbstractSampler):
+    """Uniform on the box `low <= x0 <= high` (the default; see `default_box`)."""
+
+    low: Float[Array, " m"]
+    high: Float[Array, " m"]
+
+    def __init__(self, low, high):
+        _check_box(np.asarray(low, dtype=float), np.asarray(high, dtype=float))
+        self.low, self.high = _as_float(low), _as_float(high)
+
+    @classmethod
+    def default(cls, system: AbstractSystem) -> Box:
+        return cls(*default_box(system))
+
+    def check(self, system):
+        _check_state_dim("Box", self.low.shape[0], system)
+
+    def __call__(self, key, index):
+        dtype = jnp.result_type(float)
+        return jax.random.uniform(key, self.low.shape, dtype, self.low.astype(dtype), self.high.astype(dtype))
+
+
+class Gaussian(AbstractSampler):
+    """`x0 ~ N(mean, diag(std^2))`, independent per state."""
+
+    mean: Float[Array, " m"]
+    std: Float[Array, "*m"]
+
+    def __init__(self, mean, std):
+        check_finite("mean", mean)
+        check_nonnegative("std", std)
+        if np.ndim(mean) != 1:
+            raise ValueError(f"mean must be a 1-d array (one value per state), got shape {np.shape(mean)}")
+        if np.shape(std) not in ((), np.shape(mean)):
+            raise ValueError(f"std must be a scalar or of mean's shape {np.shape(mean)}, got shape {np.shape(std)}")
+        self.mean, self.std = _as_float(mean), _as_float(std)
+
+    def check(self, system):
+        _check_state_dim("Gaussian", self.mean.shape[0], system)
+
+    def __call__(self, key, index):
+        dtype = jnp.result_type(float)
+        return self.mean.astype(dtype) + self.std.astype(dtype) * jax.random.normal(key, self.mean.shape, dtype)
+
+
+class Grid(AbstractSampler):
+    """A regular `shape[0] x shape[1]` grid over two states, the others held at `fixed`
+    (for region-of-attraction maps). Member `index` sits at row `index // shape[1]`
+    (state `states[0]`) and column `index % shape[1]` (state `states[1]`)."""
+
+    fixed: Float[Array, " m"]
+    low: Float[Array, " 2"]
+    high: Float[Array, " 2"]
+    states: tuple[int, int] = eqx.field(static=True)
+    shape: tuple[int, int] = eqx.field(static=True)
+
+    def __init__(self, fixed, low, high, *, states=(0, 1), shape=(41, 41)):
+        check_finite("fixed", fixed)
+        if np.ndim(fixed) != 1:
+            raise ValueError(f"fixed must be a full 1-d state, got shape {np.shape(fixed)}")
+        m = np.shape(fixed)[0]
+        states = tuple(states)
+        if len(states) != 2 or len(set(states)) != 2 or not all(isinstance(s, (int, np.integer)) and 0 <= s < m for s in states):
+            raise ValueError(f"states must be two different state indices in [0, {m}), got {states!r}")
+        shape = tuple(shape)
+        if len(shape) != 2:
+            raise ValueError(f"shape must be (rows, columns), got {shape!r}")
+        for count in shape:
+            check_int("shape", count, minimum=1)
+        _check_box(np.asarray(low, dtype=float), np.asarray(high, dtype=float))
+        if np.shape(low) != (2,):
+            raise ValueError(f"low and high take one value for each of the two states, got shape {np.shape(low)}")
+        self.fixed, self.low, self.high = _as_float(fixed), _as_float(low), _as_float(high)
+        self.states = (int(states[0]), int(states[1]))
+        self.shape = (int(shape[0]), int(shape[1]))
+
+    @classmethod
+    def default(cls, system: AbstractSystem, fixed, *, states=(0, 1), shape=(41, 41)) -> Grid:
+        """The grid over `states` spanning `default_box(system)`."""
+        low, high = default_box(system)
+        states = tuple(states)
+        return cls(fixed, low[list(states)], high[list(states)], states=states, shape=shape)
+
+    @property
+    def size(self):
+        return self.shape[0] * self.shape[1]
+
+    def axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """The grid's coordinates along `states[0]` and `states[1]`."""
+        low, high = np.asarray(self.low), np.asarray(self.high)
+        return np.linspace(low[0], high[0], self.shape[0]), np.linspace(low[1], high[1], self.shape[1])
+
+    def check(self, system):
+        _check_state_dim("Grid", self.fixed.shape[0], system)
+
+    def __call__(self, key, index):
+        dtype = jnp.result_type(float)
+        row, column = jnp.divmod(index, self.shape[1])
+        spacing = (self.high - self.low).astype(dtype) / jnp.maximum(jnp.asarray(self.shape, dtype) - 1, 1)
+        values = self.low.astype(dtype) + spacing * jnp.stack([row, column]).astype(dtype)
+        return self.fixed.astype(dtype).at[jnp.asarray(self.states)].set(values)
+
+
+class InitialStates(AbstractSampler):
+    """User-supplied initial states: member `index` starts at `x0s[index]`."""
+
+    x0s: Float[Array, "count m"]
+
+    def __init__(self, x0s):
+        check_finite("x0s", x0s)
+        if np.ndim(x0s) != 2 or np.shape(x0s)[0] < 1:
+            raise ValueError(f"x0s must have shape (count, state_dim), got shape {np.shape(x0s)}")
+        self.x0s = _as_float(x0s)
+
+    @property
+    def size(self):
+        return self.x0s.shape[0]
+
+    def check(self, system):
+        _check_state_dim("InitialStates", self.x0s.shape[1], system)
+
+    def __call__(self, key, index):
+        return self.x0s[index].astype(jnp.result_type(float))
+
+
+class AbstractPerturbation(eqx.Module):
+    """A random change to one member's plant: `perturbation(key, system) -> system`."""
+
+    @abc.abstractmethod
+    def __call__(self, key, system: AbstractSystem) -> AbstractSystem:
+        """`system`, perturbed with `key`."""
+
+    def check(self, system: AbstractSystem) -> None:
+        """Raise `ValueError` if this perturbation does not fit `system`."""
+
+
+def _add_disturbance(system: AbstractSystem, xi) -> AbstractSystem:
+    """`system` with `xi` added to whatever disturbance it already has."""
+    new = xi if system.disturbance is None else Sum(system.disturbance, xi)
+    return eqx.tree_at(lambda s: s.disturbance, system, new, is_leaf=lambda node: node is None)
+
+
+def _bound(name: str, value, system: AbstractSystem) -> None:
+    check_nonnegative(name, value)
+    if np.shape(value) not in ((), (system.state_dim,)):
+        raise ValueError(f"{name} must be a scalar or of shape ({system.state_dim},), got shape {np.shape(value)}")
+
+
+class RandomBias(AbstractPerturbation):
+    """A constant disturbance `xi = b`, `b_j` uniform in `[-bound_j, bound_j]` (so `|xi_j| <= bound_j`)."""
+
+    bound: Float[Array, "*m"]
+
+    def __init__(self, bound):
+        check_nonnegative("bound", bound)
+        self.bound = _as_float(bound)
+
+    def check(self, system):
+        _bound("bound", self.bound, system)
+
+    def __call__(self, key, system):
+        dtype = jnp.result_type(float)
+        bound = jnp.broadcast_to(self.bound.astype(dtype), (system.state_dim,))
+        return _add_disturbance(system, ConstantBias(jax.random.uniform(key, bound.shape, dtype, -bound, bound)))
+
+
+class RandomSinusoid(AbstractPerturbation):
+    """`xi_j = amplitude_j sin(2 pi frequency_j t + phase_j)`, `phase_j` uniform in `[0, 2 pi)`."""
+
+    amplitude: Float[Array, "*m"]
+    frequency: Float[Array, "*m"]
+
+    def __init__(self, amplitude, frequency=1.0):
+        check_nonnegative("amplitude", amplitude)
+        check_nonnegative("frequency", frequency)
+        self.amplitude, self.frequency = _as_float(amplitude), _as_float(frequency)
+
+    def check(self, system):
+        _bound("amplitude", self.amplitude, system)
+        _bound("frequency", self.frequency, system)
+
+    def __call__(self, key, system):
+        dtype = jnp.result_type(float)
+        phase = jax.random.uniform(key, (system.state_dim,), dtype, 0.0, 2 * jnp.pi)
+        return _add_disturbance(system, Sinusoid(self.amplitude, self.frequency, phase))
+
+
+class ScaleParameter(AbstractPerturbation):
+    """Scale the plant's array field `name` by a factor uniform in `[1 - spread, 1 + spread]`
+    (`ScaleParameter("radius", 0.1)`: the ball's radius +-10%)."""
+
+    spread: Float[Array, ""]
+    name: str = eqx.field(static=True)
+
+    def __init__(self, name: str, spread=0.1):
+        if not isinstance(name, str):
+            raise TypeError(f"name must be the name of a plant parameter (e.g. 'radius'), got {name!r}")
+        check_nonnegative("spread", spread)
+        if np.ndim(spread) != 0 or not concrete(spread) < 1:
+            raise ValueError(f"spread must be a scalar in [0, 1), got {spread!r}")
+        self.name = name
+        self.spread = _as_float(spread)
+
+    def check(self, system):
+        if not isinstance(getattr(system, self.name, None), jax.Array):
+            raise ValueError(f"{type(system).__name__} has no array parameter {self.name!r} to perturb")
+
+    def __call__(self, key, system):
+        value = getattr(system, self.name)
+        spread = self.spread.astype(value.dtype)
+        factor = jax.random.uniform(key, value.shape, value.dtype, 1 - spread, 1 + spread)
+        return eqx.tree_at(lambda s: getattr(s, self.name), system, value * factor)

@@ -1,0 +1,355 @@
+"""Monte-Carlo studies: the same numbers whatever the chunk size, device count or
+interruption; failed members counted apart; agreement with a loop of `simulate`."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fatjax
+from fatjax.cli import main
+from fatjax.montecarlo import MEMBER_FIELDS
+
+T1 = 2.0
+N = 40
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return fatjax.paper.unicycle(t1=T1)
+
+
+def study(setup, n=N, **options):
+    options = dict(key=jax.random.key(0), t1=T1, chunk_size=16, quiet=True) | options
+    sampler = options.pop("sampler", None)
+    return fatjax.montecarlo(setup.system, setup.controller, sampler, n, **options)
+
+
+@pytest.fixture(scope="module")
+def reference(setup):
+    return study(setup)
+
+
+def assert_same_study(a, b):
+    for name in MEMBER_FIELDS:
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    np.testing.assert_array_equal(a.within_tol_count, b.within_tol_count)
+    sa, sb = a.summary(), b.summary()
+    for name in ("n", "n_failed", "converged_fraction", "final_abs_quantiles", "settling_time_quantiles", "config_hash"):
+        assert sa[name] == sb[name], name
+
+
+def test_summary_is_complete_and_plausible(reference, setup):
+    s = reference.summary()
+    assert s["n"] == N and s["n_failed"] == 0 and s["devices"] == len(jax.local_devices())
+    assert set(s["final_abs_quantiles"]) == set(setup.system.state_names)
+    for q in s["final_abs_quantiles"].values():
+        assert 0 <= q["p50"] <= q["p90"] <= q["p99"]
+    assert reference.x0.shape == (N, 3) and reference.final_state.shape == (N, 3)
+    assert reference.convergence_fraction.shape == reference.ts.shape == (101,)
+    # Settling time is consistent with the final state: settled members end within tol.
+    settled = np.isfinite(reference.settling_time)
+    assert np.all(np.max(np.abs(reference.final_state[settled]), axis=1) < reference.tol)
+    assert np.all(reference.peak_input > 0) and np.all(reference.peak_dhat >= 0)
+
+
+def test_chunk_size_does_not_change_a_number(setup, reference):
+    assert_same_study(study(setup, chunk_size=8), reference)
+    assert_same_study(study(setup, chunk_size=7), reference)  # rounded up to 8, last chunk padded
+
+
+def test_second_study_of_the_same_structure_does_not_compile(setup, reference):
+    again = study(setup, key=jax.random.key(1), t1=1.5)
+    assert again.compile_seconds == 0.0
+    assert not np.array_equal(again.x0, reference.x0)
+
+
+def test_vmapped_study_matches_a_loop_of_simulate(setup):
+    x0s = np.array([[1.0, -2.0, 0.5], [-3.0, 4.0, -2.5], [0.2, 0.1, 3.0]])
+    result = study(setup, n=3, sampler=fatjax.InitialStates(x0s))
+    ts = np.linspace(0.0, T1, 101)
+    for i, x0 in enumerate(x0s):
+        rollout = fatjax.simulate(setup.system, setup.controller, x0, T1, ts=ts, max_steps=20_000)
+        np.testing.assert_allclose(result.final_state[i], rollout.final_state, rtol=1e-10, atol=1e-12)
+        assert result.num_steps[i] == rollout.num_steps
+        np.testing.assert_allclose(result.peak_input[i], np.max(np.abs(rollout.us)), rtol=1e-10)
+        inside = np.max(np.abs(np.asarray(rollout.xs)), axis=1) < result.tol
+        held = np.flip(np.logical_and.accumulate(np.flip(inside)))
+        expected = ts[np.argmax(held)] if held[-1] else np.inf
+        assert result.settling_time[i] == expected
+    np.testing.assert_array_equal(result.x0, x0s)
+
+
+def test_failed_members_are_counted_apart_and_retried(setup, reference):
+    limit = int(np.median(reference.num_steps))
+    limited = study(setup, max_steps=limit)
+    expected_failed = np.flatnonzero(reference.num_steps > limit)
+    assert 0 < limited.n_failed < N
+    np.testing.assert_array_equal(limited.failed_indices, expected_failed)
+    assert set(limited.summary()["failures"]) == {"max_steps_reached"}
+    # The statistics are those of the members that succeeded, untouched by the failed.
+    ok = reference.num_steps <= limit
+    final = np.abs(reference.final_state[ok])
+    for j, name in enumerate(reference.state_names):
+        assert limited.final_abs_quantiles()[name]["p90"] == np.quantile(final[:, j], 0.9, method="inverted_cdf")
+    assert limited.converged_fraction == np.mean(np.max(final, axis=1) < reference.tol)
+    # Re-running only the failed members with more steps recovers the full study.
+    retried = study(setup, max_steps=limit, retry_max_steps=10_000)
+    assert retried.n_failed == 0
+    np.testing.assert_array_equal(np.flatnonzero(retried.retried), expected_failed)
+    for name in MEMBER_FIELDS:
+        np.testing.assert_array_equal(getattr(retried, name), getattr(reference, name), err_msg=name)
+    np.testing.assert_array_equal(retried.within_tol_count, reference.within_tol_count)
+
+
+def test_out_dir_round_trip_and_config_mismatch(setup, reference, tmp_path):
+    first = study(setup, out=tmp_path)
+    assert_same_study(first, reference)
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert files == ["chunk-0000000000.npz", "chunk-0000000016.npz", "chunk-0000000032.npz", "config.json"]
+    with np.load(tmp_path / files[0], allow_pickle=False) as data:
+        np.testing.assert_array_equal(data["indices"], np.arange(16))
+        assert str(data["config_hash"]) == reference.config_hash
+    loaded = study(setup, out=tmp_path, chunk_size=24)  # chunk size is not configuration
+    assert loaded.computed == 0 and loaded.compile_seconds == 0.0
+    assert_same_study(loaded, reference)
+    with pytest.raises(ValueError, match="different configuration"):
+        study(setup, out=tmp_path, tol=1e-3)
+    with pytest.raises(ValueError, match="different configuration"):
+        study(setup, out=tmp_path, key=jax.random.key(7))
+
+
+_CHILD = """
+import sys, time, jax
+jax.config.update("jax_enable_x64", True)
+import fatjax
+store = sys.modules["fatjax.montecarlo"]._Store
+save = store.save
+def slow_save(self, *args):
+    save(self, *args)
+    time.sleep(0.3)  # give the parent a moment to kill us between chunks
+store.save = slow_save
+setup = fatjax.paper.unicycle(t1={t1})
+result = fatjax.montecarlo(setup.system, setup.controller, None, {n}, key=jax.random.key(0), t1={t1},
+                           chunk_size=8, quiet=True, out=sys.argv[1])
+"""
+
+
+def _child_env(**extra):
+    env = dict(os.environ) | extra
+    env["PYTHONPATH"] = os.pathsep.join([os.getcwd(), env.get("PYTHONPATH", "")])
+    return env
+
+
+def test_resume_after_sigkill_equals_uninterrupted(setup, reference, tmp_path):
+    script = tmp_path / "child.py"
+    script.write_text(_CHILD.format(t1=T1, n=N))
+    out = tmp_path / "study"
+    child = subprocess.Popen([sys.executable, str(script), str(out)], env=_child_env(), stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while not list(out.glob("chunk-*.npz")):
+        assert child.poll() is None, child.stderr.read().decode()
+        assert time.monotonic() < deadline, "child wrote no chunk"
+        time.sleep(0.02)
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    done = list(out.glob("chunk-*.npz"))
+    assert 0 < len(done) < N // 8, "the kill should land part-way"
+    (out / "chunk-0000000016.npz.12345.tmp").write_bytes(b"half a file")  # a write the kill cut short
+    resumed = study(setup, out=out)
+    assert resumed.computed == N - 8 * len(done)
+    assert_same_study(resumed, reference)
+
+
+_DEVICES = """
+import json, sys, jax
+jax.config.update("jax_enable_x64", True)
+import fatjax, numpy as np
+setup = fatjax.paper.unicycle(t1={t1})
+result = fatjax.montecarlo(setup.system, setup.controller, None, {n}, key=jax.random.key(0), t1={t1},
+                           chunk_size={chunk}, quiet=True)
+np.savez(sys.argv[1], final_state=result.final_state, within_tol_count=result.within_tol_count,
+         num_steps=result.num_steps, settling_time=result.settling_time)
+print(json.dumps({{"devices": result.devices, "summary": result.summary()["final_abs_quantiles"]}}))
+"""
+
+
+def test_four_devices_give_the_single_device_numbers(reference, tmp_path):
+    script = tmp_path / "devices.py"
+    script.write_text(_DEVICES.format(t1=T1, n=N, chunk=32))
+    out = tmp_path / "four.npz"
+    env = _child_env(XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    run = subprocess.run([sys.executable, str(script), str(out)], env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    info = json.loads(run.stdout)
+    assert info["devices"] == 4
+    assert info["summary"] == reference.final_abs_quantiles()
+    with np.load(out, allow_pickle=False) as data:
+        for name in ("final_state", "num_steps", "settling_time", "within_tol_count"):
+            np.testing.assert_array_equal(data[name], getattr(reference, name), err_msg=name)
+
+
+def test_samplers_draw_what_they_say():
+    keys = jax.random.split(jax.random.key(3), 2000)
+    indices = jnp.arange(2000)
+    box = fatjax.Box.default(fatjax.Unicycle())
+    x = np.asarray(jax.vmap(box)(keys, indices))
+    low, high = fatjax.default_box(fatjax.Unicycle())
+    np.testing.assert_array_equal(low, [-5, -5, -np.pi])
+    assert x.shape == (2000, 3) and np.all(x >= low) and np.all(x <= high)
+    assert np.all(x.min(axis=0) < low + 0.1 * (high - low)) and np.all(x.max(axis=0) > high - 0.1 * (high - low))
+    ball_low, ball_high = fatjax.default_box(fatjax.RollingBall())
+    np.testing.assert_array_equal(ball_high, [1, 1, np.pi, np.pi, np.pi])
+
+    gauss = fatjax.Gaussian(jnp.array([1.0, 2.0, 3.0]), jnp.array([0.1, 0.5, 1.0]))
+    g = np.asarray(jax.vmap(gauss)(keys, indices))
+    np.testing.assert_allclose(g.mean(axis=0), [1, 2, 3], atol=0.1)
+    np.testing.assert_allclose(g.std(axis=0), [0.1, 0.5, 1.0], rtol=0.1)
+
+    grid = fatjax.Grid(jnp.array([9.0, 9.0, 0.25]), (-1.0, -2.0), (1.0, 2.0), states=(0, 1), shape=(3, 5))
+    cells = np.asarray(jax.vmap(grid)(keys[:15], indices[:15]))
+    assert grid.size == 15
+    np.testing.assert_allclose(cells[0], [-1.0, -2.0, 0.25])
+    np.testing.assert_allclose(cells[4], [-1.0, 2.0, 0.25])
+    np.testing.assert_allclose(cells[14], [1.0, 2.0, 0.25])
+    np.testing.assert_allclose(cells[:, 0].reshape(3, 5)[:, 0], grid.axes()[0])
+    np.testing.assert_allclose(cells[:, 1].reshape(3, 5)[0], grid.axes()[1])
+
+    # Per-member keys: the same member draws the same state in any batch.
+    one = box(jax.random.fold_in(jax.random.key(0), 5), 5)
+    many = jax.vmap(lambda i: box(jax.random.fold_in(jax.random.key(0), i), i))(jnp.arange(8))
+    np.testing.assert_array_equal(one, many[5])
+
+
+def test_perturbations_stay_within_their_bounds():
+    keys = jax.random.split(jax.random.key(1), 500)
+    ball = fatjax.RollingBall(2.0)
+    radii = np.asarray(jax.vmap(lambda k: fatjax.ScaleParameter("radius", 0.1)(k, ball).radius)(keys))
+    assert np.all(radii >= 1.8) and np.all(radii <= 2.2) and radii.std() > 0.05
+    bias = jax.vmap(lambda k: fatjax.RandomBias(0.3)(k, ball).disturbance.bias)(keys)
+    assert bias.shape == (500, 5) and np.all(np.abs(bias) <= 0.3)
+    both = fatjax.RandomSinusoid(0.2, 2.0)(keys[0], fatjax.RandomBias(0.3)(keys[1], ball))
+    assert isinstance(both.disturbance, fatjax.Sum)
+    ts = jnp.linspace(0.0, 3.0, 301)
+    xi = jax.vmap(lambda t: both.xi(t, jnp.zeros(5)))(ts)
+    assert np.all(np.abs(xi) <= 0.5 + 1e-12)
+    with pytest.raises(ValueError, match="radius"):
+        fatjax.ScaleParameter("radius").check(fatjax.Unicycle())
+
+
+def test_perturbed_rolling_ball_study_runs(tmp_path):
+    t1 = 0.5
+    setup = fatjax.paper.rolling_ball(t1=t1)
+    perturbations = (fatjax.RandomBias(0.05), fatjax.ScaleParameter("radius", 0.1))
+    options = dict(key=jax.random.key(2), t1=t1, chunk_size=8, perturbations=perturbations, quiet=True)
+    result = fatjax.montecarlo(setup.system, setup.controller, None, 8, **options)
+    assert result.n_failed == 0 and set(result.final_abs_quantiles()) == set(setup.system.state_names)
+    low, high = fatjax.default_box(setup.system)
+    assert np.all(result.x0 >= low) and np.all(result.x0 <= high)
+    # The plant draws are part of the configuration.
+    fatjax.montecarlo(setup.system, setup.controller, None, 8, **options, out=tmp_path)
+    with pytest.raises(ValueError, match="different configuration"):
+        fatjax.montecarlo(setup.system, setup.controller, None, 8, **options | {"perturbations": perturbations[:1]}, out=tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("options", "error", "match"),
+    [
+        (dict(n=None), ValueError, "n "),
+        (dict(n=0), ValueError, "n must be"),
+        (dict(sampler=fatjax.Box([0.0, 0.0], [1.0, 1.0])), ValueError, "Box draws states of size 2"),
+        (dict(sampler=fatjax.InitialStates(np.zeros((3, 3))), n=4), ValueError, "exceeds"),
+        (dict(key=0), TypeError, "key"),
+        (dict(t1=-1.0), ValueError, "t1"),
+        (dict(chunk_size=0), ValueError, "chunk_size"),
+        (dict(perturbations=(fatjax.ScaleParameter("radius"),)), ValueError, "radius"),
+        (dict(retry_solver="Kvaerno5"), TypeError, "retry_solver"),
+    ],
+)
+def test_bad_arguments_are_refused_before_compiling(setup, options, error, match):
+    with pytest.raises(error, match=match):
+        study(setup, **options)
+
+
+@pytest.mark.parametrize(
+    ("make", "match"),
+    [
+        (lambda: fatjax.Box([0.0, 1.0], [1.0, 0.0]), "low <= high"),
+        (lambda: fatjax.Gaussian([0.0, 1.0], -1.0), "std"),
+        (lambda: fatjax.Grid([0.0, 0.0, 0.0], (0.0, 0.0), (1.0, 1.0), states=(0, 0)), "states"),
+        (lambda: fatjax.InitialStates(np.zeros(3)), "x0s"),
+        (lambda: fatjax.ScaleParameter("radius", 1.5), "spread"),
+        (lambda: fatjax.default_box(fatjax.ControlAffine(lambda x: jnp.eye(3)[:, :2], 3, 2)), "no default box"),
+    ],
+)
+def test_bad_samplers_are_refused(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_cli_json(capsys, tmp_path):
+    argv = ["montecarlo", "unicycle", "--n", "16", "--t1", str(T1), "--chunk", "16", "--json", "--plot", str(tmp_path / "mc.png")]
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    info = json.loads(captured.out)
+    assert captured.err == ""  # no progress bar with --json
+    for name in ("n", "n_failed", "devices", "converged_fraction", "final_abs_quantiles", "settling_time_quantiles", "throughput_traj_per_s", "seconds"):
+        assert name in info
+    assert info["n"] == 16 and set(info["final_abs_quantiles"]["y"]) == {"p50", "p90", "p99"}
+    assert (tmp_path / "mc.png").stat().st_size > 0
+
+
+def test_cli_grid_table_and_progress(capsys):
+    assert main(["montecarlo", "unicycle", "--n", "16", "--t1", str(T1), "--chunk", "16", "--sampler", "grid"]) == 0
+    captured = capsys.readouterr()
+    assert "every state within tol at t1" in captured.out and "member/s" in captured.err
+
+
+@pytest.mark.parametrize(
+    ("args", "names"),
+    [
+        (["--n", "0"], "--n"),
+        (["--n", "15", "--sampler", "grid"], "--sampler grid"),
+        (["--n", "16", "--sampler", "latin"], "--sampler"),
+        (["--n", "16", "--radius-spread", "0.1"], "--radius-spread"),
+        (["--n", "16", "--tol", "-1"], "--tol"),
+        (["--n", "16", "--sampler", "gauss", "--std", "1", "2"], "--std"),
+        (["--chunk", "8"], "--n"),
+    ],
+)
+def test_cli_bad_input_is_one_line_and_exit_2(capsys, args, names):
+    assert main(["montecarlo", "unicycle", *args]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and names in lines[0]
+
+
+def test_plots_return_their_axes(reference):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from fatjax import plot
+
+    _, axes = plt.subplots(1, 4)
+    assert plot.region_of_attraction(reference, ax=axes[0]) is axes[0]
+    assert plot.final_histogram(reference, ax=axes[1]) is axes[1]
+    assert plot.convergence(reference, ax=axes[2]) is axes[2]
+    assert plot.settling_times(reference, ax=axes[3]) is axes[3]
+    # The CLI's grid study has this structure too, so this one need not compile again.
+    grid = fatjax.Grid.default(fatjax.Unicycle(), [5.0, 5.0, np.pi], shape=(4, 4))
+    mapped = study(fatjax.paper.unicycle(t1=T1), n=None, sampler=grid)
+    assert mapped.n == 16
+    axis = plot.region_of_attraction(mapped, color="settling", shape=grid.shape)
+    assert axis.get_xlabel() == "x(0)"
+    with pytest.raises(ValueError, match="cells"):
+        plot.region_of_attraction(mapped, shape=(3, 3))
+    plt.close("all")
