@@ -1,9 +1,12 @@
 """fatjax: the FAT adaptive controller for nonholonomic robots, in JAX."""
 
 from . import paper
+from . import zoo
+from .analysis import Accessibility, accessibility, accessibility_rank, bracket_words, lie_bracket
+from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained, wrap_angle
 from .basis import BASIS_NAMES, AbstractBasis, Chebyshev, Fourier, GaussianBumps, Legendre, Polynomial, make_basis
 from .controller import AbstractController, Feedback, FATController
-from .disturbances import AbstractDisturbance, ConstantBias, Sinusoid, Sum
+from .disturbances import AbstractDisturbance, BandLimitedNoise, ConstantBias, Sinusoid, Sum
 from .gains import AbstractGain, ConstantGain, ExponentialGain
 from .montecarlo import MonteCarloResult, montecarlo
 from .samplers import (
@@ -19,7 +22,18 @@ from .samplers import (
     default_box,
     register_default_box,
 )
+from .compare import Summary, compare, state_error, summarize
 from .simulate import Rollout, closed_loop, default_solver, result_name, simulate
-from .systems import AbstractSystem, ControlAffine, RollingBall, Unicycle, weighted_pseudoinverse
+from .systems import (
+    AbstractSystem,
+    BrockettIntegrator,
+    ChainedForm,
+    ControlAffine,
+    KinematicCar,
+    RollingBall,
+    Unicycle,
+    UnicycleTrailer,
+    weighted_pseudoinverse,
+)
 
 __version__ = "0.1.0"

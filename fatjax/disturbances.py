@@ -9,12 +9,13 @@ from __future__ import annotations
 import abc
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._checks import check_finite, check_nonnegative
+from ._checks import check_finite, check_int, check_nonnegative
 
-__all__ = ["AbstractDisturbance", "ConstantBias", "Sinusoid", "Sum"]
+__all__ = ["AbstractDisturbance", "BandLimitedNoise", "ConstantBias", "Sinusoid", "Sum"]
 
 
 def _as_float(value) -> Array:
@@ -59,6 +60,46 @@ class Sinusoid(AbstractDisturbance):
         dtype = x.dtype
         t = jnp.asarray(t, dtype)
         return self.amplitude.astype(dtype) * jnp.sin(2 * jnp.pi * self.frequency.astype(dtype) * t + self.phase.astype(dtype))
+
+
+class BandLimitedNoise(AbstractDisturbance):
+    """Smooth random noise below `cutoff` Hz with the hard bound `|xi_j| <= bound_j`:
+
+        xi_j(t) = (bound_j / K) sum_k cos(2 pi f_kj t + phi_kj),   k = 1..K,
+
+    with `f_kj` uniform in the `k`-th of `K` equal bands of `[0, cutoff]` (so the spectrum
+    covers the band evenly) and `phi_kj` uniform in `[0, 2 pi)`, all drawn from `key`.
+    The amplitudes sum to `bound_j`, which is what makes the bound hold at every `t`; the
+    price is an RMS of `bound_j / sqrt(2 K)`, well below the bound. A deterministic,
+    smooth function of `t` once drawn, so adaptive solvers and gradients see an ordinary
+    vector field; `vmap` over keys gives one noise per Monte-Carlo member.
+    """
+
+    bound: Float[Array, " m"]
+    frequencies: Float[Array, "K m"]
+    phases: Float[Array, "K m"]
+
+    def __init__(self, bound, cutoff=1.0, *, key, state_dim: int, components: int = 16):
+        check_nonnegative("bound", bound)
+        check_nonnegative("cutoff", cutoff)
+        check_int("state_dim", state_dim, minimum=1)
+        check_int("components", components, minimum=1)
+        bound = _as_float(bound)
+        if bound.shape not in ((), (state_dim,)):
+            raise ValueError(f"bound must be a scalar or of shape ({state_dim},), got shape {bound.shape}")
+        dtype = bound.dtype
+        band_key, phase_key = jax.random.split(key)
+        offsets = jax.random.uniform(band_key, (components, state_dim), dtype)
+        bands = jnp.arange(components, dtype=dtype)[:, None]
+        self.bound = jnp.broadcast_to(bound, (state_dim,))
+        self.frequencies = _as_float(cutoff) * (bands + offsets) / components
+        self.phases = jax.random.uniform(phase_key, (components, state_dim), dtype, 0.0, 2 * jnp.pi)
+
+    def __call__(self, t, x):
+        dtype = x.dtype
+        t = jnp.asarray(t, dtype)
+        waves = jnp.cos(2 * jnp.pi * self.frequencies.astype(dtype) * t + self.phases.astype(dtype))
+        return self.bound.astype(dtype) * jnp.mean(waves, axis=0)
 
 
 class Sum(AbstractDisturbance):

@@ -24,9 +24,13 @@ from ._checks import check_positive
 
 __all__ = [
     "AbstractSystem",
+    "BrockettIntegrator",
+    "ChainedForm",
     "ControlAffine",
+    "KinematicCar",
     "RollingBall",
     "Unicycle",
+    "UnicycleTrailer",
     "weighted_pseudoinverse",
 ]
 
@@ -260,3 +264,149 @@ class RollingBall(AbstractSystem):
                 jnp.stack([zero, zero, zero, zero, one]),
             ]
         )
+
+
+
+def _stack_rows(rows) -> Array:
+    """An `m x n` matrix from rows of scalars that may be Python numbers or arrays.
+
+    The Python numbers (the constant entries) take the arrays' shape and dtype, so that
+    the matrix is built in the state's dtype under strict promotion.
+    """
+    like = next(entry for row in rows for entry in row if isinstance(entry, jax.Array))
+    return jnp.stack([jnp.stack([jnp.full_like(like, e) if not isinstance(e, jax.Array) else e for e in row]) for row in rows])
+
+
+class BrockettIntegrator(AbstractSystem):
+    """Brockett's nonholonomic integrator: `x = (x1, x2, x3)`, `u = (u1, u2)`,
+
+        x1' = u1,  x2' = u2,  x3' = x1 u2 - x2 u1,
+
+    so `G = [[1, 0], [0, 1], [-x2, x1]]`. Source: R. W. Brockett, "Asymptotic stability
+    and feedback stabilization", in Differential Geometric Control Theory (1983), the
+    example that no continuous time-invariant feedback stabilises. `[g1, g2] = (0, 0, 2)`.
+    Dimensionless.
+    """
+
+    disturbance: Callable | None = None
+    state_names: tuple[str, ...] = eqx.field(static=True, default=("x1", "x2", "x3"))
+    input_names: tuple[str, ...] = eqx.field(static=True, default=("u1", "u2"))
+    state_units: tuple[str, ...] = eqx.field(static=True, default=("", "", ""))
+    input_units: tuple[str, ...] = eqx.field(static=True, default=("", ""))
+
+    def input_matrix(self, x):
+        return _stack_rows([[1.0, 0.0], [0.0, 1.0], [-x[1], x[0]]])
+
+    def default_box(self):
+        """Where to sample initial states: `|x1|, |x2| <= 1`, `|x3| <= 1`."""
+        return (-1.0,) * 3, (1.0,) * 3
+
+
+class ChainedForm(AbstractSystem):
+    """The chained form with two inputs and `n >= 3` states: `u = (u1, u2)`,
+
+        x1' = u1,  x2' = u2,  xk' = x(k-1) u1  for k = 3..n,
+
+    so `G = [[1, 0], [0, 1], [x2, 0], ..., [x(n-1), 0]]`. Source: R. M. Murray and
+    S. S. Sastry, "Nonholonomic motion planning: steering using sinusoids", IEEE TAC 38(5),
+    1993. Brackets of depth `n - 1` are needed for full rank: `ad_{g1}^k g2 = (-1)^k e_(k+2)`.
+    The kinematic car and the unicycle with trailers convert to it (Sordalen 1993).
+    `n` is static (it fixes the shapes). Dimensionless.
+    """
+
+    n: int = eqx.field(static=True)
+    disturbance: Callable | None
+    state_names: tuple[str, ...] = eqx.field(static=True)
+    input_names: tuple[str, ...] = eqx.field(static=True)
+    state_units: tuple[str, ...] = eqx.field(static=True)
+    input_units: tuple[str, ...] = eqx.field(static=True)
+
+    def __init__(self, n: int = 3, *, disturbance: Callable | None = None):
+        if not isinstance(n, int) or isinstance(n, bool) or n < 3:
+            raise ValueError(f"n (the number of states of the chained form) must be an integer >= 3, got {n!r}")
+        self.n = n
+        self.disturbance = disturbance
+        self.state_names = tuple(f"x{k}" for k in range(1, n + 1))
+        self.input_names = ("u1", "u2")
+        self.state_units = ("",) * n
+        self.input_units = ("", "")
+
+    def input_matrix(self, x):
+        one, zero = jnp.ones_like(x[0]), jnp.zeros_like(x[0])
+        first = jnp.concatenate([jnp.stack([one, zero]), x[1:-1]])
+        second = jnp.zeros_like(x).at[1].set(one)
+        return jnp.stack([first, second], axis=1)
+
+    def default_box(self):
+        """Where to sample initial states: every `|xk| <= 1`."""
+        return (-1.0,) * self.n, (1.0,) * self.n
+
+
+class KinematicCar(AbstractSystem):
+    """The kinematic car (bicycle model, rear-axle reference point) with steering:
+    `x = (x, y, theta, phi)`, `u = (v, omega)` (speed, steering rate), wheelbase `L`,
+
+        x' = v cos theta,  y' = v sin theta,  theta' = v tan(phi) / L,  phi' = omega.
+
+    Source: R. M. Murray and S. S. Sastry, "Nonholonomic motion planning: steering using
+    sinusoids", IEEE TAC 38(5), 1993 (the front-wheel-steered car); also S. M. LaValle,
+    Planning Algorithms (2006), sec. 13.1.2. `G` blows up at `phi = +-pi/2`, where the
+    model stops being physical: keep `|phi|` well inside that (the default box does).
+    """
+
+    wheelbase: Float[Array, ""]
+    disturbance: Callable | None
+    state_names: tuple[str, ...] = eqx.field(static=True, default=("x", "y", "theta", "phi"))
+    input_names: tuple[str, ...] = eqx.field(static=True, default=("v", "omega"))
+    state_units: tuple[str, ...] = eqx.field(static=True, default=("m", "m", "rad", "rad"))
+    input_units: tuple[str, ...] = eqx.field(static=True, default=("m/s", "rad/s"))
+
+    def __init__(self, wheelbase=1.0, *, disturbance: Callable | None = None):
+        check_positive("wheelbase", wheelbase)
+        self.wheelbase = jnp.asarray(wheelbase, dtype=jnp.result_type(float))
+        self.disturbance = disturbance
+
+    def input_matrix(self, x):
+        theta, phi = x[2], x[3]
+        return _stack_rows([[jnp.cos(theta), 0.0], [jnp.sin(theta), 0.0], [jnp.tan(phi) / self.wheelbase, 0.0], [0.0, 1.0]])
+
+    def default_box(self):
+        """Where to sample initial states: `|x|, |y| <= 2 m`, `|theta| <= pi`, `|phi| <= 0.5 rad`."""
+        return (-2.0, -2.0, -jnp.pi, -0.5), (2.0, 2.0, jnp.pi, 0.5)
+
+
+class UnicycleTrailer(AbstractSystem):
+    """A unicycle pulling one trailer hitched on its axle: `x = (x, y, theta0, theta1)`,
+    `u = (v, omega)`, hitch-to-trailer-axle length `d`,
+
+        x' = v cos theta0,  y' = v sin theta0,  theta0' = omega,
+        theta1' = (v / d) sin(theta0 - theta1),
+
+    with `(x, y)` the tractor's axle midpoint and `theta0`, `theta1` the tractor's and the
+    trailer's headings. Source: J.-P. Laumond, "Controllability of a multibody mobile
+    robot", IEEE Trans. Robotics and Automation 9(6), 1993; O. J. Sordalen, "Conversion of
+    the kinematics of a car with n trailers into a chained form", ICRA 1993. Full rank
+    needs brackets of depth 3.
+    """
+
+    length: Float[Array, ""]
+    disturbance: Callable | None
+    state_names: tuple[str, ...] = eqx.field(static=True, default=("x", "y", "theta0", "theta1"))
+    input_names: tuple[str, ...] = eqx.field(static=True, default=("v", "omega"))
+    state_units: tuple[str, ...] = eqx.field(static=True, default=("m", "m", "rad", "rad"))
+    input_units: tuple[str, ...] = eqx.field(static=True, default=("m/s", "rad/s"))
+
+    def __init__(self, length=1.0, *, disturbance: Callable | None = None):
+        check_positive("length", length)
+        self.length = jnp.asarray(length, dtype=jnp.result_type(float))
+        self.disturbance = disturbance
+
+    def input_matrix(self, x):
+        theta0, theta1 = x[2], x[3]
+        return _stack_rows(
+            [[jnp.cos(theta0), 0.0], [jnp.sin(theta0), 0.0], [0.0, 1.0], [jnp.sin(theta0 - theta1) / self.length, 0.0]]
+        )
+
+    def default_box(self):
+        """Where to sample initial states: `|x|, |y| <= 2 m`, `|theta0|, |theta1| <= pi/2`."""
+        return (-2.0, -2.0, -jnp.pi / 2, -jnp.pi / 2), (2.0, 2.0, jnp.pi / 2, jnp.pi / 2)

@@ -7,7 +7,7 @@ import sys
 
 from ._common import ArgumentParser, UsageError
 
-COMMANDS = ("paper", "simulate", "montecarlo")
+COMMANDS = ("paper", "simulate", "check", "compare", "montecarlo")
 
 
 def main(argv=None) -> int:

@@ -10,7 +10,7 @@ import sys
 
 import numpy as np
 
-from .. import paper
+from .. import paper, zoo
 from ..basis import BASIS_NAMES, make_basis
 
 
@@ -70,12 +70,23 @@ def positive_int(text: str) -> int:
 
 
 # Each named system: its paper setup builder and whether it takes a radius.
-SYSTEMS = {"unicycle": paper.unicycle, "rolling-ball": paper.rolling_ball}
+SYSTEMS = {
+    "unicycle": paper.unicycle,
+    "rolling-ball": paper.rolling_ball,
+    "brockett": zoo.brockett,
+    "chained": zoo.chained,
+    "car": zoo.car,
+    "trailer": zoo.trailer,
+}
 
 
-def add_setup_arguments(parser: argparse.ArgumentParser, *, x0: bool = True) -> None:
+def add_setup_arguments(parser: argparse.ArgumentParser, *, x0: bool = True, controller: bool = True) -> None:
     """The options that pick a plant and a FAT controller (defaults: the paper's setups)."""
     parser.add_argument("system", choices=sorted(SYSTEMS), help="which plant")
+    if controller:
+        parser.add_argument(
+            "--controller", choices=zoo.CONTROLLER_NAMES, default="fat", help="FAT or a baseline to compare with (default %(default)s)"
+        )
     parser.add_argument("--order", type=nonnegative_int, default=paper.DEFAULT_ORDER, help="basis order N (default %(default)s)")
     parser.add_argument("--basis", choices=BASIS_NAMES, default="polynomial", help="basis family (default %(default)s, the paper's t^i)")
     parser.add_argument("--t1", type=positive_float, default=paper.DEFAULT_T1, help="final time in s (default %(default)s)")
@@ -109,7 +120,8 @@ def setup_from_args(args) -> paper.Setup:
             names = ", ".join(setup.system.state_names)
             raise UsageError(f"--x0 takes {m} numbers for {args.system} ({names}), got {len(x0)}")
         setup = setup._replace(x0=np.asarray(x0, dtype=float))
-    return setup
+    name = getattr(args, "controller", "fat")
+    return setup._replace(controller=zoo.controller(name, setup)) if name != "fat" else setup
 
 
 def jsonable(value):

@@ -1,0 +1,68 @@
+"""`fatjax compare SYSTEM --n N`: FAT and the baselines from the same sampled initial states."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import samplers, zoo
+from ..compare import QUANTILES, compare
+from ._common import UsageError, add_setup_arguments, nonnegative_int, positive_float, positive_int, print_json, setup_from_args
+
+
+def add_parser(subparsers):
+    parser = subparsers.add_parser("compare", help="FAT against the baselines on one batch of initial states")
+    add_setup_arguments(parser, x0=False, controller=False)
+    parser.add_argument(
+        "--controllers", nargs="+", choices=zoo.CONTROLLER_NAMES, metavar="NAME",
+        help=f"which of {', '.join(zoo.CONTROLLER_NAMES)} (default: all that apply to the plant)",
+    )
+    parser.add_argument("--n", type=positive_int, default=32, help="initial states, uniform on the plant's default box (default %(default)s)")
+    parser.add_argument("--seed", type=nonnegative_int, default=0, help="random seed for the initial states (default %(default)s)")
+    parser.add_argument("--tol", type=positive_float, default=1e-2, help="converged: |x(t1)|_inf < tol, angles wrapped (default %(default)s)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def initial_states(system, n: int, seed: int) -> np.ndarray:
+    """`n` states uniform on the plant's default box (its own `default_box()` if it has one)."""
+    low, high = system.default_box() if hasattr(system, "default_box") else samplers.default_box(system)
+    return np.random.default_rng(seed).uniform(low, high, size=(n, system.state_dim))
+
+
+def _applicable(setup, names):
+    controllers = {}
+    for name in names or zoo.CONTROLLER_NAMES:
+        try:
+            controllers[name] = zoo.controller(name, setup)
+        except ValueError as error:
+            if names:  # asked for by name: say why it does not apply
+                raise UsageError(f"--controllers {name}: {error}") from None
+    return controllers
+
+
+def run(args):
+    setup = setup_from_args(args)
+    controllers = _applicable(setup, args.controllers)
+    x0s = initial_states(setup.system, args.n, args.seed)
+    summaries = compare(setup.system, controllers, x0s, setup.t1, tol=args.tol)
+    if args.json:
+        print_json(
+            {
+                "system": args.system,
+                "n": args.n,
+                "seed": args.seed,
+                "t1": setup.t1,
+                "tol": args.tol,
+                "quantiles": list(QUANTILES),
+                "controllers": {name: summary._asdict() for name, summary in summaries.items()},
+            }
+        )
+        return 0
+    print(f"{args.system}: {args.n} initial states (seed {args.seed}), t1 = {setup.t1:g} s, converged: |x(t1)|_inf < {args.tol:g}")
+    quantiles = " ".join(f"{'q' + format(q, 'g'):>9}" for q in QUANTILES)
+    print(f"  {'controller':<10} {'conv.':>6} {'failed':>6} {quantiles} {'settle s':>9} {'peak |u|':>9} {'steps':>8}")
+    for name, s in summaries.items():
+        finals = " ".join(f"{q:>9.2e}" for q in s.final_error)
+        print(
+            f"  {name:<10} {s.converged:>6.2f} {s.failed:>6d} {finals} {s.settling_time:>9.3g} {s.peak_input:>9.3g} {s.steps:>8.0f}"
+        )
+    return 0

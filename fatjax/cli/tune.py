@@ -1,0 +1,155 @@
+"""`fatjax tune SYSTEM ...`: tune the FAT controller's gains by gradient descent on a
+closed-loop cost, then compare them with the paper's on a held-out batch.
+
+Defaults, and why:
+- `--t1 5`: the paper's gains grow like `e^t`, so past ~5 s the closed loop is stiff,
+  each rollout needs thousands of steps and the cost is dominated by a tail that no
+  gain choice changes much; 5 s keeps the solves short and the landscape smooth.
+- `--tune`: the parameters that matter and stay well conditioned: the unicycle's
+  constant position gains `a`, its heading gain's scale `b` and the adaptation gains
+  `gamma`; the ball's gain scales `b`, growth rates `rate` and `gamma`. (Tuning the
+  unicycle's `rate` too lets Adam walk into gains so stiff that every solve runs out of
+  steps; that shows up as failed members.)
+- The cost: `Q = I`, `R = 0.01 I`, `Q_f = 10 I`: a small input weight so that faster
+  convergence is not bought with unbounded inputs.
+- Initial states uniform in a box: unicycle `x, y` in `[-5, 5]` m, `theta` in
+  `[-pi, pi]`; ball `u_b, v_b` in `[-1, 1]` m, angles in `[-pi, pi]`.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import numpy as np
+
+from .. import tune as tuning
+from ..loss import Cost, Objective
+from ._common import UsageError, add_setup_arguments, nonnegative_float, positive_float, positive_int, print_json, setup_from_args
+
+DEFAULT_T1 = 5.0
+DEFAULT_TUNE = {"unicycle": "a,b,gamma", "rolling-ball": "b,rate,gamma"}
+BOXES = {
+    "unicycle": ([-5.0, -5.0, -np.pi], [5.0, 5.0, np.pi]),
+    "rolling-ball": ([-1.0, -1.0, -np.pi, -np.pi, -np.pi], [1.0, 1.0, np.pi, np.pi, np.pi]),
+}
+
+
+def add_parser(subparsers):
+    parser = subparsers.add_parser("tune", help="tune the controller's gains by gradient descent on a closed-loop cost")
+    add_setup_arguments(parser, x0=False)
+    parser.set_defaults(t1=DEFAULT_T1)
+    parser.add_argument("--tune", metavar="NAMES", help=f"comma-separated parameters to tune, of {', '.join(tuning.TUNABLE)} "
+                        f"(default: {DEFAULT_TUNE['unicycle']} for the unicycle, {DEFAULT_TUNE['rolling-ball']} for the ball)")
+    parser.add_argument("--steps", type=positive_int, default=100, help="optimiser steps (default %(default)s)")
+    parser.add_argument("--batch", type=positive_int, default=32, help="initial states per step (default %(default)s)")
+    parser.add_argument("--heldout", type=positive_int, default=256, help="held-out initial states (default %(default)s)")
+    parser.add_argument("--lr", type=positive_float, default=0.05, help="Adam learning rate (default %(default)s)")
+    parser.add_argument("--clip", type=positive_float, default=1.0, help="gradient clipping, global norm (default %(default)s)")
+    parser.add_argument("--patience", type=positive_int, default=25, help="stop after this many steps without improvement (default %(default)s)")
+    parser.add_argument("--resample", action="store_true", help="a fresh batch each step (default: one fixed batch)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed of the batches (default %(default)s)")
+    parser.add_argument("--bias", type=nonnegative_float, default=0.0, help="constant disturbances uniform in [-BIAS, BIAS] per state (default 0: none)")
+    parser.add_argument("--state-weight", type=nonnegative_float, default=1.0, help="Q = this * I (default %(default)s)")
+    parser.add_argument("--input-weight", type=nonnegative_float, default=0.01, help="R = this * I (default %(default)s)")
+    parser.add_argument("--terminal-weight", type=nonnegative_float, default=10.0, help="Q_f = this * I (default %(default)s)")
+    parser.add_argument("--peak-weight", type=nonnegative_float, default=0.0, help="weight of the peak input (default %(default)s)")
+    parser.add_argument("--max-steps", type=positive_int, default=4096, help="solver steps per rollout before it counts as failed (default %(default)s)")
+    parser.add_argument("--tol", type=positive_float, default=0.05, help="converged: max_j |x_j(t1)| < TOL (default %(default)s)")
+    parser.add_argument("--out", metavar="FILE", help="write the tuned parameters here (JSON; load with --params FILE)")
+    parser.add_argument("--checkpoint", metavar="FILE", help="keep the best parameters so far here (JSON)")
+    parser.add_argument("--resume", action="store_true", help="start from --checkpoint's values")
+    parser.add_argument("--plot", metavar="FILE", help="write the loss curve and the held-out final errors (PNG, PDF, ...)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def run(args):
+    if args.resume and not args.checkpoint:
+        raise UsageError("--resume needs --checkpoint FILE")
+    setup = setup_from_args(args)
+    names = args.tune or DEFAULT_TUNE[args.system]
+    cost = Cost(args.state_weight, args.input_weight, args.terminal_weight, peak_weight=args.peak_weight)
+    objective = Objective(setup.system, cost, args.t1, max_steps=args.max_steps)
+    low, high = BOXES[args.system]
+    sampler = tuning.box_sampler(low, high, args.batch, args.bias)
+    # Held-out states come from their own key, never one that a training batch uses.
+    train_key, heldout_key = jax.random.split(jax.random.PRNGKey(args.seed))
+    heldout = tuning.box_sampler(low, high, args.heldout, args.bias)(heldout_key)
+    start = time.perf_counter()
+    result = tuning.tune(
+        objective,
+        setup.controller,
+        names,
+        sampler if args.resample else sampler(train_key),
+        steps=args.steps,
+        learning_rate=args.lr,
+        clip=args.clip,
+        seed=args.seed,
+        patience=args.patience,
+        checkpoint=args.checkpoint,
+        resume=args.resume,
+        progress=not (args.quiet or args.json),
+    )
+    tune_seconds = time.perf_counter() - start
+    evaluations = {
+        "paper": tuning.evaluate(objective, setup.controller, heldout, tol=args.tol),
+        "tuned": tuning.evaluate(objective, result.controller, heldout, tol=args.tol),
+        "tuned_sign": tuning.evaluate(objective, tuning.with_robust(result.controller, "sign"), heldout, tol=args.tol),
+    }
+    info = {
+        "system": args.system,
+        "t1": args.t1,
+        "tuned": list(result.values),
+        "steps": result.steps,
+        "best_step": result.best_step,
+        "stopped_early": result.stopped_early,
+        "skipped_steps": result.skipped_steps,
+        "initial_loss": result.initial_loss,
+        "final_loss": result.final_loss,
+        "loss_history": result.loss_history,
+        "failed_history": result.failed_history,
+        "params": result.values,
+        "tune_seconds": tune_seconds,
+        "heldout": {name: {k: v for k, v in e.items() if k != "final_errors"} for name, e in evaluations.items()},
+    }
+    if args.out:
+        tuning.save_params(args.out, result.values, system=args.system, t1=args.t1, robust=result.controller.robust,
+                           loss=result.final_loss, heldout=info["heldout"])
+    if args.plot:
+        _plot(args.plot, result, evaluations)
+    if args.json:
+        print_json(info)
+        return 0
+    print(_report(info))
+    return 0
+
+
+def _plot(path, result, evaluations):
+    import matplotlib.pyplot as plt
+
+    from .. import plot
+
+    figure, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
+    plot.loss_curve(result.loss_history, ax=left)
+    plot.final_errors({"paper": evaluations["paper"]["final_errors"], "tuned": evaluations["tuned"]["final_errors"]},
+                      tol=evaluations["tuned"]["tol"], ax=right)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+def _report(info) -> str:
+    lines = [
+        f"{info['system']}: tuned {', '.join(info['tuned'])} over {info['steps']} steps in {info['tune_seconds']:.1f} s "
+        f"(best at step {info['best_step']}{', stopped early' if info['stopped_early'] else ''})",
+        f"  training loss: {info['initial_loss']:.4g} -> {info['final_loss']:.4g}",
+    ]
+    for name, value in info["params"].items():
+        lines.append(f"  {name:>6} = {np.array2string(np.asarray(value), precision=4, max_line_width=120)}")
+    lines.append(f"  held-out ({info['heldout']['paper']['members']} initial states, t1 = {info['t1']:g} s):")
+    lines.append(f"    {'':<11} {'loss':>10} {'converged':>10} {'failed':>7} {'err q50':>10} {'err q90':>10} {'peak |u|':>10}")
+    for name, e in info["heldout"].items():
+        q = e["final_error_quantiles"]
+        peak = e["peak_input"]["max"] if e["peak_input"] else float("nan")
+        lines.append(f"    {name:<11} {e['loss']:>10.4g} {e['converged_fraction']:>10.3f} {e['failed']:>7d} {q['0.5']:>10.3g} {q['0.9']:>10.3g} {peak:>10.3g}")
+    return "\n".join(lines)

@@ -1,0 +1,301 @@
+"""Closed-loop cost of a controller over a batch of initial conditions: what `tune` minimises.
+
+Per member, over `[0, t1]`:
+
+    J = integral of (x^T Q x + u^T R u) dt + x(t1)^T Q_f x(t1)
+        + w_peak max_t |u(t)|_inf + w_dhat |dhat(t1)|^2
+
+The running integral is an extra state of the ODE (`_Costed` wraps the controller and
+adds `c' = x^T Q x + u^T R u` to its state), not a quadrature over saved points: `u` is
+computed inside the vector field anyway, the integral is then exact to the solver's
+tolerance whatever the save grid, and it costs one scalar state. The peak input is read
+from the saved points (`n_points` of them), so it is a lower bound of the true peak that
+tightens as `n_points` grows.
+
+A member whose solve fails (result code != 0) or whose values are not finite costs
+`failure_penalty` instead, and is counted in `MemberCost.failed`; the values it produced
+are replaced by zeros *before* they enter the cost (the double-`where`), so that neither
+the loss nor its gradient becomes NaN.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._checks import check_finite, check_int, check_nonnegative, check_positive, concrete
+from .controller import AbstractController, Feedback
+from .simulate import simulate
+from .systems import AbstractSystem
+
+__all__ = ["Cost", "MemberCost", "Objective"]
+
+
+def _as_float(value) -> Array:
+    return jnp.asarray(value, dtype=jnp.result_type(float))
+
+
+def _quadratic(v, weight):
+    """`v^T W v` for a weight given as a scalar, a diagonal `(k,)` or a full `(k, k)` matrix."""
+    weight = weight.astype(v.dtype)
+    if weight.ndim == 2:
+        return v @ weight @ v
+    return jnp.sum(weight * v**2)
+
+
+def _check_weight(name: str, weight, size: int) -> None:
+    shape = np.shape(weight)
+    if shape not in ((), (size,), (size, size)):
+        raise ValueError(f"{name} must be a scalar, shape ({size},) or ({size}, {size}), got shape {shape}")
+    array = concrete(weight)
+    if array is None:
+        return
+    if array.ndim == 2:
+        if not np.allclose(array, array.T) or np.any(np.linalg.eigvalsh(array) < 0):
+            raise ValueError(f"{name} must be a symmetric positive semi-definite matrix")
+    else:
+        check_nonnegative(name, array)
+
+
+class Cost(eqx.Module):
+    """The weights of the closed-loop cost `J` (see the module docstring).
+
+    - `state_weight` `Q`, `input_weight` `R`, `terminal_weight` `Q_f`: a scalar, a
+      diagonal (shape `(m,)` or `(n,)`) or a full positive semi-definite matrix.
+    - `peak_weight`: weight of the peak input `max_t |u(t)|_inf` (default 0, off).
+    - `dhat_weight`: weight of `|dhat(t1)|^2`, the final parameter estimate (default 0).
+    - `failure_penalty`: what a failed member costs (finite, > 0).
+    """
+
+    state_weight: Float[Array, "*m"]
+    input_weight: Float[Array, "*n"]
+    terminal_weight: Float[Array, "*m"]
+    peak_weight: Float[Array, ""]
+    dhat_weight: Float[Array, ""]
+    failure_penalty: Float[Array, ""]
+
+    def __init__(
+        self,
+        state_weight=1.0,
+        input_weight=0.0,
+        terminal_weight=0.0,
+        *,
+        peak_weight=0.0,
+        dhat_weight=0.0,
+        failure_penalty=1e4,
+    ):
+        for name, value in (("state_weight", state_weight), ("input_weight", input_weight), ("terminal_weight", terminal_weight)):
+            check_finite(name, value)
+            if np.ndim(value) == 2:
+                _check_weight(name, value, np.shape(value)[0])
+            else:
+                check_nonnegative(name, value)
+        check_nonnegative("peak_weight", peak_weight)
+        check_nonnegative("dhat_weight", dhat_weight)
+        check_positive("failure_penalty", failure_penalty)
+        self.state_weight, self.input_weight, self.terminal_weight = map(_as_float, (state_weight, input_weight, terminal_weight))
+        self.peak_weight, self.dhat_weight, self.failure_penalty = map(_as_float, (peak_weight, dhat_weight, failure_penalty))
+
+    def check(self, system: AbstractSystem) -> None:
+        """Raise `ValueError` if the weights' shapes do not fit `system`."""
+        _check_weight("state_weight", self.state_weight, system.state_dim)
+        _check_weight("input_weight", self.input_weight, system.input_dim)
+        _check_weight("terminal_weight", self.terminal_weight, system.state_dim)
+
+
+class _Costed(AbstractController):
+    """`controller` with the running cost `c' = x^T Q x + u^T R u` appended to its state.
+
+    This is how the cost becomes an ODE state without a second copy of `simulate`: the
+    wrapped controller's state is `(z, c)`, and `simulate` integrates it like any other.
+    """
+
+    controller: AbstractController
+    cost: Cost
+
+    def init(self, system, x0):
+        return self.controller.init(system, x0), jnp.zeros((), x0.dtype)
+
+    def check(self, system):
+        self.controller.check(system)
+
+    def __call__(self, t, x, z, system):
+        inner, _ = z
+        feedback = self.controller(t, x, inner, system)
+        rate = _quadratic(x, self.cost.state_weight) + _quadratic(feedback.u, self.cost.input_weight)
+        return Feedback(u=feedback.u, ustar=feedback.ustar, xdot=feedback.xdot, zdot=(feedback.zdot, rate))
+
+
+class _Bias(eqx.Module):
+    """A constant disturbance `xi(t, x) = value` (eq. 1), one per batch member."""
+
+    value: Float[Array, " m"]
+
+    def __call__(self, t, x):
+        return self.value
+
+
+class MemberCost(eqx.Module):
+    """One member's cost and what it is made of. Batched members carry a leading axis.
+
+    `total` is `failure_penalty` where `failed`; the parts of a failed member are zeros.
+    """
+
+    total: Float[Array, "*batch"]
+    running: Float[Array, "*batch"]
+    terminal: Float[Array, "*batch"]
+    peak_input: Float[Array, "*batch"]
+    final_dhat: Float[Array, "*batch"]  # |dhat(t1)|
+    final_state: Float[Array, "*batch m"]
+    failed: Bool[Array, "*batch"]
+    result: Int[Array, "*batch"]
+    num_steps: Int[Array, "*batch"]
+
+
+def _safe(ok, value):
+    """`value` where `ok`, else zeros: the inner `where` of the double-`where` trick."""
+    return jnp.where(ok, value, jnp.zeros_like(value))
+
+
+class Objective(eqx.Module):
+    """The batch loss `mean_b J_b` of a controller on `system` over `[0, t1]`.
+
+    `n_points` saved points (for the peak input); `rtol`, `atol`, `max_steps`, `solver`
+    (default Tsit5), `adjoint` (default `RecursiveCheckpointAdjoint`, whose memory is
+    bounded through `max_steps`) go to `simulate`. Keep `max_steps` modest: under `vmap`
+    every member runs as long as the slowest, and a member that needs more fails and is
+    penalised rather than stalling the batch.
+    """
+
+    system: AbstractSystem
+    cost: Cost
+    t1: Float[Array, ""]
+    n_points: int = eqx.field(static=True)
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    solver: diffrax.AbstractSolver | None
+    adjoint: diffrax.AbstractAdjoint | None
+
+    def __init__(
+        self,
+        system: AbstractSystem,
+        cost: Cost | None = None,
+        t1=5.0,
+        *,
+        n_points: int = 51,
+        rtol: float = 1e-6,
+        atol: float = 1e-8,
+        max_steps: int = 4096,
+        solver: diffrax.AbstractSolver | None = None,
+        adjoint: diffrax.AbstractAdjoint | None = None,
+    ):
+        if not isinstance(system, AbstractSystem):
+            raise TypeError(f"system must be a fatjax system (e.g. fatjax.Unicycle()), got {system!r}")
+        cost = Cost() if cost is None else cost
+        if not isinstance(cost, Cost):
+            raise TypeError(f"cost must be a fatjax.Cost, got {cost!r}")
+        cost.check(system)
+        check_positive("t1", t1)
+        check_int("n_points", n_points, minimum=2)
+        check_int("max_steps", max_steps, minimum=1)
+        check_positive("rtol", rtol)
+        check_positive("atol", atol)
+        self.system, self.cost, self.t1 = system, cost, _as_float(t1)
+        self.n_points, self.rtol, self.atol, self.max_steps = n_points, float(rtol), float(atol), max_steps
+        self.solver, self.adjoint = solver, adjoint
+
+    def member(self, controller: AbstractController, x0, bias=None) -> MemberCost:
+        """The cost of one rollout from `x0`, under a constant disturbance `bias` if given."""
+        system = self.system
+        if bias is not None:
+            system = eqx.tree_at(lambda s: s.disturbance, system, _Bias(bias), is_leaf=lambda v: v is None)
+        rollout = simulate(
+            system,
+            _Costed(controller, self.cost),
+            x0,
+            self.t1.astype(x0.dtype),
+            n_points=self.n_points,
+            rtol=self.rtol,
+            atol=self.atol,
+            max_steps=self.max_steps,
+            solver=self.solver,
+            adjoint=self.adjoint,
+        )
+        dhat, running = rollout.dhat
+        ok = rollout.successful & jnp.isfinite(running[-1]) & jnp.all(jnp.isfinite(rollout.xs)) & jnp.all(jnp.isfinite(dhat))
+        # Saved points a failed solve never reached hold inf; the inputs are recomputed
+        # here from safe states (not taken from `rollout.us`) so that the zero cotangent
+        # of a failed member never meets cos(inf) on the way back.
+        ts, xs, dhat, running = _safe(ok, rollout.ts), _safe(ok, rollout.xs), _safe(ok, dhat), _safe(ok, running[-1])
+        us = jax.vmap(lambda t, x, z: controller(t, x, z, system).u)(ts, xs, dhat)
+        peak = jnp.max(jnp.abs(us))
+        final_state, final_dhat = xs[-1], dhat[-1]
+        terminal = _quadratic(final_state, self.cost.terminal_weight)
+        dhat_square = jnp.sum(final_dhat**2)
+        dtype = x0.dtype
+        total = running + terminal + self.cost.peak_weight.astype(dtype) * peak + self.cost.dhat_weight.astype(dtype) * dhat_square
+        # The outer `where`: a failed member costs the (constant) penalty, so its gradient
+        # is exactly zero, and the safe values above keep that zero from being 0 * NaN.
+        total = jnp.where(ok, total, self.cost.failure_penalty.astype(dtype))
+        return MemberCost(
+            total=total,
+            running=running,
+            terminal=terminal,
+            peak_input=peak,
+            final_dhat=jnp.sqrt(dhat_square),
+            final_state=final_state,
+            failed=~ok,
+            result=rollout.result,
+            num_steps=rollout.num_steps,
+        )
+
+    def _batch(self, x0s, biases):
+        x0s = jnp.asarray(x0s)
+        m = self.system.state_dim
+        if x0s.ndim != 2 or x0s.shape[1] != m:
+            raise ValueError(f"x0s must have shape (batch, {m}), got {x0s.shape}")
+        if biases is not None:
+            biases = jnp.asarray(biases, x0s.dtype)
+            if biases.shape != x0s.shape:
+                raise ValueError(f"biases must have the shape of x0s {x0s.shape}, got {biases.shape}")
+        return x0s, biases, None if biases is None else 0
+
+    def __call__(self, controller: AbstractController, x0s, biases=None) -> tuple[Float[Array, ""], MemberCost]:
+        """`(mean_b J_b, per-member costs)` over the rows of `x0s` (and of `biases`)."""
+        x0s, biases, bias_axis = self._batch(x0s, biases)
+        controller.check(self.system)
+        members = jax.vmap(self.member, in_axes=(None, 0, bias_axis))(controller, x0s, biases)
+        return jnp.mean(members.total), members
+
+    def value_and_grad(self, parameterise: Callable, theta, x0s, biases=None):
+        """`((mean_b J_b, per-member costs), gradient of the mean with respect to theta)`,
+        where `parameterise(theta)` gives the controller.
+
+        The members' gradients are taken apart (under `vmap`: the same one batched
+        backward pass as for the gradient of the mean) and a failed member's is replaced
+        by zeros before the average. The double-`where` keeps NaN out of a member's cost,
+        but not out of the solve's own backward pass: a state that went NaN inside a
+        failed solve meets a zero cotangent as 0 * NaN. Masking the gradient itself
+        keeps that NaN in its member, whatever made the solve fail.
+        """
+        x0s, biases, bias_axis = self._batch(x0s, biases)
+
+        def member(theta, x0, bias):
+            cost = self.member(parameterise(theta), x0, bias)
+            return cost.total, cost
+
+        grad = jax.vmap(jax.value_and_grad(member, has_aux=True), in_axes=(None, 0, bias_axis))
+        (totals, members), grads = grad(theta, x0s, biases)
+
+        def average(g):
+            ok = jnp.reshape(~members.failed, (-1,) + (1,) * (g.ndim - 1))
+            return jnp.sum(jnp.where(ok, g, jnp.zeros_like(g)), axis=0) / g.shape[0]
+
+        return (jnp.mean(totals), members), jax.tree.map(average, grads)

@@ -1,0 +1,468 @@
+"""Gradient-based gain tuning: optax steps on `jax.value_and_grad` of a closed-loop cost.
+
+The paper picks `K(t)`, `Gamma`, `delta` by hand. Here a named subset of the FAT
+controller's parameters (`TUNABLE`) is moved by an optax optimiser to lower the batch
+cost of `fatjax.loss.Objective`; everything else stays as given.
+
+- Parameters live in an unconstrained space: positive ones (`k`, `gamma`, `width`, and
+  the entries of `a`, `b`, `delta` that start positive) through `log`, `W` through a
+  Cholesky factor with a log-diagonal (so it stays symmetric positive definite), `rate`
+  and `dhat0` as they are. Entries of `a`, `b`, `delta` that start at exactly 0 are kept
+  at 0 (a structural zero, as in the paper's `K`); start them small and positive to tune
+  them.
+- The optimised pytree is only the dict of named parameters; the rest of the
+  controller is closed over, and `eqx.tree_at` puts the values back in.
+- One `jit`-compiled step computes `value_and_grad` over the batch and applies the
+  update; a fresh batch per step does not recompile.
+- The sign robust term (eq. 15) has a zero derivative almost everywhere, so tuning
+  replaces it by its smooth `tanh` version; `evaluate` reports both.
+
+Tuned values are saved as JSON (`save_params`) and put into any controller of the same
+structure with `load_params`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import tempfile
+from collections.abc import Callable, Mapping
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ._checks import check_int, check_nonnegative, check_positive
+from .controller import FATController
+from .gains import ConstantGain, ExponentialGain
+from .loss import Objective
+from .systems import AbstractSystem
+
+__all__ = [
+    "TUNABLE",
+    "TuneResult",
+    "box_sampler",
+    "constrain",
+    "evaluate",
+    "load_params",
+    "read_params",
+    "save_params",
+    "smooth",
+    "tunable_values",
+    "tune",
+    "unconstrain",
+    "with_robust",
+    "with_values",
+]
+
+_FORMAT = "fatjax-params"
+
+
+class _Field(NamedTuple):
+    get: Callable  # controller -> the field (None where it defaults)
+    kind: str  # "positive", "nonnegative" (structural zeros kept), "real", "spd"
+    gain: type | None  # the gain class the field belongs to, if any
+
+
+# name -> where it lives in a FATController and how it is constrained.
+_FIELDS = {
+    "k": _Field(lambda c: c.gain.k, "positive", ConstantGain),
+    "a": _Field(lambda c: c.gain.a, "nonnegative", ExponentialGain),
+    "b": _Field(lambda c: c.gain.b, "nonnegative", ExponentialGain),
+    "rate": _Field(lambda c: c.gain.rate, "real", ExponentialGain),
+    "gamma": _Field(lambda c: c.gamma, "positive", None),
+    "delta": _Field(lambda c: c.delta, "nonnegative", None),
+    "width": _Field(lambda c: c.width, "positive", None),
+    "weight": _Field(lambda c: c.weight, "spd", None),
+    "dhat0": _Field(lambda c: c.dhat0, "real", None),
+}
+TUNABLE = tuple(_FIELDS)
+
+
+def _check_names(controller, names) -> tuple[str, ...]:
+    if not isinstance(controller, FATController):
+        raise TypeError(f"controller must be a fatjax.FATController, got {controller!r}")
+    if isinstance(names, str):
+        names = tuple(n.strip() for n in names.split(",") if n.strip())
+    names = tuple(names)
+    if not names:
+        raise ValueError(f"names must name at least one of {', '.join(TUNABLE)}")
+    for name in names:
+        if name not in _FIELDS:
+            raise ValueError(f"cannot tune {name!r}: tunable parameters are {', '.join(TUNABLE)}")
+        gain = _FIELDS[name].gain
+        if gain is not None and not isinstance(controller.gain, gain):
+            raise ValueError(f"{name!r} is a parameter of {gain.__name__}, but the controller's gain is {type(controller.gain).__name__}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"names must not repeat, got {list(names)}")
+    return names
+
+
+def tunable_values(controller: FATController, system: AbstractSystem, names) -> dict[str, jax.Array]:
+    """The current values of the named parameters, per state (shape `(m,)`; `W`: `(m, m)`;
+    `dhat0`: `(N + 1, m)`), with `None` fields filled in (`W = I`, `dhat0 = 0`)."""
+    names = _check_names(controller, names)
+    m, dtype = system.state_dim, jnp.result_type(float)
+    values = {}
+    for name in names:
+        field = _FIELDS[name]
+        value = field.get(controller)
+        if name == "weight":
+            value = jnp.eye(m, dtype=dtype) if value is None else value
+        elif name == "dhat0":
+            value = jnp.zeros((controller.basis.size, m), dtype) if value is None else value
+        else:
+            value = jnp.broadcast_to(value, (m,))
+        if field.kind == "nonnegative" and not np.any(np.asarray(value) > 0):
+            raise ValueError(f"{name!r} is 0 in every state, and zeros stay zero when tuned; give it a small positive start")
+        values[name] = jnp.asarray(value, dtype)
+    return values
+
+
+def unconstrain(values: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+    """The unconstrained parameters that `constrain` maps back to `values`."""
+    theta = {}
+    for name, value in values.items():
+        kind = _FIELDS[name].kind
+        if kind in ("positive", "nonnegative"):
+            # Zeros (structural, see the module docstring) get log 1 = 0 and a mask later.
+            theta[name] = jnp.log(jnp.where(value > 0, value, jnp.ones_like(value)))
+        elif kind == "spd":
+            factor = jnp.linalg.cholesky(value)
+            theta[name] = jnp.tril(factor, -1) + jnp.diag(jnp.log(jnp.diag(factor)))
+        else:
+            theta[name] = value
+    return theta
+
+
+def constrain(theta: Mapping[str, jax.Array], start: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+    """Parameter values from unconstrained `theta`; `start` (the values tuning began from)
+    says where the structural zeros of `a`, `b`, `delta` are."""
+    values = {}
+    for name, value in theta.items():
+        kind = _FIELDS[name].kind
+        if kind == "positive":
+            values[name] = jnp.exp(value)
+        elif kind == "nonnegative":
+            values[name] = jnp.where(start[name] > 0, jnp.exp(value), jnp.zeros_like(value))
+        elif kind == "spd":
+            factor = jnp.tril(value, -1) + jnp.diag(jnp.exp(jnp.diag(value)))
+            values[name] = factor @ factor.T
+        else:
+            values[name] = value
+    return values
+
+
+def with_values(controller: FATController, values: Mapping[str, Any]) -> FATController:
+    """`controller` with the named parameters replaced (by `eqx.tree_at`; no recompile)."""
+    names = _check_names(controller, tuple(values))
+    fields = [_FIELDS[name].get for name in names]
+    replace = [jnp.asarray(values[name]) for name in names]
+    return eqx.tree_at(lambda c: [get(c) for get in fields], controller, replace, is_leaf=lambda v: v is None)
+
+
+def with_robust(controller: FATController, robust: str) -> FATController:
+    """`controller` with the robust term's shape (`"sign"`, `"saturation"`, `"tanh"`) changed."""
+    return dataclasses.replace(controller, robust=robust)
+
+
+def smooth(controller: FATController) -> FATController:
+    """`controller` with the sign robust term (eq. 15) replaced by `tanh` of the same
+    width: a boundary-layer version whose gradient is informative. `saturation` and
+    `tanh` are returned as they are."""
+    return with_robust(controller, "tanh") if controller.robust == "sign" else controller
+
+
+def box_sampler(low, high, size: int, bias: float = 0.0) -> Callable:
+    """A batch source for `tune`: `key -> x0s`, `size` initial states drawn uniformly from
+    the box `[low, high]`; with `bias > 0`, `key -> (x0s, biases)`, where each member also
+    gets a constant disturbance drawn uniformly from `[-bias, bias]^m`."""
+    low, high = (np.asarray(v, dtype=float) for v in (low, high))
+    if low.ndim != 1 or low.shape != high.shape or not np.all(low <= high):
+        raise ValueError(f"low and high must be 1-d, of one shape, with low <= high; got {low.tolist()} and {high.tolist()}")
+    check_int("size", size, minimum=1)
+    check_nonnegative("bias", bias)
+
+    def sample(key):
+        dtype = jnp.result_type(float)
+        state_key, bias_key = jax.random.split(key)
+        x0s = jax.random.uniform(state_key, (size,) + low.shape, dtype, low, high)
+        if bias == 0:
+            return x0s
+        return x0s, jax.random.uniform(bias_key, x0s.shape, dtype, -bias, bias)
+
+    return sample
+
+
+def _split_batch(batch):
+    """`(x0s, biases)` from an array of initial states or a `(x0s, biases)` pair."""
+    if isinstance(batch, tuple):
+        x0s, biases = batch
+        return jnp.asarray(x0s), jnp.asarray(biases)
+    return jnp.asarray(batch), None
+
+
+@eqx.filter_jit
+def _batch_cost(objective, controller, x0s, biases):
+    return objective(controller, x0s, biases)
+
+
+@eqx.filter_jit
+def _step(theta, opt_state, start, controller, objective, optimizer, x0s, biases):
+    """One optimiser step: `value_and_grad` of the batch loss, then the optax update.
+    A step whose loss or gradient is still not finite (a failed member's gradient is
+    already masked) leaves parameters and optimiser state unchanged."""
+
+    def parameterise(theta):
+        return with_values(controller, constrain(theta, start))
+
+    (value, members), grads = objective.value_and_grad(parameterise, theta, x0s, biases)
+    finite = jnp.isfinite(value) & jnp.all(jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
+    # optax mixes int32 step counts with float scalars (Adam's bias correction), which
+    # strict dtype promotion rejects; the user's promotion setting governs everything
+    # else, only the optimiser's own arithmetic runs under standard promotion.
+    with jax.numpy_dtype_promotion("standard"):
+        updates, new_state = optimizer.update(grads, opt_state, theta)
+        new_theta = optax.apply_updates(theta, updates)
+
+    def keep(new, old):
+        return jnp.where(finite, new, old)
+
+    return jax.tree.map(keep, new_theta, theta), jax.tree.map(keep, new_state, opt_state), value, jnp.sum(members.failed), finite
+
+
+class TuneResult(NamedTuple):
+    """What `tune` found. `controller` carries the best values (in the smooth shape tuned)."""
+
+    controller: FATController
+    values: dict[str, np.ndarray]  # the best parameter values, by name
+    initial_loss: float  # loss of the starting values on the first batch
+    final_loss: float  # loss of the returned values on that same batch
+    loss_history: list[float]  # the batch loss before each step
+    failed_history: list[int]  # failed members in each step's batch
+    best_step: int
+    steps: int  # steps taken, counting those of a resumed run
+    stopped_early: bool
+    skipped_steps: int  # steps whose loss or gradient was not finite (no update made)
+
+
+def tune(
+    objective: Objective,
+    controller: FATController,
+    names,
+    batch,
+    *,
+    steps: int = 100,
+    optimizer: optax.GradientTransformation | None = None,
+    learning_rate: float = 0.05,
+    clip: float | None = 1.0,
+    seed: int = 0,
+    patience: int | None = None,
+    min_delta: float = 1e-4,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> TuneResult:
+    """Tune the parameters `names` (see `TUNABLE`) of `controller` to lower `objective`.
+
+    - `batch`: the initial states, shape `(B, m)`, or a pair `(x0s, biases)` (constant
+      disturbances, shape `(B, m)`), used at every step; or a function `key -> batch`
+      (e.g. `box_sampler`) called with `fold_in(PRNGKey(seed), step)` for a fresh batch
+      each step (keep its shape fixed: a new shape recompiles).
+    - `optimizer`: any `optax.GradientTransformation` (default `optax.adam(learning_rate)`),
+      after gradient clipping to global norm `clip` (None: no clipping).
+    - `patience`: stop after this many steps without a relative improvement of the best
+      loss by `min_delta` (None: run all `steps`).
+    - `checkpoint`: a JSON file rewritten (atomically) whenever the best loss improves, so
+      that an interrupted run keeps its best values; `resume=True` starts from the values
+      and loss history there (the optimiser's own state, e.g. Adam's moments, restarts).
+    - `progress`: a progress bar on stderr.
+
+    The sign robust term is tuned as `tanh` (see `smooth`). With a fixed batch
+    `final_loss` is the best loss in `loss_history`; with fresh batches both
+    `initial_loss` and `final_loss` are measured on the first batch.
+    """
+    if not isinstance(objective, Objective):
+        raise TypeError(f"objective must be a fatjax.loss.Objective, got {objective!r}")
+    names = _check_names(controller, names)
+    check_int("steps", steps, minimum=1)
+    check_positive("learning_rate", learning_rate)
+    if clip is not None:
+        check_positive("clip", clip)
+    check_nonnegative("min_delta", min_delta)
+    if patience is not None:
+        check_int("patience", patience, minimum=1)
+    if optimizer is None:
+        optimizer = optax.adam(learning_rate)
+    elif not isinstance(optimizer, optax.GradientTransformation):
+        raise TypeError(f"optimizer must be an optax.GradientTransformation, got {optimizer!r}")
+    if clip is not None:
+        optimizer = optax.chain(optax.clip_by_global_norm(clip), optimizer)
+    if resume and checkpoint is None:
+        raise ValueError("resume=True needs a checkpoint file")
+    controller = smooth(controller)
+    controller.check(objective.system)
+    fresh = callable(batch)
+    root = jax.random.PRNGKey(seed)
+
+    def batch_at(step):
+        return _split_batch(batch(jax.random.fold_in(root, step)) if fresh else batch)
+
+    start = tunable_values(controller, objective.system, names)
+    theta, history, failed, first = unconstrain(start), [], [], 0
+    if resume and os.path.exists(checkpoint):
+        values, meta = read_params(checkpoint)
+        if set(values) != set(names):
+            raise ValueError(f"checkpoint {os.fspath(checkpoint)!r} holds {sorted(values)}, not the parameters tuned here {sorted(names)}")
+        theta = unconstrain({name: jnp.asarray(values[name], start[name].dtype) for name in names})
+        history, failed = list(meta.get("loss_history", [])), list(meta.get("failed_history", []))
+        first = len(history)
+    opt_state = optimizer.init(theta)
+    best_loss = min(history) if history else math.inf
+    best_theta, best_step = theta, int(np.argmin(history)) if history else 0
+    since_best, skipped, stopped = 0, 0, False
+    bar = _progress(range(first, steps), progress)
+    for step in bar:
+        x0s, biases = batch_at(step)
+        new_theta, opt_state, loss, n_failed, finite = _step(theta, opt_state, start, controller, objective, optimizer, x0s, biases)
+        loss, n_failed = float(loss), int(n_failed)
+        history.append(loss)
+        failed.append(n_failed)
+        skipped += not bool(finite)
+        if loss < best_loss:
+            improved = loss < best_loss - min_delta * abs(best_loss)
+            best_loss, best_theta, best_step = loss, theta, step
+            if checkpoint is not None:
+                save_params(checkpoint, _host(constrain(best_theta, start)), step=best_step, loss=best_loss, loss_history=history, failed_history=failed)
+        else:
+            improved = False
+        since_best = 0 if improved else since_best + 1
+        theta = new_theta
+        if hasattr(bar, "set_postfix"):
+            bar.set_postfix(loss=f"{loss:.4g}", best=f"{best_loss:.4g}", failed=n_failed)
+        if patience is not None and since_best >= patience:
+            stopped = True
+            break
+    if hasattr(bar, "close"):
+        bar.close()
+    values = constrain(best_theta, start)
+    values = {name: values[name] for name in names}  # in the caller's order, not sorted
+    best = with_values(controller, values)
+    if fresh:
+        x0s, biases = batch_at(0)
+        initial_loss = float(_batch_cost(objective, with_values(controller, start), x0s, biases)[0]) if first else history[0]
+        final_loss = float(_batch_cost(objective, best, x0s, biases)[0])
+    else:
+        initial_loss, final_loss = history[0], best_loss
+    return TuneResult(
+        controller=best,
+        values=_host(values),
+        initial_loss=initial_loss,
+        final_loss=final_loss,
+        loss_history=history,
+        failed_history=failed,
+        best_step=best_step,
+        steps=len(history),
+        stopped_early=stopped,
+        skipped_steps=skipped,
+    )
+
+
+def _progress(steps, enabled: bool):
+    if not enabled:
+        return steps
+    from tqdm.auto import tqdm
+
+    return tqdm(steps, desc="tune", file=sys.stderr, leave=False)
+
+
+def _host(values: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    return {name: np.asarray(value) for name, value in values.items()}
+
+
+def evaluate(objective: Objective, controller: FATController, batch, *, tol: float = 0.05) -> dict:
+    """Held-out facts of `controller`: loss, converged fraction (members with
+    `max_j |x_j(t1)| < tol`; failed members count as not converged), failures, quantiles
+    of the final error `max_j |x_j(t1)|`, and the peak input `max_t |u(t)|_inf`."""
+    check_positive("tol", tol)
+    x0s, biases = _split_batch(batch)
+    loss, members = _batch_cost(objective, controller, x0s, biases)
+    failed = np.asarray(members.failed)
+    errors = np.max(np.abs(np.asarray(members.final_state)), axis=-1)
+    errors = np.where(failed, np.inf, errors)
+    peak = np.asarray(members.peak_input)[~failed]
+    quantiles = (0.5, 0.9, 0.99)
+    return {
+        "loss": float(loss),
+        "converged_fraction": float(np.mean(errors < tol)),
+        "tol": float(tol),
+        "members": int(failed.size),
+        "failed": int(failed.sum()),
+        # Sample quantiles, not interpolated ones: failed members are inf.
+        "final_error_quantiles": {str(q): float(np.quantile(errors, q, method="inverted_cdf")) for q in quantiles},
+        "peak_input": {"median": float(np.median(peak)), "max": float(np.max(peak))} if peak.size else None,
+        "final_errors": errors.tolist(),
+    }
+
+
+def save_params(path: str | os.PathLike, values: Mapping[str, Any], **meta) -> None:
+    """Write parameter values (and JSON-able `meta`) to `path` as JSON, atomically: a
+    temporary file in the same folder, then a rename, so a reader never sees half a file."""
+    document = {"format": _FORMAT, "version": 1, "params": {name: np.asarray(v).tolist() for name, v in values.items()}}
+    document.update(meta)
+    folder = os.path.dirname(os.path.abspath(path))
+    descriptor, temporary = tempfile.mkstemp(dir=folder, prefix=".params-", suffix=".json")
+    try:
+        with os.fdopen(descriptor, "w") as file:
+            json.dump(document, file, indent=2, allow_nan=False)
+        os.replace(temporary, path)
+    except BaseException:
+        os.unlink(temporary)
+        raise
+
+
+def read_params(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict]:
+    """`(values by name, the rest of the document)` from a file `save_params` wrote."""
+    try:
+        with open(path) as file:
+            document = json.load(file)
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"cannot read parameters from {os.fspath(path)!r}: {error}") from None
+    if not isinstance(document, dict) or document.get("format") != _FORMAT or not isinstance(document.get("params"), dict):
+        raise ValueError(f"{os.fspath(path)!r} is not a fatjax parameter file (written by fatjax tune --out)")
+    values = {}
+    for name, value in document.pop("params").items():
+        if name not in _FIELDS:
+            raise ValueError(f"{os.fspath(path)!r}: unknown parameter {name!r}; known are {', '.join(TUNABLE)}")
+        try:
+            values[name] = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{os.fspath(path)!r}: parameter {name!r} must be numbers, got {value!r}") from None
+    return values, document
+
+
+def load_params(path: str | os.PathLike, controller: FATController, system: AbstractSystem) -> FATController:
+    """`controller` with the parameter values saved in `path` (by `fatjax tune --out`)."""
+    values, _ = read_params(path)
+    _check_names(controller, tuple(values))
+    m, where = system.state_dim, os.fspath(path)
+    for name, value in values.items():
+        kind = _FIELDS[name].kind
+        expected = {"weight": (m, m), "dhat0": (controller.basis.size, m)}.get(name, (m,))
+        allowed = (expected,) if name in ("weight", "dhat0") else (expected, ())
+        if value.shape not in allowed:
+            raise ValueError(f"{where!r}: parameter {name!r} must have shape {expected} for {type(system).__name__}, got {value.shape}")
+        finite = np.all(np.isfinite(value))
+        if not finite or (kind == "positive" and np.any(value <= 0)) or (kind == "nonnegative" and np.any(value < 0)):
+            bound = {"positive": " and > 0", "nonnegative": " and >= 0"}.get(kind, "")
+            raise ValueError(f"{where!r}: parameter {name!r} must be finite{bound}, got {value.tolist()}")
+        if kind == "spd" and (not np.allclose(value, value.T) or np.any(np.linalg.eigvalsh(value) <= 0)):
+            raise ValueError(f"{where!r}: parameter 'weight' (W) must be symmetric positive definite")
+    dtype = jnp.result_type(float)
+    return with_values(controller, {name: jnp.asarray(value, dtype) for name, value in values.items()})

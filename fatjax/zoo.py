@@ -1,0 +1,81 @@
+"""Ready-made setups for the plants beyond the paper's two, and the baselines by name.
+
+Each setup builder returns a `fatjax.paper.Setup` `(system, controller, x0, t1)` with a
+FAT controller, and takes the same keyword options as `fatjax.paper.unicycle` (`order`,
+`basis`, `t1`, and `FATController`'s `delta`, `gamma`, `robust`, `width`, `weight`), plus
+the plant's own parameter and `gain`. The paper gives no gains for these plants: the
+default is the constant `K = I`, a neutral starting point rather than a tuned one.
+
+`controller(name, setup)` swaps the setup's FAT controller for a baseline of
+`fatjax.baselines` ("plain" keeps FAT's gains, so the two differ by the adaptation only).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax.numpy as jnp
+
+from ._checks import check_positive
+from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
+from .basis import AbstractBasis
+from .controller import AbstractController
+from .paper import DEFAULT_ORDER, DEFAULT_T1, Setup, _controller
+from .systems import AbstractSystem, BrockettIntegrator, ChainedForm, KinematicCar, UnicycleTrailer
+
+__all__ = ["CONTROLLER_NAMES", "brockett", "car", "chained", "controller", "trailer"]
+
+CONTROLLER_NAMES = ("fat", "plain", "polar", "samson")
+
+
+def _setup(system: AbstractSystem, x0, *, order: int, basis: AbstractBasis | None, t1: float, gain: Any, **options) -> Setup:
+    check_positive("t1", t1)
+    return Setup(system, _controller(basis, order, gain, **options), jnp.asarray(x0, dtype=jnp.result_type(float)), t1)
+
+
+def brockett(*, order: int = DEFAULT_ORDER, basis=None, t1: float = DEFAULT_T1, x0=(1.0, 1.0, 1.0), gain=1.0, **options) -> Setup:
+    """Brockett's integrator (`fatjax.BrockettIntegrator`) from `x0 = (1, 1, 1)`."""
+    return _setup(BrockettIntegrator(), x0, order=order, basis=basis, t1=t1, gain=gain, **options)
+
+
+def chained(
+    *, n: int = 4, order: int = DEFAULT_ORDER, basis=None, t1: float = DEFAULT_T1, x0=None, gain=1.0, **options
+) -> Setup:
+    """The `n`-state chained form (`fatjax.ChainedForm`), by default from a pure offset of
+    the last state, `x0 = (0, ..., 0, 1)`: the direction only brackets of depth `n - 1` reach."""
+    system = ChainedForm(n)
+    x0 = jnp.zeros(n).at[-1].set(1.0) if x0 is None else x0
+    return _setup(system, x0, order=order, basis=basis, t1=t1, gain=gain, **options)
+
+
+def car(
+    *, wheelbase=1.0, order: int = DEFAULT_ORDER, basis=None, t1: float = DEFAULT_T1, x0=(2.0, 2.0, 0.0, 0.0), gain=1.0, **options
+) -> Setup:
+    """The kinematic car (`fatjax.KinematicCar`) from `x0 = (2 m, 2 m, 0, 0)`: parallel to
+    its goal heading, offset sideways and behind."""
+    return _setup(KinematicCar(wheelbase), x0, order=order, basis=basis, t1=t1, gain=gain, **options)
+
+
+def trailer(
+    *, length=1.0, order: int = DEFAULT_ORDER, basis=None, t1: float = DEFAULT_T1, x0=(2.0, 2.0, 0.0, 0.0), gain=1.0, **options
+) -> Setup:
+    """The unicycle with a trailer (`fatjax.UnicycleTrailer`) from `x0 = (2 m, 2 m, 0, 0)`."""
+    return _setup(UnicycleTrailer(length), x0, order=order, basis=basis, t1=t1, gain=gain, **options)
+
+
+def controller(name: str, setup: Setup) -> AbstractController:
+    """The controller `name` (one of `CONTROLLER_NAMES`) for `setup`'s plant, with defaults.
+
+    `"fat"` is the setup's own controller; `"plain"` is `ProjectedFeedback` with its gains;
+    `"polar"` (`PolarUnicycle`, unicycle only) and `"samson"` (`SamsonChained`, chained
+    form only) raise `ValueError` for other plants.
+    """
+    if name == "fat":
+        return setup.controller
+    if name == "plain":
+        return ProjectedFeedback(setup.controller.gain)
+    if name in ("polar", "samson"):
+        baseline = PolarUnicycle() if name == "polar" else SamsonChained()
+        baseline.check(setup.system)
+        return baseline
+    raise ValueError(f"controller must be one of {', '.join(CONTROLLER_NAMES)}; got {name!r}")

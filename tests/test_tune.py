@@ -1,0 +1,293 @@
+"""Tuning: the cost, its gradients (against finite differences, and batch against
+members), failed members, the optimiser loop with its checkpoint, the parameter files,
+the CLI and the figures."""
+
+import json
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from jax.flatten_util import ravel_pytree
+
+import fatjax
+from fatjax import tune as tuning
+from fatjax.cli import main
+from fatjax.loss import Cost, Objective
+
+NAMES = ("a", "b", "rate", "gamma", "delta", "width", "weight", "dhat0")
+
+
+class CountingBasis(fatjax.AbstractBasis):
+    """`t^i`, counting how often it is traced (Python runs only while tracing)."""
+
+    inner: fatjax.Polynomial
+    traces = [0]
+
+    @property
+    def size(self):
+        return self.inner.size
+
+    def __call__(self, t, x):
+        CountingBasis.traces[0] += 1
+        return self.inner(t, x)
+
+
+def _smooth_setup():
+    """A small, smooth case: every tunable parameter of an `ExponentialGain` controller
+    is positive and matters (delta > 0 with the tanh term, a W that is not I)."""
+    gain = fatjax.ExponentialGain(a=jnp.array([1.0, 1.5, 0.5]), b=jnp.array([0.2, 0.1, 0.3]), rate=0.5, t0=0.5)
+    controller = fatjax.FATController(
+        fatjax.Polynomial(1),
+        gain,
+        delta=0.1,
+        gamma=0.7,
+        robust="tanh",
+        width=0.3,
+        weight=jnp.array([[1.2, 0.1, 0.0], [0.1, 0.9, 0.05], [0.0, 0.05, 1.1]]),
+        dhat0=jnp.array([[0.1, -0.1, 0.05], [0.0, 0.02, -0.03]]),
+    )
+    system = fatjax.Unicycle()
+    objective = Objective(system, Cost(1.0, 0.1, 2.0, dhat_weight=0.5), 1.0, n_points=3, rtol=1e-10, atol=1e-10, max_steps=2000)
+    return system, controller, objective
+
+
+X0S = jnp.array([[1.0, 0.5, 0.4], [-0.5, 1.0, -0.8], [0.3, -0.7, 1.2]])
+
+
+@pytest.fixture(scope="module")
+def smooth():
+    system, controller, objective = _smooth_setup()
+    start = tuning.tunable_values(controller, system, NAMES)
+
+    def parameterise(theta):
+        return tuning.with_values(controller, tuning.constrain(theta, start))
+
+    def batch(theta, x0s):
+        return jnp.mean(jax.vmap(lambda x0: objective.member(parameterise(theta), x0).total)(x0s))
+
+    return {
+        "theta": tuning.unconstrain(start),
+        "objective": objective,
+        "batch": jax.jit(batch),
+        "plain_grad": jax.jit(jax.grad(batch)),  # of the mean, taken as is
+        # What `tune` steps with: members' gradients apart, failed ones masked.
+        "value_and_grad": eqx.filter_jit(lambda theta, x0s: objective.value_and_grad(parameterise, theta, x0s)),
+    }
+
+
+def _flat(tree):
+    return ravel_pytree(tree)[0]
+
+
+def test_constrain_inverts_unconstrain():
+    system, controller, _ = _smooth_setup()
+    start = tuning.tunable_values(controller, system, NAMES)
+    back = tuning.constrain(tuning.unconstrain(start), start)
+    for name in NAMES:
+        np.testing.assert_allclose(back[name], start[name], rtol=1e-12, atol=1e-15)
+    # Structural zeros stay zero however theta moves; W stays symmetric positive definite.
+    gain = fatjax.paper.unicycle_gain()
+    values = tuning.tunable_values(fatjax.FATController(gain=gain), system, ("a", "weight"))
+    moved = tuning.constrain({"a": jnp.array([0.3, -2.0, 5.0]), "weight": jnp.array([[-3.0, 0, 0], [4.0, 2.0, 0], [-1.0, 0.5, 0.1]])}, values)
+    assert moved["a"][2] == 0 and np.all(moved["a"][:2] > 0)
+    np.testing.assert_allclose(moved["weight"], moved["weight"].T)
+    assert np.all(np.linalg.eigvalsh(np.asarray(moved["weight"])) > 0)
+
+
+def test_gradient_matches_central_differences(smooth):
+    theta = smooth["theta"]
+    flat, unflatten = ravel_pytree(theta)
+    (loss, members), gradient = smooth["value_and_grad"](theta, X0S)
+    gradient = ravel_pytree(gradient)[0]
+    assert not np.any(members.failed) and loss == smooth["batch"](theta, X0S)
+    assert np.all(np.isfinite(gradient))
+    assert np.count_nonzero(gradient == 0) == 3  # only the unused upper triangle of W's factor
+    h = 1e-4
+    rng = np.random.default_rng(0)
+    # Every coordinate along its own axis would be 2 * 33 solves; random directions test
+    # all of them at once, and one unit vector per parameter keeps each one honest.
+    directions = [rng.normal(size=flat.size) for _ in range(3)]
+    offsets = np.cumsum([0] + [np.size(leaf) for leaf in jax.tree.leaves(theta)])[:-1]
+    directions += [np.eye(flat.size)[i] for i in offsets]
+    for direction in directions:
+        direction = jnp.asarray(direction)
+        up = smooth["batch"](unflatten(flat + h * direction), X0S)
+        down = smooth["batch"](unflatten(flat - h * direction), X0S)
+        finite_difference = (up - down) / (2 * h)
+        exact = gradient @ direction
+        assert abs(exact - finite_difference) <= 1e-4 * abs(exact), (exact, finite_difference)
+
+
+def test_grad_of_batch_mean_is_mean_of_member_grads(smooth):
+    theta = smooth["theta"]
+    _, members = smooth["value_and_grad"](theta, X0S)
+    np.testing.assert_allclose(_flat(smooth["plain_grad"](theta, X0S)), _flat(members), rtol=1e-10, atol=1e-12)
+
+
+def test_failed_member_costs_the_penalty_and_keeps_the_gradient_finite(smooth):
+    # A NaN initial state cannot be solved (simulate checks only concrete values, and
+    # these are traced): that member fails inside the batch.
+    theta, penalty = smooth["theta"], smooth["objective"].cost.failure_penalty
+    first_two, last = X0S.at[2].set(jnp.nan), X0S.at[:2].set(jnp.nan)
+    (loss, members), gradient = smooth["value_and_grad"](theta, first_two)
+    (loss_last, _), gradient_last = smooth["value_and_grad"](theta, last)
+    assert members.failed.tolist() == [False, False, True]
+    assert np.all(np.isfinite(_flat(gradient))) and np.all(np.isfinite(_flat(gradient_last)))
+    # The two batches split the members: a failed member adds the penalty to the loss and
+    # exactly nothing to the gradient.
+    np.testing.assert_allclose(loss + loss_last, smooth["batch"](theta, X0S) + penalty, rtol=1e-12)
+    np.testing.assert_allclose(_flat(gradient) + _flat(gradient_last), _flat(smooth["plain_grad"](theta, X0S)), rtol=1e-10)
+    # Taken as is, the gradient of the mean is NaN: 0 * NaN inside the failed solve.
+    assert not np.all(np.isfinite(_flat(smooth["plain_grad"](theta, first_two))))
+
+
+def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
+    system = fatjax.Unicycle()
+    controller = fatjax.FATController(CountingBasis(fatjax.Polynomial(1)), fatjax.paper.unicycle_gain(), robust="sign")
+    objective = Objective(system, Cost(1.0, 0.01, 10.0), 1.5, n_points=5, max_steps=500)
+    sampler = tuning.box_sampler([-2.0, -2.0, -1.0], [2.0, 2.0, 1.0], 4)
+    optimizer = optax.adam(0.1)
+    checkpoint = tmp_path / "best.json"
+    # A fresh batch each step: the losses are of different batches, so both ends are
+    # measured again on the first one (a forward evaluation that compiles too).
+    fresh = tuning.tune(objective, controller, "a,b,gamma", sampler, steps=3, optimizer=optimizer, clip=None, progress=False)
+    assert fresh.initial_loss == fresh.loss_history[0] and fresh.final_loss <= fresh.initial_loss
+    traced = CountingBasis.traces[0]
+    # A fixed batch of the same shape, with the same optimiser: no new compile.
+    first = tuning.tune(objective, controller, "a,b,gamma", sampler(jax.random.PRNGKey(0)), steps=8, optimizer=optimizer, clip=None,
+                        checkpoint=checkpoint, progress=False)
+    assert CountingBasis.traces[0] == traced
+    assert first.controller.robust == "tanh"  # tuned with the smooth term
+    assert len(first.loss_history) == first.steps == 8
+    assert first.final_loss == min(first.loss_history) < first.initial_loss == first.loss_history[0]
+    assert first.loss_history[1] != fresh.loss_history[1]
+    assert list(first.values) == ["a", "b", "gamma"]
+    saved, meta = tuning.read_params(checkpoint)
+    assert meta["step"] == first.best_step and meta["loss"] == first.final_loss
+    for name in first.values:
+        np.testing.assert_allclose(saved[name], first.values[name])
+    # Resuming continues the history from the checkpoint, still without compiling.
+    again = tuning.tune(objective, controller, "a,b,gamma", sampler(jax.random.PRNGKey(0)), steps=11, optimizer=optimizer, clip=None,
+                        checkpoint=checkpoint, resume=True, progress=False)
+    assert CountingBasis.traces[0] == traced
+    assert again.loss_history[:8] == first.loss_history and again.steps == 11
+    assert again.final_loss <= first.final_loss
+    tuned = tuning.load_params(checkpoint, controller, system)
+    np.testing.assert_allclose(tuned.gain.a, again.values["a"])
+    np.testing.assert_allclose(tuned.gamma, again.values["gamma"])
+
+
+def test_evaluate_counts_failures_as_not_converged():
+    system = fatjax.Unicycle()
+    objective = Objective(system, Cost(), 1.0, n_points=3, max_steps=300)
+    controller = fatjax.FATController(fatjax.Polynomial(0), 3.0, robust="tanh")
+    x0s = jnp.array([[0.0, 0.0, 0.0], [1e-3, 0.0, 0.0], [jnp.nan, 0.0, 0.0]])
+    report = tuning.evaluate(objective, controller, x0s, tol=0.01)
+    assert report["failed"] == 1 and report["members"] == 3
+    assert report["converged_fraction"] == pytest.approx(2 / 3)
+    assert report["final_errors"][2] == np.inf and report["final_errors"][0] == 0.0
+    assert report["peak_input"]["max"] == pytest.approx(3e-3, rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    "names, message",
+    [
+        ("bogus", "cannot tune 'bogus'"),
+        ("k", "ConstantGain"),
+        ("delta", "0 in every state"),
+        ("a,a", "must not repeat"),
+        ("", "at least one"),
+    ],
+)
+def test_bad_names_fail_eagerly(names, message):
+    setup = fatjax.paper.unicycle()
+    with pytest.raises(ValueError, match=message):
+        tuning.tunable_values(setup.controller, setup.system, names)
+
+
+def test_bad_arguments_fail_eagerly(tmp_path):
+    setup = fatjax.paper.unicycle()
+    with pytest.raises(ValueError, match="x0s must have shape"):
+        Objective(setup.system)(setup.controller, jnp.zeros((2, 5)))
+    with pytest.raises(ValueError, match="state_weight"):
+        Objective(setup.system, Cost(state_weight=jnp.ones(5)))
+    with pytest.raises(ValueError, match="failure_penalty"):
+        Cost(failure_penalty=0.0)
+    with pytest.raises(TypeError, match="optax.GradientTransformation"):
+        tuning.tune(Objective(setup.system), setup.controller, "a", jnp.zeros((2, 3)), optimizer="adam")
+    with pytest.raises(TypeError, match="FATController"):
+        tuning.tunable_values(object(), setup.system, "a")
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({"format": "fatjax-params", "version": 1, "params": {"gamma": [1.0, -1.0, 1.0]}}))
+    with pytest.raises(ValueError, match="'gamma' must be finite and > 0"):
+        tuning.load_params(path, setup.controller, setup.system)
+    path.write_text(json.dumps({"format": "fatjax-params", "version": 1, "params": {"gamma": [1.0, 1.0]}}))
+    with pytest.raises(ValueError, match=r"shape \(3,\)"):
+        tuning.load_params(path, setup.controller, setup.system)
+    path.write_text("{}")
+    with pytest.raises(ValueError, match="not a fatjax parameter file"):
+        tuning.read_params(path)
+
+
+def test_saved_params_load_into_simulate_and_the_cli(tmp_path, capsys):
+    setup = fatjax.paper.unicycle(t1=0.5)
+    path = tmp_path / "params.json"
+    weight = np.array([[2.0, 0.5, 0.0], [0.5, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    tuning.save_params(path, {"a": [4.0, 6.0, 0.0], "gamma": [0.5, 0.5, 2.0], "weight": weight}, system="unicycle")
+    assert not list(tmp_path.glob(".params-*"))  # the temporary file was renamed, not left
+    controller = tuning.load_params(path, setup.controller, setup.system)
+    np.testing.assert_allclose(controller.gain.a, [4.0, 6.0, 0.0])
+    np.testing.assert_allclose(controller.weight, weight)
+    assert main(["simulate", "unicycle", "--t1", "0.5", "--json"]) == 0
+    paper = json.loads(capsys.readouterr().out)
+    assert main(["simulate", "unicycle", "--t1", "0.5", "--json", "--params", str(path)]) == 0
+    loaded = json.loads(capsys.readouterr().out)
+    reference = fatjax.simulate(setup.system, controller, setup.x0, 0.5)
+    np.testing.assert_allclose(loaded["final_state"], reference.final_state, rtol=1e-6)
+    assert not np.allclose(loaded["final_state"], paper["final_state"])
+
+
+def test_cli_tune_json(tmp_path, capsys):
+    out = tmp_path / "tuned.json"
+    argv = ["tune", "unicycle", "--steps", "3", "--batch", "2", "--heldout", "3", "--t1", "0.5", "--order", "1",
+            "--max-steps", "500", "--json", "--out", str(out)]
+    assert main(argv) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert {"initial_loss", "final_loss", "loss_history", "params", "heldout"} <= set(info)
+    assert len(info["loss_history"]) == 3 and set(info["params"]) == {"a", "b", "gamma"}
+    assert info["final_loss"] <= info["initial_loss"]
+    for name in ("paper", "tuned", "tuned_sign"):
+        assert {"loss", "converged_fraction"} <= set(info["heldout"][name])
+    values, meta = tuning.read_params(out)
+    np.testing.assert_allclose(values["gamma"], info["params"]["gamma"])
+    assert meta["system"] == "unicycle"
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["tune", "unicycle", "--tune", "bogus"], "cannot tune 'bogus'"),
+        (["tune", "unicycle", "--steps", "0"], "expected an integer >= 1"),
+        (["tune", "unicycle", "--resume"], "--resume needs --checkpoint"),
+    ],
+)
+def test_cli_bad_input_is_one_line_and_exit_2(argv, message, capsys):
+    assert main(argv) == 2
+    error = capsys.readouterr().err
+    assert message in error and len(error.strip().splitlines()) == 1
+
+
+def test_figures():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from fatjax import plot
+
+    axis = plot.loss_curve([10.0, 5.0, 6.0, 2.0])
+    assert len(axis.lines) == 2 and axis.get_yscale() == "log"
+    np.testing.assert_allclose(axis.lines[1].get_ydata(), [10.0, 5.0, 5.0, 2.0])
+    axis = plot.final_errors({"paper": [0.5, 2.0, np.inf], "tuned": [0.01, 0.02, 0.5]}, tol=0.05)
+    assert len(axis.lines) == 3
+    assert axis.lines[0].get_ydata().max() == pytest.approx(2 / 3)  # the failed member stays off the curve
