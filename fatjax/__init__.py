@@ -1,6 +1,6 @@
 """fatjax: the FAT adaptive controller for nonholonomic robots, in JAX."""
 
-from . import paper
+from . import loss, paper, tune
 from . import zoo
 from .analysis import Accessibility, accessibility, accessibility_rank, bracket_words, lie_bracket
 from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained, wrap_angle
@@ -8,6 +8,7 @@ from .basis import BASIS_NAMES, AbstractBasis, Chebyshev, Fourier, GaussianBumps
 from .controller import AbstractController, Feedback, FATController
 from .disturbances import AbstractDisturbance, BandLimitedNoise, ConstantBias, Sinusoid, Sum
 from .gains import AbstractGain, ConstantGain, ExponentialGain
+from .loss import Cost, Objective
 from .montecarlo import MonteCarloResult, montecarlo
 from .samplers import (
     AbstractPerturbation,

@@ -7,7 +7,7 @@ import sys
 
 from ._common import ArgumentParser, UsageError
 
-COMMANDS = ("paper", "simulate", "check", "compare", "montecarlo")
+COMMANDS = ("paper", "simulate", "check", "compare", "montecarlo", "tune")
 
 
 def main(argv=None) -> int:
