@@ -12,6 +12,7 @@ import numpy as np
 
 from .. import paper, zoo
 from ..basis import BASIS_NAMES, make_basis
+from ..tune import load_params
 
 
 class UsageError(Exception):
@@ -96,6 +97,7 @@ def add_setup_arguments(parser: argparse.ArgumentParser, *, x0: bool = True, con
     parser.add_argument("--robust", choices=("sign", "saturation", "tanh"), default="sign", help="robust term's shape")
     parser.add_argument("--width", type=positive_float, default=0.05, help="boundary-layer width for saturation/tanh")
     parser.add_argument("--radius", type=positive_float, help=f"ball radius R in m (rolling-ball only; default {paper.DEFAULT_RADIUS})")
+    parser.add_argument("--params", metavar="FILE", help="controller parameters to use (JSON written by fatjax tune --out)")
 
 
 def setup_from_args(args) -> paper.Setup:
@@ -121,6 +123,10 @@ def setup_from_args(args) -> paper.Setup:
             raise UsageError(f"--x0 takes {m} numbers for {args.system} ({names}), got {len(x0)}")
         setup = setup._replace(x0=np.asarray(x0, dtype=float))
     name = getattr(args, "controller", "fat")
+    if getattr(args, "params", None) is not None:
+        if name != "fat":
+            raise UsageError(f"--params holds FAT controller parameters; it does not apply to --controller {name}")
+        setup = setup._replace(controller=load_params(args.params, setup.controller, setup.system))
     return setup._replace(controller=zoo.controller(name, setup)) if name != "fat" else setup
 
 
