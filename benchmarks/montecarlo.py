@@ -85,7 +85,7 @@ def run(quick: bool = False) -> dict:
 
     _configure(None)
 
-    n = 1024 if quick else 8192
+    n = 1024 if quick else 4096
     scipy_subset = 4 if quick else 24
     repeats = 2 if quick else 3
     chunk = 512

@@ -36,10 +36,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from ._checks import check_finite, check_int, check_positive
+from ._checks import check_int, check_positive
 from .controller import AbstractController
 from .samplers import AbstractPerturbation, AbstractSampler, Box
 from .simulate import default_solver, result_name, simulate
@@ -379,6 +380,9 @@ def _run_stage(stage, problem, key, todo, records, store, chunk, mesh, quiet):
     replicated, batched = NamedSharding(mesh, PartitionSpec()), NamedSharding(mesh, PartitionSpec(_AXIS))
     dynamic, key = jax.device_put((eqx.filter(problem, eqx.is_array), key), replicated)
     processes, me = jax.process_count(), jax.process_index()
+    if processes > 1:
+        # Every process has read `out` before any writes to it, so all split the same `todo`.
+        multihost_utils.sync_global_devices(f"fatjax-montecarlo-{stage}-start")
     mine = [(indices, valid) for number, (indices, valid) in enumerate(_chunks(todo, chunk)) if number % processes == me]
     index_dtype = jnp.result_type(int)
     with tqdm(total=int(sum(v.sum() for _, v in mine)), desc=f"montecarlo {stage}", unit="member", file=sys.stderr, disable=quiet, dynamic_ncols=True) as bar:
@@ -403,9 +407,7 @@ def _run_stage(stage, problem, key, todo, records, store, chunk, mesh, quiet):
         if pending is not None:
             finish(pending)
     if processes > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(f"fatjax-montecarlo-{stage}")
+        multihost_utils.sync_global_devices(f"fatjax-montecarlo-{stage}-end")
         for saved in store.load(stage):
             if not records.done[saved["indices"]].all():
                 records.put(saved)
@@ -477,7 +479,6 @@ def montecarlo(
         raise ValueError(f"n = {n} exceeds the {sampler.size} members {type(sampler).__name__} has")
     check_positive("t1", t1)
     check_positive("tol", tol)
-    check_finite("tol", tol)
     check_int("chunk_size", chunk_size, minimum=1)
     check_int("n_points", n_points, minimum=2)
     check_int("max_steps", max_steps, minimum=1)

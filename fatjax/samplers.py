@@ -148,6 +148,13 @@ class Gaussian(AbstractSampler):
         return self.mean.astype(dtype) + self.std.astype(dtype) * jax.random.normal(key, self.mean.shape, dtype)
 
 
+def _check_states(states, m: int) -> tuple[int, int]:
+    states = tuple(states)
+    if len(states) != 2 or len(set(states)) != 2 or not all(isinstance(s, (int, np.integer)) and 0 <= s < m for s in states):
+        raise ValueError(f"states must be two different state indices in [0, {m}), got {states!r}")
+    return states
+
+
 class Grid(AbstractSampler):
     """A regular `shape[0] x shape[1]` grid over two states, the others held at `fixed`
     (for region-of-attraction maps). Member `index` sits at row `index // shape[1]`
@@ -163,10 +170,7 @@ class Grid(AbstractSampler):
         check_finite("fixed", fixed)
         if np.ndim(fixed) != 1:
             raise ValueError(f"fixed must be a full 1-d state, got shape {np.shape(fixed)}")
-        m = np.shape(fixed)[0]
-        states = tuple(states)
-        if len(states) != 2 or len(set(states)) != 2 or not all(isinstance(s, (int, np.integer)) and 0 <= s < m for s in states):
-            raise ValueError(f"states must be two different state indices in [0, {m}), got {states!r}")
+        states = _check_states(states, np.shape(fixed)[0])
         shape = tuple(shape)
         if len(shape) != 2:
             raise ValueError(f"shape must be (rows, columns), got {shape!r}")
@@ -183,7 +187,7 @@ class Grid(AbstractSampler):
     def default(cls, system: AbstractSystem, fixed, *, states=(0, 1), shape=(41, 41)) -> Grid:
         """The grid over `states` spanning `default_box(system)`."""
         low, high = default_box(system)
-        states = tuple(states)
+        states = _check_states(states, system.state_dim)
         return cls(fixed, low[list(states)], high[list(states)], states=states, shape=shape)
 
     @property

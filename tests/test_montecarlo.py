@@ -285,6 +285,7 @@ def test_bad_arguments_are_refused_before_compiling(setup, options, error, match
         (lambda: fatjax.Box([0.0, 1.0], [1.0, 0.0]), "low <= high"),
         (lambda: fatjax.Gaussian([0.0, 1.0], -1.0), "std"),
         (lambda: fatjax.Grid([0.0, 0.0, 0.0], (0.0, 0.0), (1.0, 1.0), states=(0, 0)), "states"),
+        (lambda: fatjax.Grid.default(fatjax.Unicycle(), [0.0, 0.0, 0.0], states=(0, 3)), "states"),
         (lambda: fatjax.InitialStates(np.zeros(3)), "x0s"),
         (lambda: fatjax.ScaleParameter("radius", 1.5), "spread"),
         (lambda: fatjax.default_box(fatjax.ControlAffine(lambda x: jnp.eye(3)[:, :2], 3, 2)), "no default box"),

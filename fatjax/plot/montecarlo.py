@@ -39,8 +39,7 @@ def region_of_attraction(result, states=(0, 1), *, color: str = "final", shape=N
     else:
         values = np.where(ok & np.isfinite(result.settling_time), result.settling_time, np.nan)
         norm, label = None, "settling time [s]"
-    cmap = plt.get_cmap("viridis").copy()
-    cmap.set_bad("0.75")
+    cmap = plt.get_cmap("viridis").with_extremes(bad="0.75")
     if shape is not None:
         rows, columns = shape
         if rows * columns != result.n:
@@ -102,7 +101,10 @@ def settling_times(result, ax=None):
     (axis,) = _axes(ax, 1)
     settling = result.settling_time[result.successful]
     finite = settling[np.isfinite(settling)]
-    axis.hist(finite, bins=np.linspace(0.0, result.t1, 41))
+    # Settling times sit on the save grid: bins of whole grid cells avoid aliasing.
+    step = result.ts[1] - result.ts[0]
+    edges = np.append(result.ts, result.ts[-1] + step)[:: max(1, result.ts.size // 50)] - step / 2
+    axis.hist(finite, bins=edges)
     axis.set_xlim(0.0, result.t1)
     axis.set_xlabel("settling time [s]")
     axis.set_ylabel("members")
