@@ -209,7 +209,7 @@ class RollingBall(AbstractSystem):
         self.disturbance = disturbance
 
     def input_matrix(self, x):
-        R = self.radius.astype(x.dtype)
+        R = self.radius
         sp, cp = jnp.sin(x[4]), jnp.cos(x[4])
         cv, tv = jnp.cos(x[3]), jnp.tan(x[3])
         zero = jnp.zeros_like(sp)
@@ -224,7 +224,7 @@ class RollingBall(AbstractSystem):
         )
 
     def _trig(self, x):
-        R = self.radius.astype(x.dtype)
+        R = self.radius
         sp, cp = jnp.sin(x[4]), jnp.cos(x[4])
         s, c = jnp.sin(x[3]), jnp.cos(x[3])
         gamma1 = 1 + R**2
@@ -264,7 +264,6 @@ class RollingBall(AbstractSystem):
                 jnp.stack([zero, zero, zero, zero, one]),
             ]
         )
-
 
 
 def _stack_rows(rows) -> Array:
