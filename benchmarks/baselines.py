@@ -1,0 +1,286 @@
+"""Monte-Carlo throughput of fatjax against what a user had before, on both paper setups.
+
+    python benchmarks/baselines.py [--quick] [--smoke] [--out DIR]
+
+What `benchmarks/montecarlo.py` does not: the rolling ball as well as the unicycle, scipy's
+LSODA as well as RK45, and a loop of python-control's `input_output_response`. Every
+method solves the same closed loop (Fig. 2 / Fig. 4 gains, N = 2, delta = 0, R = 1,
+t1 = 10 s) from the same initial states (fatjax's default box sampler, key 0) at
+rtol = 1e-6, atol = 1e-8, saving the same 101-point grid, and each final state is checked
+against fatjax's:
+
+- fatjax: `fatjax.montecarlo` on all local devices (one per core) and on one;
+- plain diffrax: the closed loop in plain `jax.numpy`, one `jax.vmap(diffrax.diffeqsolve)`
+  (Tsit5, PID) over all members in one call (the unicycle's field is benchmarks/
+  montecarlo.py's);
+- scipy: a Python loop of `solve_ivp` (RK45, LSODA) with the same field in numpy;
+- python-control: a loop of `input_output_response` of the closed loop as a
+  `NonlinearIOSystem` (no inputs; its default solver, RK45, at the same tolerances).
+
+The loops run over a subset of the members; their trajectories/s is the subset's count
+over its total time (a loop's cost is linear in the count). Compile time is reported
+apart; throughputs are steady-state (median of repeats) unless named "whole".
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+try:
+    jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)
+except RuntimeError:
+    pass  # JAX already started (imported from run.py, which set this first)
+
+import diffrax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common  # noqa: E402
+
+import fatjax  # noqa: E402
+
+T1, RTOL, ATOL, N_POINTS = 10.0, 1e-6, 1e-8, 101
+UNICYCLE_A, UNICYCLE_B = np.array([5.0, 5.0, 0.0]), np.array([0.0, 0.0, 1 / 50])
+BALL_B = np.array([1 / 10, 1 / 10, 1 / 10, 1 / 2, 1 / 25])
+
+
+def _unicycle_fields():
+    try:
+        import montecarlo  # benchmarks/montecarlo.py: one definition of the plain closed loop
+
+        return montecarlo._plain_closed_loop()
+    except (ImportError, AttributeError):  # pragma: no cover - that script is absent
+        return _unicycle_fields_here()
+
+
+def _unicycle_fields_here():
+    def jax_field(t, state, args):
+        x, dhat = state
+        psi = jnp.stack([jnp.ones_like(t), t, t * t])
+        ustar = -(UNICYCLE_A + UNICYCLE_B * jnp.exp(t + 0.5)) * x - psi @ dhat
+        c, s = jnp.cos(x[2]), jnp.sin(x[2])
+        v = c * ustar[0] + s * ustar[1]
+        return jnp.stack([c * v, s * v, ustar[2]]), psi[:, None] * x[None, :]
+
+    def numpy_field(t, y):
+        x, dhat = y[:3], y[3:].reshape(3, 3)
+        psi = np.array([1.0, t, t * t])
+        ustar = -(UNICYCLE_A + UNICYCLE_B * np.exp(t + 0.5)) * x - psi @ dhat
+        c, s = np.cos(x[2]), np.sin(x[2])
+        v = c * ustar[0] + s * ustar[1]
+        return np.concatenate([[c * v, s * v, ustar[2]], (psi[:, None] * x[None, :]).ravel()])
+
+    return jax_field, numpy_field
+
+
+def _ball_velocity(xp, x, w, R=1.0):
+    """`P(x) u*` for the ball (the closed form of eq. 30, W = I), written out by hand."""
+    sp, cp, s, c = xp.sin(x[4]), xp.cos(x[4]), xp.sin(x[3]), xp.cos(x[3])
+    g1, e = 1 + R**2, 1 + R**2 * c**2
+    D = g1 * e
+    off = R**2 * sp * cp * s**2 / D
+    p11 = R**2 * (R**2 * c**2 + sp**2 + cp**2 * c**2) / D
+    p22 = R**2 * (1 + R**2 - R**2 * s**2 - sp**2 * s**2) / D
+    p13, p23, p14, p24 = -R * cp * c / e, R * sp * c / e, R * sp / g1, R * cp / g1
+    return (
+        p11 * w[0] + off * w[1] + p13 * w[2] + p14 * w[3],
+        off * w[0] + p22 * w[1] + p23 * w[2] + p24 * w[3],
+        p13 * w[0] + p23 * w[1] + w[2] / e,
+        p14 * w[0] + p24 * w[1] + w[3] / g1,
+        w[4],
+    )
+
+
+def _ball_fields():
+    def jax_field(t, state, args):
+        x, dhat = state
+        psi = jnp.stack([jnp.ones_like(t), t, t * t])
+        ustar = -(BALL_B * jnp.exp(t + 0.5)) * x - psi @ dhat
+        return jnp.stack(_ball_velocity(jnp, x, ustar)), psi[:, None] * x[None, :]
+
+    def numpy_field(t, y):
+        x, dhat = y[:5], y[5:].reshape(3, 5)
+        psi = np.array([1.0, t, t * t])
+        ustar = -(BALL_B * np.exp(t + 0.5)) * x - psi @ dhat
+        return np.concatenate([_ball_velocity(np, x, ustar), (psi[:, None] * x[None, :]).ravel()])
+
+    return jax_field, numpy_field
+
+
+SETUPS = {
+    "unicycle": (fatjax.paper.unicycle, _unicycle_fields),
+    "rolling-ball": (fatjax.paper.rolling_ball, _ball_fields),
+}
+
+
+def _steady(function, repeats):
+    value, first = _common.timed(function)
+    times = [_common.timed(function)[1] for _ in range(repeats)]
+    return value, {"first_call_s": first, "run_s": times, "run_s_median": statistics.median(times),
+                   "compile_s": max(first - statistics.median(times), 0.0)}
+
+
+def _plain_diffrax(jax_field, m):
+    ts = jnp.linspace(0.0, T1, N_POINTS)
+
+    @jax.jit
+    def plain(x0s):
+        def one(x0):
+            solution = diffrax.diffeqsolve(
+                diffrax.ODETerm(jax_field), diffrax.Tsit5(), 0.0, T1, None, (x0, jnp.zeros((3, m))),
+                saveat=diffrax.SaveAt(ts=ts), stepsize_controller=diffrax.PIDController(rtol=RTOL, atol=ATOL),
+                max_steps=20_000, throw=False,
+            )
+            return solution.ys[0][-1], solution.stats["num_steps"]
+
+        return jax.vmap(one)(x0s)
+
+    return plain
+
+
+def _control_system(numpy_field, m):
+    import control
+
+    return control.nlsys(lambda t, x, u, params: numpy_field(t, x), None, inputs=0, outputs=m + 3 * m, states=m + 3 * m)
+
+
+def _loop(name, solve, x0s, reference, m):
+    """Time `solve(x0) -> final x` over the rows of `x0s` in a Python loop."""
+    times, errors = [], []
+    for x0, ref in zip(x0s, reference):
+        final, seconds = _common.timed(lambda: solve(x0))
+        times.append(seconds)
+        errors.append(float(np.max(np.abs(np.asarray(final)[:m] - ref))))
+    return {"members": len(times), "loop_s": sum(times), "per_trajectory_s_median": statistics.median(times),
+            "traj_per_s": len(times) / sum(times), "max_final_diff_vs_fatjax": max(errors)}
+
+
+def run_setup(name: str, quick: bool, smoke: bool) -> dict:
+    from scipy.integrate import solve_ivp
+
+    make, fields = SETUPS[name]
+    system, controller, _, t1 = make(t1=T1)
+    m = system.state_dim
+    ball = name == "rolling-ball"
+    if smoke:
+        n, subset, repeats = 8, 1, 1
+    elif quick:
+        n, subset, repeats = (64 if ball else 512), (2 if ball else 4), 2
+    else:
+        n, subset, repeats = (512 if ball else 4096), (8 if ball else 24), 3
+    rows: dict[str, dict] = {}
+
+    def study(devices):
+        return fatjax.montecarlo(system, controller, None, n, key=jax.random.key(0), t1=t1, chunk_size=min(n, 512),
+                                 n_points=N_POINTS, rtol=RTOL, atol=ATOL, devices=devices, quiet=True)
+
+    device_sets = {f"fatjax ({len(jax.local_devices())} devices)": jax.local_devices()}
+    if len(jax.local_devices()) > 1 and not smoke:
+        device_sets["fatjax (1 device)"] = jax.local_devices()[:1]
+    reference = None
+    for label, devices in device_sets.items():
+        first = study(devices)
+        reference = first if reference is None else reference
+        times = [study(devices).seconds for _ in range(repeats)]
+        rows[label] = {"members": n, "first_call_s": first.seconds, "compile_s": first.compile_seconds, "run_s": times,
+                       "run_s_median": statistics.median(times)}
+    x0s, finals = reference.x0, reference.final_state
+
+    jax_field, numpy_field = fields()
+    plain = _plain_diffrax(jax_field, m)
+    (final, steps), timing = _steady(lambda: plain(jnp.asarray(x0s)), repeats)
+    rows["plain jax.vmap(diffrax)"] = {"members": n, **timing,
+                                        "max_final_diff_vs_fatjax": float(np.max(np.abs(np.asarray(final) - finals)))}
+    for row in rows.values():
+        row["traj_per_s"] = n / row["run_s_median"]
+        row["traj_per_s_whole"] = n / row["first_call_s"]
+
+    ts = np.linspace(0.0, t1, N_POINTS)
+    y0 = lambda x0: np.concatenate([x0, np.zeros(3 * m)])  # noqa: E731
+    for method in ("RK45", "LSODA"):
+        rows[f"scipy solve_ivp {method} loop"] = _loop(
+            method, lambda x0: solve_ivp(numpy_field, (0.0, t1), y0(x0), method=method, t_eval=ts, rtol=RTOL, atol=ATOL).y[:, -1],
+            x0s[:subset], finals[:subset], m)
+    if _common.have("control"):
+        import control
+
+        closed = _control_system(numpy_field, m)
+        rows["python-control input_output_response loop"] = _loop(
+            "control", lambda x0: control.input_output_response(closed, ts, 0.0, y0(x0), solve_ivp_kwargs=dict(rtol=RTOL, atol=ATOL)).states[:, -1],
+            x0s[:subset], finals[:subset], m)
+    else:
+        rows["python-control input_output_response loop"] = _common.skipped("control")
+
+    fat = rows[next(iter(device_sets))]
+    fastest_scipy = max((k for k in rows if k.startswith("scipy")), key=lambda k: rows[k]["traj_per_s"])
+    out = {
+        "system": name, "n": n, "t1": t1, "rtol": RTOL, "atol": ATOL, "n_points": N_POINTS,
+        "steps": {"median": float(np.median(reference.num_steps)), "max": int(reference.num_steps.max())},
+        "n_failed": int(reference.n_failed),
+        "rows": rows,
+        "fastest_scipy": fastest_scipy,
+        "speedup_vs_scipy": fat["traj_per_s"] / rows[fastest_scipy]["traj_per_s"],
+        "speedup_vs_scipy_whole": fat["traj_per_s_whole"] / rows[fastest_scipy]["traj_per_s"],
+        "speedup_vs_plain_diffrax": fat["traj_per_s"] / rows["plain jax.vmap(diffrax)"]["traj_per_s"],
+        "speedup_vs_plain_diffrax_whole": fat["traj_per_s_whole"] / rows["plain jax.vmap(diffrax)"]["traj_per_s_whole"],
+    }
+    control_row = rows["python-control input_output_response loop"]
+    if "traj_per_s" in control_row:
+        out["speedup_vs_python_control"] = fat["traj_per_s"] / control_row["traj_per_s"]
+    return out
+
+
+def run(quick: bool = False, smoke: bool = False) -> dict:
+    if not _common.have("scipy"):
+        return _common.skipped("scipy")
+    results = {name: run_setup(name, quick, smoke) for name in (("unicycle",) if smoke else SETUPS)}
+    head = results["unicycle"]
+    results["speedup_vs_scipy"] = head["speedup_vs_scipy"]
+    results["speedup_vs_plain_diffrax"] = head["speedup_vs_plain_diffrax"]
+    results["goals"] = {"speedup_vs_scipy": 500.0, "speedup_vs_plain_diffrax": 2.5}
+    return results
+
+
+def print_table(results: dict) -> None:
+    if "skipped" in results:
+        print(f"baselines: {results['skipped']}")
+        return
+    for name in SETUPS:
+        if name not in results:
+            continue
+        setup = results[name]
+        print(f"{name}: t1 = {setup['t1']:g} s, n = {setup['n']}, steps median {setup['steps']['median']:g}, max {setup['steps']['max']}")
+        print(f"  {'method':<44} {'members':>7} {'traj/s':>10} {'compile s':>9} {'final diff':>10}")
+        for label, row in setup["rows"].items():
+            if "skipped" in row:
+                print(f"  {label:<44} {row['skipped']}")
+                continue
+            diff = row.get("max_final_diff_vs_fatjax")
+            print(f"  {label:<44} {row['members']:>7} {row['traj_per_s']:>10.1f} {row.get('compile_s', 0.0):>9.2f} "
+                  f"{'' if diff is None else f'{diff:.1e}':>10}")
+        print(f"  fatjax over fastest scipy ({setup['fastest_scipy']}): {setup['speedup_vs_scipy']:.1f}x (goal 500x); "
+              f"over plain diffrax: {setup['speedup_vs_plain_diffrax']:.2f}x (goal 2.5x)"
+              + (f"; over python-control: {setup['speedup_vs_python_control']:.1f}x" if "speedup_vs_python_control" in setup else ""))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--smoke", action="store_true")
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args()
+    results = run(args.quick, args.smoke)
+    print_table(results)
+    _common.save(args.out, "baselines.json", results)
+
+
+if __name__ == "__main__":
+    main()

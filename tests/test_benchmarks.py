@@ -1,0 +1,42 @@
+"""The benchmark suite as a smoke test: `benchmarks/run.py --smoke --json` runs to the end
+and prints one JSON object with the keys the README and the issue name. It checks that
+the benchmarks run, not how fast (the numbers of a smoke run mean nothing). Parts whose
+optional packages (the `bench` extra) are missing must say so instead of failing.
+
+Set FATJAX_SKIP_BENCHMARK_SMOKE=1 to skip it (it takes a minute or two)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.mark.skipif(os.environ.get("FATJAX_SKIP_BENCHMARK_SMOKE") == "1", reason="FATJAX_SKIP_BENCHMARK_SMOKE=1")
+def test_run_smoke_json(tmp_path):
+    done = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "benchmarks", "run.py"), "--smoke", "--json", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=1200, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    results = json.loads(done.stdout)
+    for section in ("machine", "montecarlo", "scaling", "gradient", "compile", "mpc", "flops", "goals"):
+        assert section in results, section
+        assert "error" not in results[section], (section, results[section].get("error"), done.stderr[-4000:])
+    montecarlo = results["montecarlo"]
+    assert "speedup_vs_scipy" in montecarlo and "speedup_vs_plain_diffrax" in montecarlo
+    if "skipped" not in montecarlo:
+        assert montecarlo["speedup_vs_scipy"] > 0 and montecarlo["speedup_vs_plain_diffrax"] > 0
+        control = montecarlo["raw"]["unicycle"]["rows"]["python-control input_output_response loop"]
+        assert "traj_per_s" in control or "not installed" in control["skipped"]
+    assert "grad_over_forward" in results["gradient"]
+    assert {"batch_size", "basis_order", "state_dimension", "float_width"} <= set(results["scaling"])
+    assert results["compile"]["simulate"]["second_call_new_values"]["compiles"] == 0
+    assert "law_call_us" in results["mpc"]["fat"]
+    assert "solve_ms_median" in results["mpc"]["mpc"] or "not installed" in results["mpc"]["mpc"]["skipped"]
+    assert results["flops"]["counts"]["rhs"]["flops"] > 0
+    assert set(results["goals"]) == {"montecarlo.speedup_vs_scipy", "montecarlo.speedup_vs_plain_diffrax", "gradient.grad_over_forward"}
+    assert os.path.exists(tmp_path / "results.json")
