@@ -51,15 +51,16 @@ class Rollout(eqx.Module):
         return self.result == 0
 
 
+def _vector_field(t, state, args):
+    system, controller = args
+    x, z = state
+    feedback = controller(t, x, z, system)
+    return feedback.xdot + system.xi(t, x), feedback.zdot
+
+
 def closed_loop(system: AbstractSystem, controller: AbstractController):
     """The vector field `(t, (x, z)) -> (x', z')` of the closed loop (eqs. 1, 11, 18)."""
-
-    def vector_field(t, state, args):
-        x, z = state
-        feedback = controller(t, x, z, system)
-        return feedback.xdot + system.xi(t, x), feedback.zdot
-
-    return vector_field
+    return lambda t, state, args: _vector_field(t, state, (system, controller))
 
 
 def default_solver() -> diffrax.AbstractSolver:
@@ -82,12 +83,16 @@ def _simulate(system, controller, x0, t0, t1, ts, n_points, solver, stepsize_con
         ts = jnp.linspace(t0, t1, n_points).at[-1].set(t1)
     z0 = controller.init(system, x0)
     solution = diffrax.diffeqsolve(
-        diffrax.ODETerm(closed_loop(system, controller)),
+        # The plant and controller travel as `args`, not in a closure, so that every
+        # adjoint can differentiate with respect to them (BacksolveAdjoint cannot
+        # differentiate closed-over values).
+        diffrax.ODETerm(_vector_field),
         solver,
         t0=t0,
         t1=t1,
         dt0=dt0,
         y0=(x0, z0),
+        args=(system, controller),
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=stepsize_controller,
         max_steps=max_steps,
