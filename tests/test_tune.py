@@ -271,6 +271,8 @@ def test_cli_tune_json(tmp_path, capsys):
         (["tune", "unicycle", "--tune", "bogus"], "cannot tune 'bogus'"),
         (["tune", "unicycle", "--steps", "0"], "expected an integer >= 1"),
         (["tune", "unicycle", "--resume"], "--resume needs --checkpoint"),
+        (["tune", "brockett"], "knows the paper's plants"),
+        (["tune", "unicycle", "--controller", "polar"], "tunes the FAT controller"),
     ],
 )
 def test_cli_bad_input_is_one_line_and_exit_2(argv, message, capsys):

@@ -12,7 +12,8 @@ Defaults, and why:
   steps; that shows up as failed members.)
 - The cost: `Q = I`, `R = 0.01 I`, `Q_f = 10 I`: a small input weight so that faster
   convergence is not bought with unbounded inputs.
-- Initial states uniform in a box: unicycle `x, y` in `[-5, 5]` m, `theta` in
+- Initial states uniform in the Monte-Carlo studies' default box
+  (`fatjax.samplers.default_box`): unicycle `x, y` in `[-5, 5]` m, `theta` in
   `[-pi, pi]`; ball `u_b, v_b` in `[-1, 1]` m, angles in `[-pi, pi]`.
 """
 
@@ -25,14 +26,11 @@ import numpy as np
 
 from .. import tune as tuning
 from ..loss import Cost, Objective
+from ..samplers import default_box
 from ._common import UsageError, add_setup_arguments, nonnegative_float, positive_float, positive_int, print_json, setup_from_args
 
 DEFAULT_T1 = 5.0
 DEFAULT_TUNE = {"unicycle": "a,b,gamma", "rolling-ball": "b,rate,gamma"}
-BOXES = {
-    "unicycle": ([-5.0, -5.0, -np.pi], [5.0, 5.0, np.pi]),
-    "rolling-ball": ([-1.0, -1.0, -np.pi, -np.pi, -np.pi], [1.0, 1.0, np.pi, np.pi, np.pi]),
-}
 
 
 def add_parser(subparsers):
@@ -67,11 +65,15 @@ def add_parser(subparsers):
 def run(args):
     if args.resume and not args.checkpoint:
         raise UsageError("--resume needs --checkpoint FILE")
+    if args.system not in DEFAULT_TUNE:
+        raise UsageError(f"fatjax tune knows the paper's plants ({', '.join(DEFAULT_TUNE)}), not {args.system}; use fatjax.tune from Python")
+    if getattr(args, "controller", "fat") != "fat":
+        raise UsageError(f"fatjax tune tunes the FAT controller, not --controller {args.controller}")
     setup = setup_from_args(args)
     names = args.tune or DEFAULT_TUNE[args.system]
     cost = Cost(args.state_weight, args.input_weight, args.terminal_weight, peak_weight=args.peak_weight)
     objective = Objective(setup.system, cost, args.t1, max_steps=args.max_steps)
-    low, high = BOXES[args.system]
+    low, high = default_box(setup.system)
     sampler = tuning.box_sampler(low, high, args.batch, args.bias)
     # Held-out states come from their own key, never one that a training batch uses.
     train_key, heldout_key = jax.random.split(jax.random.PRNGKey(args.seed))

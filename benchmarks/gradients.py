@@ -1,0 +1,145 @@
+"""What a tuning step costs: `value_and_grad` of the batch loss against the forward
+rollout of the same batch, and diffrax's adjoints against each other.
+
+    python benchmarks/gradients.py [--quick] [--out DIR]
+
+For each of the paper's plants, at `fatjax tune`'s defaults (t1 = 5 s, batch 32, its
+default parameters and cost): the forward loss and `value_and_grad` (as `tune` steps
+with it: per-member gradients, failed ones masked), each jit-compiled, compile time
+apart from the median of repeats, and their ratio `grad_over_forward`. Then the same
+gradient under each adjoint (`RecursiveCheckpointAdjoint`, the default, whose memory is
+bounded through `max_steps`; the same with few checkpoints; `BacksolveAdjoint`, which
+solves a second ODE backwards; `DirectAdjoint`), with the XLA peak temporary memory
+of each compiled program (`memory_analysis()`) and its gradient's largest relative
+difference from the default's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import diffrax  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.flatten_util import ravel_pytree  # noqa: E402
+
+import fatjax  # noqa: E402
+from fatjax import tune as tuning  # noqa: E402
+from fatjax.cli.tune import DEFAULT_T1, DEFAULT_TUNE  # noqa: E402
+from fatjax.loss import Cost, Objective  # noqa: E402
+from fatjax.samplers import default_box  # noqa: E402
+
+ADJOINTS = {
+    "recursive_checkpoint": diffrax.RecursiveCheckpointAdjoint,
+    "recursive_checkpoint_16": lambda: diffrax.RecursiveCheckpointAdjoint(checkpoints=16),
+    "backsolve": diffrax.BacksolveAdjoint,
+    "direct": diffrax.DirectAdjoint,
+}
+
+
+def _timed(function):
+    start = time.perf_counter()
+    value = jax.block_until_ready(function())
+    return value, time.perf_counter() - start
+
+
+def _measure(jitted, args, repeats: int) -> dict:
+    """Compile (lowering included) apart from the median of `repeats` runs; peak memory."""
+    start = time.perf_counter()
+    compiled = jitted.lower(*args).compile()
+    compile_s = time.perf_counter() - start
+    value, _ = _timed(lambda: compiled(*args))  # the first run also allocates: not timed
+    times = [_timed(lambda: compiled(*args))[1] for _ in range(repeats)]
+    memory = compiled.memory_analysis()
+    return {
+        "value": value,
+        "compile_s": compile_s,
+        "run_ms_median": 1e3 * statistics.median(times),
+        "run_ms_spread": 1e3 * (max(times) - min(times)),
+        "temp_mib": None if memory is None else memory.temp_size_in_bytes / 2**20,
+    }
+
+
+def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
+    setup = make(t1=DEFAULT_T1)
+    controller = tuning.smooth(setup.controller)
+    names = DEFAULT_TUNE[name]
+    start = tuning.tunable_values(controller, setup.system, names)
+    theta = tuning.unconstrain(start)
+    x0s = tuning.box_sampler(*default_box(setup.system), batch)(jax.random.PRNGKey(0))
+    cost = Cost(1.0, 0.01, 10.0)
+
+    def objective(adjoint=None):
+        return Objective(setup.system, cost, DEFAULT_T1, adjoint=adjoint)
+
+    def parameterise(theta):
+        return tuning.with_values(controller, tuning.constrain(theta, start))
+
+    forward = _measure(jax.jit(lambda theta, x0s: objective()(parameterise(theta), x0s)), (theta, x0s), repeats)
+    loss, members = forward.pop("value")
+    row = {
+        "system": name,
+        "tuned": names,
+        "batch": batch,
+        "t1": DEFAULT_T1,
+        "loss": float(loss),
+        "solver_steps_mean": float(np.mean(members.num_steps)),
+        "solver_steps_max": int(np.max(members.num_steps)),
+        "forward": forward,
+        "adjoints": {},
+    }
+    reference = None
+    for adjoint_name in adjoints:
+        adjoint = ADJOINTS[adjoint_name]()
+        step = jax.jit(lambda theta, x0s: objective(adjoint).value_and_grad(parameterise, theta, x0s))
+        measured = _measure(step, (theta, x0s), repeats)
+        (_, grad_members), grads = measured.pop("value")
+        flat = np.asarray(ravel_pytree(grads)[0])
+        if reference is None:
+            reference = flat
+        measured["grad_rel_diff"] = float(np.max(np.abs(flat - reference)) / np.max(np.abs(reference)))
+        measured["failed"] = int(np.sum(grad_members.failed))
+        measured["grad_over_forward"] = measured["run_ms_median"] / forward["run_ms_median"]
+        row["adjoints"][adjoint_name] = measured
+    row["grad_over_forward"] = row["adjoints"]["recursive_checkpoint"]["grad_over_forward"]
+    return row
+
+
+def run(quick: bool = False) -> dict:
+    repeats = 2 if quick else 5
+    batch = 8 if quick else 32
+    adjoints = ("recursive_checkpoint", "backsolve") if quick else tuple(ADJOINTS)
+    cases = (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball))
+    return {name: _case(name, make, batch, repeats, adjoints) for name, make in cases}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args()
+    results = run(args.quick)
+    print(f"{'system':<13} {'what':<24} {'run ms':>9} {'spread':>8} {'compile s':>9} {'temp MiB':>9} {'x fwd':>6} {'grad diff':>9}")
+    for row in results.values():
+        forward = row["forward"]
+        print(f"{row['system']:<13} {'forward':<24} {forward['run_ms_median']:>9.1f} {forward['run_ms_spread']:>8.1f} "
+              f"{forward['compile_s']:>9.2f} {forward['temp_mib'] or float('nan'):>9.2f} {1.0:>6.2f} {'':>9}")
+        for name, item in row["adjoints"].items():
+            print(f"{'':<13} {'grad/' + name:<24} {item['run_ms_median']:>9.1f} {item['run_ms_spread']:>8.1f} "
+                  f"{item['compile_s']:>9.2f} {item['temp_mib'] or float('nan'):>9.2f} {item['grad_over_forward']:>6.2f} "
+                  f"{item['grad_rel_diff']:>9.1e}")
+        print(f"{'':<13} batch {row['batch']}, solver steps mean {row['solver_steps_mean']:.0f}, max {row['solver_steps_max']}")
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "gradients.json"), "w") as file:
+        json.dump(results, file, indent=2)
+
+
+if __name__ == "__main__":
+    main()
