@@ -219,7 +219,8 @@ def run_setup(name: str, quick: bool, smoke: bool) -> dict:
     else:
         rows["python-control input_output_response loop"] = _common.skipped("control")
 
-    fat = rows[next(iter(device_sets))]
+    # fatjax's number is its best device set (one device can win on a loaded machine).
+    fat = max((rows[label] for label in device_sets), key=lambda row: row["traj_per_s"])
     fastest_scipy = max((k for k in rows if k.startswith("scipy")), key=lambda k: rows[k]["traj_per_s"])
     out = {
         "system": name, "n": n, "t1": t1, "rtol": RTOL, "atol": ATOL, "n_points": N_POINTS,

@@ -76,7 +76,10 @@ def _gradient(quick: bool, smoke: bool) -> dict:
     if smoke:
         return {"grad_over_forward": None, "skipped": "not run in --smoke mode (python benchmarks/gradients.py --quick)"}
     results = script.run(quick)
-    return {"grad_over_forward": _find(results, "grad_over_forward"), "raw": results}
+    by_system = {name: row["grad_over_forward"] for name, row in results.items() if isinstance(row, dict) and "grad_over_forward" in row}
+    # The headline is the worst system's ratio (the goal must hold for each).
+    headline = max(by_system.values()) if by_system else _find(results, "grad_over_forward")
+    return {"grad_over_forward": headline, "by_system": by_system, "raw": results}
 
 
 def _find(tree, key):
@@ -174,7 +177,8 @@ def print_table(results: dict, out=sys.stdout) -> None:
                 print(f"  (table not printable: {error!r})")
         print("\n3. gradients")
         g = results["gradient"]
-        print(f"  grad_over_forward = {g.get('grad_over_forward')}" + (f" ({g['skipped']})" if "skipped" in g else ""))
+        print(f"  grad_over_forward (worst system) = {g.get('grad_over_forward')}" + (f" ({g['skipped']})" if "skipped" in g else "")
+              + (f"; by system {g['by_system']}" if g.get("by_system") else ""))
         print("\ngoals")
         for path, goal in results["goals"].items():
             value = goal["value"]
@@ -244,7 +248,7 @@ def main(argv=None) -> int:
         for name in ("montecarlo", "scaling", "gradient", "compile", "mpc", "flops"):
             _common.save(args.out, f"{name}.json", results[name])
         if not (args.quick or args.smoke):
-            results["plots"] = plots(results, args.out)
+            results["plots"] = [os.path.basename(path) for path in plots(results, args.out)]
         _common.save(args.out, "results.json", results)
     table = io.StringIO()
     print_table(results, table)

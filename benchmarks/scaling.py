@@ -51,8 +51,10 @@ def _montecarlo(name: str, n: int, chunk: int, repeats: int, devices) -> dict:
         return fatjax.montecarlo(system, controller, n=n, key=jax.random.key(0), t1=t1, chunk_size=min(n, chunk), quiet=True,
                                  devices=devices)
 
+    # Studies of more than 2048 members run once: every chunk after the first is steady
+    # state already, and the chunk (512) was compiled by the smaller studies before.
     first = study()
-    runs = [study() for _ in range(repeats)]
+    runs = [study() for _ in range(repeats)] if n <= 2048 else [first]
     seconds = [r.seconds for r in runs]
     median = float(np.median(seconds))
     steps = first.num_steps
@@ -76,7 +78,7 @@ def batch_size(quick: bool, smoke: bool) -> list[dict]:
     if smoke:
         jobs, repeats = [("unicycle", 8)], 1
     elif quick:
-        jobs, repeats = [("unicycle", n) for n in (1, 8, 64, 512, 2048)] + [("rolling-ball", n) for n in (1, 64, 512)], 2
+        jobs, repeats = [("unicycle", n) for n in (1, 8, 64, 512)] + [("rolling-ball", n) for n in (1, 64)], 2
     else:
         jobs = [("unicycle", n) for n in (1, 10, 100, 1000, 10_000, 100_000)] + [("rolling-ball", n) for n in (1, 10, 100, 1000, 10_000)]
         repeats = 3
@@ -84,12 +86,12 @@ def batch_size(quick: bool, smoke: bool) -> list[dict]:
     one = jax.local_devices()[:1]
     for name, n in jobs:
         # Big studies once: they take minutes, and their spread is small against that.
-        rows.append(_montecarlo(name, n, 512, repeats if n <= 2048 else 1, one))
+        rows.append(_montecarlo(name, n, 512, repeats, one))
     if len(jax.local_devices()) > 1:
         # The same studies split over every device (one per core): where the 2 cores help.
         for name, n in jobs:
             if smoke or 512 <= n <= 10_000:
-                rows.append(_montecarlo(name, n, 512, repeats if n <= 2048 else 1, jax.local_devices()))
+                rows.append(_montecarlo(name, n, 512, repeats, jax.local_devices()))
     return rows
 
 
@@ -118,7 +120,7 @@ def basis_order(quick: bool, smoke: bool) -> list[dict]:
 def state_dimension(quick: bool, smoke: bool) -> list[dict] | dict:
     if not hasattr(fatjax, "ChainedForm"):
         return {"skipped": "fatjax.ChainedForm not available in this version"}
-    dims = (3,) if smoke else (3, 4, 5, 6, 8, 10) if quick else range(3, 11)
+    dims = (3,) if smoke else (3, 6, 10) if quick else range(3, 11)
     batch, repeats = (8, 1) if smoke else (64, 3)
     rows = []
     for n in dims:
