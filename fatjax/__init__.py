@@ -24,7 +24,7 @@ from .samplers import (
     register_default_box,
 )
 from .compare import Summary, compare, state_error, summarize
-from .simulate import Rollout, closed_loop, default_solver, result_name, simulate
+from .simulate import Rollout, closed_loop, default_solver, result_name, simulate, simulate_batch
 from .systems import (
     AbstractSystem,
     BrockettIntegrator,

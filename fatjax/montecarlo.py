@@ -43,7 +43,7 @@ from tqdm.auto import tqdm
 from ._checks import check_int, check_positive
 from .controller import AbstractController
 from .samplers import AbstractPerturbation, AbstractSampler, Box
-from .simulate import default_solver, result_name, simulate
+from .simulate import default_solver, result_name, simulate, simulate_batch
 from .systems import AbstractSystem
 
 __all__ = ["MEMBER_FIELDS", "MonteCarloResult", "montecarlo"]
@@ -74,27 +74,25 @@ class _Problem(eqx.Module):
     rtol: float = eqx.field(static=True)
     atol: float = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
+    lockstep: bool = eqx.field(static=True)
 
 
-def _member(problem: _Problem, key, index):
-    """One member: draw, simulate, and reduce its trajectory to the kept numbers."""
+def _draw(problem: _Problem, key, index):
+    """Member `index`'s initial state and (perturbed) plant, from its own key."""
     x_key, plant_key = jax.random.split(jax.random.fold_in(key, index))
     x0 = problem.sampler(x_key, index)
     system = problem.system
     for number, perturbation in enumerate(problem.perturbations):
         system = perturbation(jax.random.fold_in(plant_key, number), system)
-    rollout = simulate(
-        system,
-        problem.controller,
-        x0,
-        problem.t1,
-        ts=problem.ts,
-        solver=problem.solver,
-        rtol=problem.rtol,
-        atol=problem.atol,
-        dt0=problem.dt0,
-        max_steps=problem.max_steps,
-    )
+    return x0, system
+
+
+def _solver_options(problem: _Problem) -> dict:
+    return dict(ts=problem.ts, solver=problem.solver, rtol=problem.rtol, atol=problem.atol, dt0=problem.dt0, max_steps=problem.max_steps)
+
+
+def _reduce(problem: _Problem, x0, rollout):
+    """One member's trajectory reduced to the kept numbers, and where it is within `tol`."""
     xs = rollout.xs
     peak_input = jnp.max(jnp.abs(rollout.us))
     peak_dhat = functools.reduce(
@@ -117,10 +115,30 @@ def _member(problem: _Problem, key, index):
     return member, inside & ok
 
 
+def _member(problem: _Problem, key, index):
+    """One member on its own: draw, simulate, reduce."""
+    x0, system = _draw(problem, key, index)
+    return _reduce(problem, x0, simulate(system, problem.controller, x0, problem.t1, **_solver_options(problem)))
+
+
+def _members(problem: _Problem, key, indices):
+    """The members `indices`, each solved on its own (`vmap`), or all in lockstep.
+
+    A lockstep batch shares one result code, so when it fails the members are solved
+    again one by one: each failure is then its own, as without lockstep."""
+    one_by_one = lambda: jax.vmap(_member, in_axes=(None, None, 0))(problem, key, indices)
+    if not problem.lockstep:
+        return one_by_one()
+    x0s, systems = eqx.filter_vmap(_draw, in_axes=(None, None, 0), out_axes=eqx.if_array(0))(problem, key, indices)
+    rollouts = simulate_batch(systems, problem.controller, x0s, problem.t1, batch_system=True, **_solver_options(problem))
+    together = jax.vmap(_reduce, in_axes=(None, 0, 0))(problem, x0s, rollouts)
+    return jax.lax.cond(jnp.all(rollouts.result == 0), lambda: together, one_by_one)
+
+
 def _chunk(problem: _Problem, key, indices, valid):
     """One device's share of a chunk: per-member records and the count, per save time, of
     successful members within `tol` (summed over the devices)."""
-    members, inside = jax.vmap(_member, in_axes=(None, None, 0))(problem, key, indices)
+    members, inside = _members(problem, key, indices)
     counts = jnp.sum(inside & valid[:, None], axis=0)
     return members, jax.lax.psum(counts, _AXIS)
 
@@ -435,6 +453,7 @@ def montecarlo(
     retry_solver: diffrax.AbstractSolver | None = None,
     retry_max_steps: int | None = None,
     devices=None,
+    lockstep: bool = False,
     quiet: bool = False,
 ) -> MonteCarloResult:
     """Simulate the closed loop of `system` under `controller` for `n` members.
@@ -454,6 +473,10 @@ def montecarlo(
       the failed members only (e.g. `diffrax.Kvaerno5()`, more steps).
     - `out=DIR` writes every finished chunk to `DIR` and resumes a study found there;
       a different configuration in `DIR` raises `ValueError`.
+    - `lockstep=True` solves each device's share of a chunk as one ODE with one step
+      size (`simulate_batch`): on a CPU about 2-3x the throughput, at the price that a
+      member's numbers depend, within the tolerance, on its chunk-mates (so on the chunk
+      size and device count); without it they are bitwise independent of both.
     - `quiet=True` hides the progress bar (stderr).
     """
     if not isinstance(system, AbstractSystem):
@@ -514,6 +537,7 @@ def montecarlo(
         rtol=float(rtol),
         atol=float(atol),
         max_steps=max_steps,
+        lockstep=lockstep,
     )
     retrying = retry_solver is not None or retry_max_steps is not None
     retry_problem = dataclasses.replace(
@@ -530,6 +554,7 @@ def montecarlo(
         "rtol": float(rtol),
         "atol": float(atol),
         "max_steps": max_steps,
+        "lockstep": lockstep,
         "dtype": str(np.dtype(dtype)),
         "solver": type(solver).__name__,
         "retry": {"solver": type(retry_problem.solver).__name__, "max_steps": retry_problem.max_steps} if retrying else None,

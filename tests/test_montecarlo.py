@@ -110,6 +110,20 @@ def test_failed_members_are_counted_apart_and_retried(setup, reference):
     np.testing.assert_array_equal(retried.within_tol_count, reference.within_tol_count)
 
 
+def test_lockstep_study_agrees_within_tolerance_and_falls_back_on_failure(setup, reference):
+    fast = study(setup, lockstep=True)
+    assert fast.n_failed == 0 and fast.config_hash != reference.config_hash
+    np.testing.assert_allclose(fast.final_state, reference.final_state, atol=1e-5)
+    np.testing.assert_array_equal(fast.x0, reference.x0)
+    assert abs(fast.converged_fraction - reference.converged_fraction) <= 1 / N
+    # A lockstep chunk that fails is solved again member by member: the same members fail.
+    limit = int(np.median(reference.num_steps))
+    limited = study(setup, max_steps=limit, lockstep=True)
+    np.testing.assert_array_equal(limited.failed_indices, np.flatnonzero(reference.num_steps > limit))
+    for name in MEMBER_FIELDS:
+        np.testing.assert_array_equal(getattr(limited, name), getattr(study(setup, max_steps=limit), name), err_msg=name)
+
+
 def test_out_dir_round_trip_and_config_mismatch(setup, reference, tmp_path):
     first = study(setup, out=tmp_path)
     assert_same_study(first, reference)

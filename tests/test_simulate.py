@@ -171,3 +171,33 @@ def test_jit_of_simulate_under_user_jit():
     setup = fatjax.paper.unicycle(order=1, t1=1.0)
     final = eqx.filter_jit(lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1).final_state)
     np.testing.assert_allclose(final(setup.x0), fatjax.simulate(*setup).final_state, atol=1e-10)
+
+
+def test_lockstep_batch_is_as_accurate_as_one_by_one():
+    """`simulate_batch` shares one step size but controls every member's own error: each
+    member is as close to a tight reference as its own solve is."""
+    setup = fatjax.paper.rolling_ball(order=2, t1=4.0)
+    x0s = jax.random.uniform(jax.random.key(3), (16, 5), minval=-1.0, maxval=1.0) * jnp.array([1.0, 1.0, 3.0, 3.0, 3.0])
+    one = lambda x0, **kw: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, n_points=41, **kw)
+    exact = jax.vmap(lambda x0: one(x0, rtol=1e-11, atol=1e-12, max_steps=400_000))(x0s)
+    alone = jax.vmap(one)(x0s)
+    batch = fatjax.simulate_batch(setup.system, setup.controller, x0s, setup.t1, n_points=41)
+    assert batch.xs.shape == alone.xs.shape == (16, 41, 5) and batch.us.shape == (16, 41, 3)
+    assert batch.result.shape == (16,) and np.all(batch.result == 0)
+    error_alone = np.max(np.abs(alone.xs - exact.xs), axis=(1, 2))
+    error_batch = np.max(np.abs(batch.xs - exact.xs), axis=(1, 2))
+    assert np.all(error_batch <= 2 * error_alone + 1e-7), (error_batch, error_alone)
+    np.testing.assert_allclose(batch.us, exact.us, rtol=1e-4, atol=1e-6)
+
+
+def test_lockstep_batch_of_plants():
+    radii = jnp.array([0.5, 1.0, 1.5, 2.0])
+    x0s = jnp.tile(jnp.array([1.0, 1.0, 0.5, 0.5, 0.5]), (4, 1))
+    controller = fatjax.paper.rolling_ball().controller
+    balls = jax.vmap(fatjax.RollingBall)(radii)
+    batch = fatjax.simulate_batch(balls, controller, x0s, 2.0, batch_system=True, n_points=11)
+    for i, radius in enumerate(radii):
+        alone = fatjax.simulate(fatjax.RollingBall(radius), controller, x0s[i], 2.0, n_points=11)
+        np.testing.assert_allclose(batch.xs[i], alone.xs, atol=1e-5)
+    with pytest.raises(ValueError, match="x0s must have shape \\(batch, 5\\)"):
+        fatjax.simulate_batch(fatjax.RollingBall(), controller, jnp.ones(5), 1.0)

@@ -31,6 +31,7 @@ def add_parser(subparsers):
     parser.add_argument("--tol", type=positive_float, default=1e-2, help="converged means max_j |x_j(t1)| < tol (default %(default)s)")
     parser.add_argument("--n-points", type=positive_int, default=101, help="save times over [0, t1] for settling time and peaks (default %(default)s)")
     parser.add_argument("--max-steps", type=positive_int, default=20_000, help="solver steps per member before it counts as failed (default %(default)s)")
+    parser.add_argument("--lockstep", action="store_true", help="solve each chunk as one ODE with one step size: ~2-3x faster, numbers then depend on the chunk within the tolerance")
     parser.add_argument("--retry", action="store_true", help="re-run failed members with Kvaerno5 and 10x --max-steps")
     parser.add_argument(
         "--sampler",
@@ -135,6 +136,7 @@ def run(args):
         max_steps=args.max_steps,
         retry_solver=diffrax.Kvaerno5() if args.retry else None,
         retry_max_steps=10 * args.max_steps if args.retry else None,
+        lockstep=args.lockstep,
         quiet=args.json,
     )
     info = {"system": args.system, "sampler": args.sampler, "seed": args.seed, "order": args.order, "basis": args.basis, "delta": args.delta}
