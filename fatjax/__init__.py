@@ -21,7 +21,6 @@ from .samplers import (
     RandomSinusoid,
     ScaleParameter,
     default_box,
-    register_default_box,
 )
 from .compare import Summary, compare, state_error, summarize
 from .simulate import Rollout, closed_loop, default_solver, result_name, simulate, simulate_batch

@@ -35,7 +35,6 @@ __all__ = [
     "RandomSinusoid",
     "ScaleParameter",
     "default_box",
-    "register_default_box",
 ]
 
 
@@ -43,32 +42,11 @@ def _as_float(value) -> Array:
     return jnp.asarray(value, dtype=jnp.result_type(float))
 
 
-# The boxes the paper's initial conditions sit at the corners of (Figs. 2 and 4).
-_DEFAULT_BOXES: dict[type, tuple[tuple[float, ...], tuple[float, ...]]] = {
-    Unicycle: ((-5.0, -5.0, -np.pi), (5.0, 5.0, np.pi)),
-    RollingBall: ((-1.0, -1.0, -np.pi, -np.pi, -np.pi), (1.0, 1.0, np.pi, np.pi, np.pi)),
-}
-
-
-def register_default_box(system_type: type, low, high) -> None:
-    """Give a plant class the box `Box.default` (and the CLI) samples from."""
-    if not (isinstance(system_type, type) and issubclass(system_type, AbstractSystem)):
-        raise TypeError(f"system_type must be a subclass of fatjax.AbstractSystem, got {system_type!r}")
-    low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
-    _check_box(low, high)
-    _DEFAULT_BOXES[system_type] = (tuple(low.tolist()), tuple(high.tolist()))
-
-
 def default_box(system: AbstractSystem) -> tuple[np.ndarray, np.ndarray]:
-    """`(low, high)` of the default initial-state box for `system` (found along its class's MRO)."""
-    for cls in type(system).__mro__:
-        if cls in _DEFAULT_BOXES:
-            low, high = _DEFAULT_BOXES[cls]
-            return np.asarray(low), np.asarray(high)
-    raise ValueError(
-        f"no default box for {type(system).__name__}: pass fatjax.Box(low, high) as the sampler, "
-        "or register one with fatjax.register_default_box"
-    )
+    """`(low, high)` of the plant's default initial-state box (its `default_box()`)."""
+    low, high = (np.asarray(bound, dtype=float) for bound in system.default_box())
+    _check_box(low, high)
+    return low, high
 
 
 def _check_box(low, high) -> None:

@@ -18,6 +18,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._checks import check_positive
@@ -80,6 +81,12 @@ class AbstractSystem(eqx.Module):
     ) -> Float[Array, "m m"]:
         """`P(x) = G G*`: the rank-n projection the restructured plant (4) moves along."""
         return self.input_matrix(x) @ self.pseudoinverse(x, weight)
+
+    def default_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """`(low, high)`: where studies sample initial states unless told otherwise."""
+        raise ValueError(
+            f"no default box for {type(self).__name__}: pass fatjax.Box(low, high) as the sampler"
+        )
 
     def xi(self, t, x: Float[Array, " m"]) -> Float[Array, " m"]:
         """The disturbance `xi(t, x)` of eq. (1); zero when none was given."""
@@ -169,6 +176,10 @@ class Unicycle(AbstractSystem):
     state_units: tuple[str, ...] = eqx.field(static=True, default=("m", "m", "rad"))
     input_units: tuple[str, ...] = eqx.field(static=True, default=("m/s", "rad/s"))
 
+    def default_box(self):
+        """`|x|, |y| <= 5 m`, `|theta| <= pi`: Fig. 2's start `(5, 5, pi)` is a corner."""
+        return (-5.0, -5.0, -np.pi), (5.0, 5.0, np.pi)
+
     def input_matrix(self, x):
         c, s = jnp.cos(x[2]), jnp.sin(x[2])
         zero, one = jnp.zeros_like(c), jnp.ones_like(c)
@@ -207,6 +218,10 @@ class RollingBall(AbstractSystem):
         check_positive("radius", radius)
         self.radius = jnp.asarray(radius, dtype=jnp.result_type(float))
         self.disturbance = disturbance
+
+    def default_box(self):
+        """`|u_b|, |v_b| <= 1 m`, angles within `pi`: Fig. 4's start `(1, 1, pi, pi, pi)` is a corner."""
+        return (-1.0, -1.0, -np.pi, -np.pi, -np.pi), (1.0, 1.0, np.pi, np.pi, np.pi)
 
     def input_matrix(self, x):
         R = self.radius

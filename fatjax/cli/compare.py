@@ -23,8 +23,8 @@ def add_parser(subparsers):
 
 
 def initial_states(system, n: int, seed: int) -> np.ndarray:
-    """`n` states uniform on the plant's default box (its own `default_box()` if it has one)."""
-    low, high = system.default_box() if hasattr(system, "default_box") else samplers.default_box(system)
+    """`n` states uniform on the plant's default box."""
+    low, high = samplers.default_box(system)
     return np.random.default_rng(seed).uniform(low, high, size=(n, system.state_dim))
 
 
