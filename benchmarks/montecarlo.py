@@ -95,21 +95,27 @@ def run(quick: bool = False) -> dict:
     jax_field, numpy_field = _plain_closed_loop()
     rows: dict[str, dict] = {}
 
-    def fatjax_study(devices, seed):
+    def fatjax_study(devices, lockstep):
         return fatjax.montecarlo(
-            setup.system, setup.controller, None, n, key=jax.random.key(seed), t1=t1, chunk_size=chunk,
-            n_points=n_points, rtol=rtol, atol=atol, devices=devices, quiet=True,
+            setup.system, setup.controller, None, n, key=jax.random.key(0), t1=t1, chunk_size=chunk,
+            n_points=n_points, rtol=rtol, atol=atol, devices=devices, lockstep=lockstep, quiet=True,
         )
 
-    device_sets = {"fatjax, 1 device": jax.local_devices()[:1]}
+    device_sets = {"1 device": jax.local_devices()[:1]}
     if len(jax.local_devices()) > 1:
-        device_sets[f"fatjax, {len(jax.local_devices())} devices"] = jax.local_devices()
+        device_sets[f"{len(jax.local_devices())} devices"] = jax.local_devices()
     reference = None
-    for name, devices in device_sets.items():
-        first = fatjax_study(devices, 0)
-        reference = first if reference is None else reference
-        times = [fatjax_study(devices, 0).seconds for _ in range(repeats)]
-        rows[name] = dict(members=n, first_call_s=first.seconds, compile_s=first.compile_seconds, run_s=times)
+    for lockstep in (False, True):
+        for devices_name, devices in device_sets.items():
+            name = f"fatjax{' lockstep' if lockstep else ''}, {devices_name}"
+            first = fatjax_study(devices, lockstep)
+            if reference is None:
+                reference = first
+            elif lockstep:
+                # Lockstep members share step sizes: agreement to the tolerance, not the last digit.
+                np.testing.assert_allclose(first.final_state, reference.final_state, atol=1e-4, err_msg=name)
+            times = [fatjax_study(devices, lockstep).seconds for _ in range(repeats)]
+            rows[name] = dict(members=n, first_call_s=first.seconds, compile_s=first.compile_seconds, run_s=times)
     x0s = reference.x0
 
     @jax.jit

@@ -122,17 +122,12 @@ def _member(problem: _Problem, key, index):
 
 
 def _members(problem: _Problem, key, indices):
-    """The members `indices`, each solved on its own (`vmap`), or all in lockstep.
-
-    A lockstep batch shares one result code, so when it fails the members are solved
-    again one by one: each failure is then its own, as without lockstep."""
-    one_by_one = lambda: jax.vmap(_member, in_axes=(None, None, 0))(problem, key, indices)
+    """The members `indices`, each solved on its own (`vmap`), or all in lockstep."""
     if not problem.lockstep:
-        return one_by_one()
+        return jax.vmap(_member, in_axes=(None, None, 0))(problem, key, indices)
     x0s, systems = eqx.filter_vmap(_draw, in_axes=(None, None, 0), out_axes=eqx.if_array(0))(problem, key, indices)
     rollouts = simulate_batch(systems, problem.controller, x0s, problem.t1, batch_system=True, **_solver_options(problem))
-    together = jax.vmap(_reduce, in_axes=(None, 0, 0))(problem, x0s, rollouts)
-    return jax.lax.cond(jnp.all(rollouts.result == 0), lambda: together, one_by_one)
+    return jax.vmap(_reduce, in_axes=(None, 0, 0))(problem, x0s, rollouts)
 
 
 def _chunk(problem: _Problem, key, indices, valid):
@@ -405,8 +400,20 @@ def _run_stage(stage, problem, key, todo, records, store, chunk, mesh, quiet):
     index_dtype = jnp.result_type(int)
     with tqdm(total=int(sum(v.sum() for _, v in mine)), desc=f"montecarlo {stage}", unit="member", file=sys.stderr, disable=quiet, dynamic_ncols=True) as bar:
 
+        def launch(program, arrays, indices, valid):
+            return program(arrays, key, jax.device_put(indices.astype(index_dtype), batched), jax.device_put(valid, batched))
+
         def finish(pending):
+            nonlocal compile_seconds
             (members, counts), indices, valid = pending
+            if problem.lockstep and np.any(np.asarray(members["result"])[valid] != 0):
+                # A lockstep batch shares one result code: solve a failed chunk's members
+                # again one by one, so that each failure is its own, as without lockstep.
+                # (Compiled only when a chunk first fails.)
+                alone = dataclasses.replace(problem, lockstep=False)
+                one_by_one, seconds = _compiled(alone, key, chunk, mesh)
+                compile_seconds += seconds
+                members, counts = launch(one_by_one, jax.device_put(eqx.filter(alone, eqx.is_array), replicated), indices, valid)
             arrays = {name: np.asarray(value)[valid] for name, value in members.items()}
             arrays |= {"indices": indices[valid], "within_tol_count": np.asarray(counts)}
             records.put(arrays)
@@ -418,7 +425,7 @@ def _run_stage(stage, problem, key, todo, records, store, chunk, mesh, quiet):
         for indices, valid in mine:
             # Dispatch the next chunk before fetching the last, so the host's work
             # (copies, file writes) overlaps the device's.
-            launched = compiled(dynamic, key, jax.device_put(indices.astype(index_dtype), batched), jax.device_put(valid, batched))
+            launched = launch(compiled, dynamic, indices, valid)
             if pending is not None:
                 finish(pending)
             pending = (launched, indices, valid)
