@@ -7,6 +7,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 
+import jax
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
@@ -107,3 +108,31 @@ def test_animation_is_a_gif_with_frames(rollouts, name, tmp_path):
 def test_import_fatjax_does_not_import_matplotlib():
     code = "import sys, fatjax; assert 'matplotlib' not in sys.modules, sorted(m for m in sys.modules if 'matplotlib' in m)"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.fixture(scope="module")
+def study():
+    """A small region-of-attraction grid, long enough for some members to settle (t ~ 6 s)."""
+    setup = fatjax.paper.unicycle(t1=8.0)
+    grid = fatjax.Grid(np.array([0.0, 0.0, np.pi]), (-2.0, -2.0), (2.0, 2.0), shape=(4, 4))
+    return fatjax.montecarlo(setup.system, setup.controller, grid, key=jax.random.key(0), t1=setup.t1, chunk_size=16, quiet=True)
+
+
+@pytest.mark.parametrize(
+    "draw",
+    [lambda s: plot.region_of_attraction(s, shape=(4, 4)), plot.region_of_attraction, plot.final_histogram,
+     plot.convergence, plot.settling_times],
+    ids=["roa-map", "roa-scatter", "final-histogram", "convergence", "settling-times"],
+)
+def test_montecarlo_plots_render(study, draw, tmp_path):
+    render(draw(study).figure, tmp_path / "study.png")
+
+
+def test_study_overview_renders(study, tmp_path):
+    render(plot.study_overview(study, shape=(4, 4)), tmp_path / "overview.png")
+
+
+def test_tuning_plots_render(tmp_path):
+    render(plot.loss_curve([100.0, 40.0, 45.0, 12.0, 9.0]).figure, tmp_path / "loss.png")
+    errors = {"paper": np.geomspace(0.05, 3.0, 32), "tuned": np.append(np.geomspace(1e-3, 0.5, 31), np.inf)}
+    render(plot.final_errors(errors, tol=0.05).figure, tmp_path / "errors.png")
