@@ -55,12 +55,43 @@ class Polynomial(AbstractBasis):
         return jnp.cumprod(jnp.concatenate([jnp.ones(1, x.dtype), jnp.full(self.order, t)]))
 
 
+def _window(value) -> Array:
+    check_positive("window", value)
+    return _as_float(value)
+
+
 def _window_coordinate(t, window, dtype) -> Array:
     """Map `t` in `[0, window]` to `s` in `[-1, 1]`, held at 1 after the window ends."""
     return jnp.clip(2 * jnp.asarray(t, dtype) / window - 1, -1, 1)
 
 
-class Legendre(AbstractBasis):
+class _WindowPolynomial(AbstractBasis):
+    """Polynomials of degree 0..order in `s = 2 t / window - 1`, built by a three-term
+    recurrence; after the window, `s` is held at 1."""
+
+    order: eqx.AbstractVar[int]
+    window: eqx.AbstractVar[Float[Array, ""]]
+
+    def __check_init__(self):
+        check_int("order", self.order, minimum=0)
+
+    @property
+    def size(self):
+        return self.order + 1
+
+    @abc.abstractmethod
+    def _next(self, k: int, s, current, previous):
+        """The polynomial of degree `k + 1` from those of degrees `k` and `k - 1`."""
+
+    def __call__(self, t, x):
+        s = _window_coordinate(t, self.window, x.dtype)
+        values = [jnp.ones_like(s), s]
+        for k in range(1, self.order):
+            values.append(self._next(k, s, values[k], values[k - 1]))
+        return jnp.stack(values[: self.size])
+
+
+class Legendre(_WindowPolynomial):
     """Legendre polynomials `P_i(s)`, `s = 2 t / window - 1`, i = 0..order.
 
     Orthogonal on the window, so the adaptation sees well-separated directions where
@@ -68,48 +99,20 @@ class Legendre(AbstractBasis):
     """
 
     order: int = eqx.field(static=True)
-    window: Float[Array, ""]
+    window: Float[Array, ""] = eqx.field(default=10.0, converter=_window)
 
-    def __init__(self, order: int, window=10.0):
-        check_int("order", order, minimum=0)
-        check_positive("window", window)
-        self.order = order
-        self.window = _as_float(window)
-
-    @property
-    def size(self):
-        return self.order + 1
-
-    def __call__(self, t, x):
-        s = _window_coordinate(t, self.window, x.dtype)
-        values = [jnp.ones_like(s), s]
-        for k in range(1, self.order):
-            values.append(((2 * k + 1) * s * values[k] - k * values[k - 1]) / (k + 1))
-        return jnp.stack(values[: self.size])
+    def _next(self, k, s, current, previous):
+        return ((2 * k + 1) * s * current - k * previous) / (k + 1)
 
 
-class Chebyshev(AbstractBasis):
+class Chebyshev(_WindowPolynomial):
     """Chebyshev polynomials `T_i(s)`, `s = 2 t / window - 1`, i = 0..order; bounded by 1."""
 
     order: int = eqx.field(static=True)
-    window: Float[Array, ""]
+    window: Float[Array, ""] = eqx.field(default=10.0, converter=_window)
 
-    def __init__(self, order: int, window=10.0):
-        check_int("order", order, minimum=0)
-        check_positive("window", window)
-        self.order = order
-        self.window = _as_float(window)
-
-    @property
-    def size(self):
-        return self.order + 1
-
-    def __call__(self, t, x):
-        s = _window_coordinate(t, self.window, x.dtype)
-        values = [jnp.ones_like(s), s]
-        for k in range(1, self.order):
-            values.append(2 * s * values[k] - values[k - 1])
-        return jnp.stack(values[: self.size])
+    def _next(self, k, s, current, previous):
+        return 2 * s * current - previous
 
 
 class Fourier(AbstractBasis):

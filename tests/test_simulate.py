@@ -9,21 +9,7 @@ import pytest
 
 import fatjax
 
-
-class CountingBasis(fatjax.AbstractBasis):
-    """Legendre polynomials that count how often they are traced: Python code runs only
-    while tracing, and the basis is evaluated only inside the compiled solve."""
-
-    inner: fatjax.Legendre
-    traces = [0]
-
-    @property
-    def size(self):
-        return self.inner.size
-
-    def __call__(self, t, x):
-        CountingBasis.traces[0] += 1
-        return self.inner(t, x)
+from .tracing import CountingBasis
 
 
 def test_new_values_do_not_retrace():

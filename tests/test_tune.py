@@ -16,22 +16,9 @@ from fatjax import tune as tuning
 from fatjax.cli import main
 from fatjax.loss import Cost, Objective
 
+from .tracing import CountingBasis
+
 NAMES = ("a", "b", "rate", "gamma", "delta", "width", "weight", "dhat0")
-
-
-class CountingBasis(fatjax.AbstractBasis):
-    """`t^i`, counting how often it is traced (Python runs only while tracing)."""
-
-    inner: fatjax.Polynomial
-    traces = [0]
-
-    @property
-    def size(self):
-        return self.inner.size
-
-    def __call__(self, t, x):
-        CountingBasis.traces[0] += 1
-        return self.inner(t, x)
 
 
 def _smooth_setup():
