@@ -521,7 +521,8 @@ def montecarlo(
     devices = list(jax.local_devices() if devices is None else devices)
     if not devices:
         raise ValueError("devices must name at least one device")
-    chunk = _chunk_length(chunk_size, len(devices))
+    # A study smaller than a chunk runs in one chunk of its own size, not padded to chunk_size.
+    chunk = _chunk_length(min(chunk_size, n), len(devices))
     mesh = Mesh(np.asarray(devices), (_AXIS,))
     if jax.process_count() > 1 and out is None:
         raise ValueError("a multi-process (jax.distributed) study needs out=DIR on a folder every process shares")

@@ -24,6 +24,7 @@ structure with `load_params`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -213,6 +214,14 @@ def _batch_cost(objective, controller, x0s, biases):
     return objective(controller, x0s, biases)
 
 
+@functools.lru_cache(maxsize=64)
+def _optimizer(optimizer, learning_rate: float, clip: float | None) -> optax.GradientTransformation:
+    """The optimiser a run steps with. Cached: it is a static argument of the compiled
+    step, so an equal request must give the same object or every `tune` call recompiles."""
+    optimizer = optax.adam(learning_rate) if optimizer is None else optimizer
+    return optimizer if clip is None else optax.chain(optax.clip_by_global_norm(clip), optimizer)
+
+
 @eqx.filter_jit
 def _step(theta, opt_state, start, controller, objective, optimizer, x0s, biases):
     """One optimiser step: `value_and_grad` of the batch loss, then the optax update.
@@ -298,12 +307,9 @@ def tune(
     check_nonnegative("min_delta", min_delta)
     if patience is not None:
         check_int("patience", patience, minimum=1)
-    if optimizer is None:
-        optimizer = optax.adam(learning_rate)
-    elif not isinstance(optimizer, optax.GradientTransformation):
+    if optimizer is not None and not isinstance(optimizer, optax.GradientTransformation):
         raise TypeError(f"optimizer must be an optax.GradientTransformation, got {optimizer!r}")
-    if clip is not None:
-        optimizer = optax.chain(optax.clip_by_global_norm(clip), optimizer)
+    optimizer = _optimizer(optimizer, float(learning_rate), None if clip is None else float(clip))
     if resume and checkpoint is None:
         raise ValueError("resume=True needs a checkpoint file")
     controller = smooth(controller)

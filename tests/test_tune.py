@@ -164,6 +164,13 @@ def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
     tuned = tuning.load_params(checkpoint, controller, system)
     np.testing.assert_allclose(tuned.gain.a, again.values["a"])
     np.testing.assert_allclose(tuned.gamma, again.values["gamma"])
+    # The default optimiser (Adam, clipped) is built once per setting: a second call with
+    # the same settings compiles nothing.
+    batch = sampler(jax.random.PRNGKey(1))
+    tuning.tune(objective, controller, "a,b,gamma", batch, steps=2, learning_rate=0.01, progress=False)
+    traced = CountingBasis.traces[0]
+    tuning.tune(objective, controller, "a,b,gamma", batch, steps=2, learning_rate=0.01, progress=False)
+    assert CountingBasis.traces[0] == traced
 
 
 def test_evaluate_counts_failures_as_not_converged():
