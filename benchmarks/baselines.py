@@ -178,18 +178,20 @@ def run_setup(name: str, quick: bool, smoke: bool) -> dict:
         n, subset, repeats = (512 if ball else 4096), (8 if ball else 24), 3
     rows: dict[str, dict] = {}
 
-    def study(devices):
+    def study(devices, lockstep):
         return fatjax.montecarlo(system, controller, None, n, key=jax.random.key(0), t1=t1, chunk_size=min(n, 512),
-                                 n_points=N_POINTS, rtol=RTOL, atol=ATOL, devices=devices, quiet=True)
+                                 n_points=N_POINTS, rtol=RTOL, atol=ATOL, devices=devices, lockstep=lockstep, quiet=True)
 
-    device_sets = {f"fatjax ({len(jax.local_devices())} devices)": jax.local_devices()}
+    device_sets = {f"{len(jax.local_devices())} devices": jax.local_devices()}
     if len(jax.local_devices()) > 1 and not smoke:
-        device_sets["fatjax (1 device)"] = jax.local_devices()[:1]
+        device_sets["1 device"] = jax.local_devices()[:1]
+    variants = {f"fatjax{' lockstep' if lockstep else ''} ({where})": (devices, lockstep)
+                for lockstep in (False, True) for where, devices in device_sets.items()}
     reference = None
-    for label, devices in device_sets.items():
-        first = study(devices)
+    for label, (devices, lockstep) in variants.items():
+        first = study(devices, lockstep)
         reference = first if reference is None else reference
-        times = [study(devices).seconds for _ in range(repeats)]
+        times = [study(devices, lockstep).seconds for _ in range(repeats)]
         rows[label] = {"members": n, "first_call_s": first.seconds, "compile_s": first.compile_seconds, "run_s": times,
                        "run_s_median": statistics.median(times)}
     x0s, finals = reference.x0, reference.final_state
@@ -219,8 +221,8 @@ def run_setup(name: str, quick: bool, smoke: bool) -> dict:
     else:
         rows["python-control input_output_response loop"] = _common.skipped("control")
 
-    # fatjax's number is its best device set (one device can win on a loaded machine).
-    fat = max((rows[label] for label in device_sets), key=lambda row: row["traj_per_s"])
+    # fatjax's number is its best variant (one device can win on a loaded machine).
+    fat = max((rows[label] for label in variants), key=lambda row: row["traj_per_s"])
     fastest_scipy = max((k for k in rows if k.startswith("scipy")), key=lambda k: rows[k]["traj_per_s"])
     out = {
         "system": name, "n": n, "t1": t1, "rtol": RTOL, "atol": ATOL, "n_points": N_POINTS,
