@@ -63,7 +63,6 @@ def counts(system, controller, x0) -> dict:
     solver = diffrax.Tsit5()
     t0, h = jnp.asarray(1.0), jnp.asarray(1e-3)
     state = solver.init(term, t0, t0 + h, y0, None)
-    pid = diffrax.PIDController(rtol=1e-6, atol=1e-8)
 
     def step(y):
         y1, error, dense, _, _ = solver.step(term, t0, t0 + h, y, None, state, False)

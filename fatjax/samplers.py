@@ -22,7 +22,7 @@ from jaxtyping import Array, Float
 
 from ._checks import check_finite, check_int, check_nonnegative, concrete
 from .disturbances import ConstantBias, Sinusoid, Sum
-from .systems import AbstractSystem, RollingBall, Unicycle
+from .systems import AbstractSystem
 
 __all__ = [
     "AbstractPerturbation",
