@@ -96,7 +96,8 @@ def _reduce(problem: _Problem, x0, rollout):
     xs = rollout.xs
     peak_input = jnp.max(jnp.abs(rollout.us))
     peak_dhat = functools.reduce(
-        jnp.maximum, [jnp.max(jnp.abs(leaf)) for leaf in jax.tree_util.tree_leaves(rollout.dhat)], jnp.zeros((), xs.dtype)
+        # Stateless controllers (the baselines) carry an empty state: nothing to take a peak of.
+        jnp.maximum, [jnp.max(jnp.abs(leaf)) for leaf in jax.tree_util.tree_leaves(rollout.dhat) if leaf.size], jnp.zeros((), xs.dtype)
     )
     ok = (rollout.result == 0) & jnp.all(jnp.isfinite(xs)) & jnp.isfinite(peak_input)
     inside = jnp.max(jnp.abs(xs), axis=-1) < problem.tol
