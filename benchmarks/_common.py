@@ -3,6 +3,7 @@ the machine's description, and writing results. Not part of the fatjax package."
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -110,3 +111,16 @@ def child(code: str, env: dict | None = None, timeout: float = 1800) -> dict:
     if done.returncode != 0:
         return {"error": done.stderr.strip().splitlines()[-1] if done.stderr.strip() else f"exit {done.returncode}"}
     return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def script_main(doc: str, run, print_table, filename: str) -> None:
+    """The command line every part shares: `[--quick] [--smoke] [--out DIR]`, a table on
+    stdout, the results as JSON in `DIR/filename`."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--smoke", action="store_true")
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args()
+    results = run(args.quick, args.smoke)
+    print_table(results)
+    save(args.out, filename, results)

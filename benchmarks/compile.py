@@ -13,7 +13,6 @@ that its compiled chunk is not already cached.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -159,14 +158,7 @@ def print_table(results: dict) -> None:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--smoke", action="store_true")
-    parser.add_argument("--out", default="benchmarks/results")
-    args = parser.parse_args()
-    results = run(args.quick, args.smoke)
-    print_table(results)
-    _common.save(args.out, "compile.json", results)
+    _common.script_main(__doc__, run, print_table, "compile.json")
 
 
 if __name__ == "__main__":

@@ -24,7 +24,6 @@ solver step, fatjax's achieved rate against the machine's peak, and where the ti
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
 import statistics
@@ -204,14 +203,7 @@ def print_table(results: dict) -> None:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--smoke", action="store_true")
-    parser.add_argument("--out", default="benchmarks/results")
-    args = parser.parse_args()
-    results = run(args.quick, args.smoke)
-    print_table(results)
-    _common.save(args.out, "flops.json", results)
+    _common.script_main(__doc__, run, print_table, "flops.json")
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ and in closed loop from the same initial state.
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import sys
@@ -205,14 +204,7 @@ def print_table(results: dict) -> None:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--smoke", action="store_true")
-    parser.add_argument("--out", default="benchmarks/results")
-    args = parser.parse_args()
-    results = run(args.quick, args.smoke)
-    print_table(results)
-    _common.save(args.out, "mpc.json", results)
+    _common.script_main(__doc__, run, print_table, "mpc.json")
 
 
 if __name__ == "__main__":

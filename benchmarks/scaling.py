@@ -20,7 +20,6 @@
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -215,14 +214,7 @@ def print_table(results: dict) -> None:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--smoke", action="store_true")
-    parser.add_argument("--out", default="benchmarks/results")
-    args = parser.parse_args()
-    results = run(args.quick, args.smoke)
-    print_table(results)
-    _common.save(args.out, "scaling.json", results)
+    _common.script_main(__doc__, run, print_table, "scaling.json")
 
 
 if __name__ == "__main__":
