@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import statistics
 import time
 
@@ -36,6 +37,9 @@ from fatjax.cli.tune import DEFAULT_T1, DEFAULT_TUNE  # noqa: E402
 from fatjax.loss import Cost, Objective  # noqa: E402
 from fatjax.samplers import default_box  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common  # noqa: E402
+
 ADJOINTS = {
     "recursive_checkpoint": diffrax.RecursiveCheckpointAdjoint,
     "recursive_checkpoint_16": lambda: diffrax.RecursiveCheckpointAdjoint(checkpoints=16),
@@ -44,19 +48,14 @@ ADJOINTS = {
 }
 
 
-def _timed(function):
-    start = time.perf_counter()
-    value = jax.block_until_ready(function())
-    return value, time.perf_counter() - start
-
 
 def _measure(jitted, args, repeats: int) -> dict:
     """Compile (lowering included) apart from the median of `repeats` runs; peak memory."""
     start = time.perf_counter()
     compiled = jitted.lower(*args).compile()
     compile_s = time.perf_counter() - start
-    value, _ = _timed(lambda: compiled(*args))  # the first run also allocates: not timed
-    times = [_timed(lambda: compiled(*args))[1] for _ in range(repeats)]
+    value, _ = _common.timed(lambda: compiled(*args))  # the first run also allocates: not timed
+    times = [_common.timed(lambda: compiled(*args))[1] for _ in range(repeats)]
     memory = compiled.memory_analysis()
     return {
         "value": value,

@@ -28,7 +28,9 @@ import json
 import os
 import statistics
 import sys
-import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common  # noqa: E402
 
 
 def _configure(cpu_devices: int | None) -> None:
@@ -66,12 +68,6 @@ def _plain_closed_loop():
         return np.concatenate([[c * v, s * v, ustar[2]], (psi[:, None] * x[None, :]).ravel()])
 
     return jax_field, numpy_field
-
-
-def _timed(function):
-    start = time.perf_counter()
-    value = function()
-    return value, time.perf_counter() - start
 
 
 def run(quick: bool = False) -> dict:
@@ -141,8 +137,8 @@ def run(quick: bool = False) -> dict:
         return np.concatenate(finals), None
 
     for name, function in (("plain vmap, one call", plain_all), (f"plain vmap, chunks of {chunk}", plain_chunked)):
-        (final, _), first = _timed(function)
-        times = [_timed(function)[1] for _ in range(repeats)]
+        (final, _), first = _common.timed(function)
+        times = [_common.timed(function)[1] for _ in range(repeats)]
         rows[name] = dict(members=n, first_call_s=first, compile_s=first - statistics.median(times), run_s=times)
         np.testing.assert_allclose(final, reference.final_state, rtol=1e-7, atol=1e-9, err_msg=name)
 
@@ -152,7 +148,7 @@ def run(quick: bool = False) -> dict:
 
     per_trajectory = []
     for i in range(scipy_subset):
-        final, seconds = _timed(lambda: scipy_one(x0s[i]))
+        final, seconds = _common.timed(lambda: scipy_one(x0s[i]))
         per_trajectory.append(seconds)
         # A different solver: agreement to the tolerances, not to the last digit.
         np.testing.assert_allclose(final, reference.final_state[i], rtol=1e-3, atol=1e-4)

@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import statistics
-import time
 
 import jax
 
@@ -23,6 +23,9 @@ import diffrax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import fatjax  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common  # noqa: E402
 
 SOLVERS = {
     "Tsit5": diffrax.Tsit5,
@@ -34,12 +37,6 @@ SOLVERS = {
 }
 
 
-def _timed(function):
-    start = time.perf_counter()
-    value = jax.block_until_ready(function())
-    return value, time.perf_counter() - start
-
-
 def run(quick: bool = False) -> dict:
     repeats = 3 if quick else 7
     results = {}
@@ -47,8 +44,8 @@ def run(quick: bool = False) -> dict:
         setup = make()
         reference = fatjax.simulate(*setup, solver=diffrax.Dopri8(), rtol=1e-12, atol=1e-12, max_steps=10**6).final_state
         for solver_name, solver in SOLVERS.items():
-            rollout, compile_and_run = _timed(lambda: fatjax.simulate(*setup, solver=solver()))
-            times = [_timed(lambda: fatjax.simulate(*setup, solver=solver()))[1] for _ in range(repeats)]
+            rollout, compile_and_run = _common.timed(lambda: fatjax.simulate(*setup, solver=solver()))
+            times = [_common.timed(lambda: fatjax.simulate(*setup, solver=solver()))[1] for _ in range(repeats)]
             results[f"{name}/{solver_name}"] = {
                 "system": name,
                 "solver": solver_name,
