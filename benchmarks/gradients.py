@@ -33,7 +33,7 @@ from jax.flatten_util import ravel_pytree  # noqa: E402
 
 import fatjax  # noqa: E402
 from fatjax import tune as tuning  # noqa: E402
-from fatjax.cli.tune import DEFAULT_T1, DEFAULT_TUNE  # noqa: E402
+from fatjax.cli.tune import DEFAULT_T1, default_names  # noqa: E402
 from fatjax.loss import Cost, Objective  # noqa: E402
 from fatjax.samplers import default_box  # noqa: E402
 
@@ -69,9 +69,9 @@ def _measure(jitted, args, repeats: int) -> dict:
 def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
     setup = make(t1=DEFAULT_T1)
     controller = tuning.smooth(setup.controller)
-    names = DEFAULT_TUNE[name]
+    names = default_names(name, "fat", controller)
     start = tuning.tunable_values(controller, setup.system, names)
-    theta = tuning.unconstrain(start)
+    theta = tuning.unconstrain(start, controller)
     x0s = tuning.box_sampler(*default_box(setup.system), batch)(jax.random.PRNGKey(0))
     cost = Cost(1.0, 0.01, 10.0)
 
@@ -79,7 +79,7 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
         return Objective(setup.system, cost, DEFAULT_T1, adjoint=adjoint)
 
     def parameterise(theta):
-        return tuning.with_values(controller, tuning.constrain(theta, start))
+        return tuning.with_values(controller, tuning.constrain(theta, start, controller))
 
     forward = _measure(jax.jit(lambda theta, x0s: objective()(parameterise(theta), x0s)), (theta, x0s), repeats)
     loss, members = forward.pop("value")

@@ -3,7 +3,7 @@
 from . import loss, paper, tune
 from . import zoo
 from .analysis import Accessibility, accessibility, accessibility_rank, bracket_words, lie_bracket
-from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained, wrap_angle
+from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
 from .basis import BASIS_NAMES, AbstractBasis, Chebyshev, Fourier, GaussianBumps, Legendre, Polynomial, make_basis
 from .controller import AbstractController, Feedback, FATController
 from .disturbances import AbstractDisturbance, BandLimitedNoise, ConstantBias, Sinusoid, Sum
@@ -34,6 +34,8 @@ from .systems import (
     Unicycle,
     UnicycleTrailer,
     weighted_pseudoinverse,
+    wrap_angle,
+    wrap_angles,
 )
 
 __version__ = "0.1.0"

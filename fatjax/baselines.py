@@ -21,9 +21,9 @@ from jaxtyping import Array, Float
 from ._checks import check_positive
 from .controller import AbstractController, Feedback
 from .gains import AbstractGain, ConstantGain
-from .systems import AbstractSystem, ChainedForm, Unicycle
+from .systems import AbstractSystem, ChainedForm, Unicycle, wrap_angle
 
-__all__ = ["PolarUnicycle", "ProjectedFeedback", "SamsonChained", "wrap_angle"]
+__all__ = ["PolarUnicycle", "ProjectedFeedback", "SamsonChained"]
 
 
 def _as_float(value) -> Array:
@@ -47,11 +47,6 @@ def _require(controller, system, kind: type) -> None:
             f"{type(controller).__name__} is a law for {kind.__name__} plants, got {type(system).__name__}; "
             "use ProjectedFeedback or FATController for other plants"
         )
-
-
-def wrap_angle(angle):
-    """`angle` wrapped into `[-pi, pi)`."""
-    return jnp.mod(angle + jnp.pi, 2 * jnp.pi) - jnp.pi
 
 
 class ProjectedFeedback(AbstractController):

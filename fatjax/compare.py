@@ -5,8 +5,8 @@ every row of `x0s` (one `vmap`ped `simulate` per controller) and reduces each ba
 `Summary`: the fraction that converged, quantiles of the final error, the median settling
 time and peak input, and the solver's steps.
 
-The error of a state is `|x|_inf` with every state whose unit is `rad` wrapped into
-`[-pi, pi)` first: a unicycle parked at heading `2 pi` is parked, and the polar law
+The error of a state is `|x|_inf` of `system.error(x)`, every state whose unit is `rad`
+wrapped into `[-pi, pi)`: a unicycle parked at heading `2 pi` is parked, and the polar law
 (`fatjax.PolarUnicycle`) reaches its heading only modulo `2 pi`. A member whose solve
 failed (result code not 0) or whose state is not finite counts as not converged, is
 counted in `failed`, and is kept out of every other statistic.
@@ -22,7 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import check_finite, check_int, check_positive
-from .baselines import wrap_angle
 from .controller import AbstractController
 from .simulate import Rollout, simulate
 from .systems import AbstractSystem
@@ -45,10 +44,8 @@ class Summary(NamedTuple):
 
 
 def state_error(system: AbstractSystem, xs) -> np.ndarray:
-    """`|x|_inf` over the last axis of `xs`, with the states in `rad` wrapped to `[-pi, pi)`."""
-    angular = np.array([unit == "rad" for unit in system.state_units])
-    xs = np.asarray(xs)
-    return np.max(np.abs(np.where(angular, np.asarray(wrap_angle(xs)), xs)), axis=-1)
+    """`|x|_inf` over the last axis of `xs`, of `system.error` (angles wrapped to `[-pi, pi)`)."""
+    return np.max(np.abs(np.asarray(system.error(xs))), axis=-1)
 
 
 def summarize(system: AbstractSystem, rollouts: Rollout, tol: float = 1e-2) -> Summary:

@@ -10,7 +10,9 @@ adds `c' = x^T Q x + u^T R u` to its state), not a quadrature over saved points:
 computed inside the vector field anyway, the integral is then exact to the solver's
 tolerance whatever the save grid, and it costs one scalar state. The peak input is read
 from the saved points (`n_points` of them), so it is a lower bound of the true peak that
-tightens as `n_points` grows.
+tightens as `n_points` grows. `x` in the costs is `system.error(x)`: angles (states in
+`rad`) wrapped into `[-pi, pi)`, so that parking at heading `2 pi` costs what parking at
+0 does.
 
 A member whose solve fails (result code != 0) or whose values are not finite costs
 `failure_penalty` instead, and is counted in `MemberCost.failed`; the values it produced
@@ -128,7 +130,7 @@ class _Costed(AbstractController):
     def __call__(self, t, x, z, system):
         inner, _ = z
         feedback = self.controller(t, x, inner, system)
-        rate = _quadratic(x, self.cost.state_weight) + _quadratic(feedback.u, self.cost.input_weight)
+        rate = _quadratic(system.error(x), self.cost.state_weight) + _quadratic(feedback.u, self.cost.input_weight)
         return Feedback(u=feedback.u, ustar=feedback.ustar, xdot=feedback.xdot, zdot=(feedback.zdot, rate))
 
 
@@ -237,7 +239,7 @@ class Objective(eqx.Module):
         us = jax.vmap(lambda t, x, z: controller(t, x, z, system).u)(ts, xs, dhat)
         peak = jnp.max(jnp.abs(us))
         final_state, final_dhat = xs[-1], dhat[-1]
-        terminal = _quadratic(final_state, self.cost.terminal_weight)
+        terminal = _quadratic(system.error(final_state), self.cost.terminal_weight)
         dhat_square = jnp.sum(final_dhat**2)
         dtype = x0.dtype
         total = running + terminal + self.cost.peak_weight.astype(dtype) * peak + self.cost.dhat_weight.astype(dtype) * dhat_square

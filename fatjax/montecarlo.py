@@ -44,13 +44,13 @@ from ._checks import check_int, check_positive
 from .controller import AbstractController
 from .samplers import AbstractPerturbation, AbstractSampler, Box
 from .simulate import default_solver, result_name, simulate, simulate_batch
-from .systems import AbstractSystem
+from .systems import AbstractSystem, wrap_angles
 
 __all__ = ["MEMBER_FIELDS", "MonteCarloResult", "montecarlo"]
 
 # What is kept of each member, in every chunk file and in `MonteCarloResult`.
 MEMBER_FIELDS = ("x0", "final_state", "result", "num_steps", "settling_time", "peak_input", "peak_dhat")
-_FORMAT = 1  # chunk-file layout version, part of the configuration hash
+_FORMAT = 2  # chunk-file version, part of the configuration hash (2: angles wrapped in `tol` tests)
 _AXIS = "batch"
 # Lanes per device come in multiples of this. With whole SIMD vectors, no member lands in
 # a vector loop's scalar remainder, whose rounding can differ in the last bit: then each
@@ -100,7 +100,7 @@ def _reduce(problem: _Problem, x0, rollout):
         jnp.maximum, [jnp.max(jnp.abs(leaf)) for leaf in jax.tree_util.tree_leaves(rollout.dhat) if leaf.size], jnp.zeros((), xs.dtype)
     )
     ok = (rollout.result == 0) & jnp.all(jnp.isfinite(xs)) & jnp.isfinite(peak_input)
-    inside = jnp.max(jnp.abs(xs), axis=-1) < problem.tol
+    inside = jnp.max(jnp.abs(problem.system.error(xs)), axis=-1) < problem.tol
     # `held[k]`: inside at every save time from k to the end; settled from the first such k.
     held = jax.lax.cummin(inside.astype(jnp.int32), axis=0, reverse=True) == 1
     settling_time = jnp.where(held[-1], problem.ts[jnp.argmax(held)], jnp.inf)
@@ -195,7 +195,9 @@ class MonteCarloResult(eqx.Module):
 
     A member is *failed* when its solve did not succeed or a state went non-finite; failed
     members are excluded from every statistic (and listed in `failed_indices`). A member
-    has *converged* when `max_j |x_j(t1)| < tol`. Fractions are over successful members.
+    has *converged* when `max_j |x_j(t1)| < tol`, with `x` its error to the goal
+    (`final_error`: angles wrapped, as in `AbstractSystem.error`). Fractions are over
+    successful members.
     """
 
     x0: np.ndarray  # (n, m)
@@ -209,6 +211,7 @@ class MonteCarloResult(eqx.Module):
     ts: np.ndarray  # (T,) the save grid
     within_tol_count: np.ndarray  # (T,) successful members with max_j |x_j(t)| < tol
     state_names: tuple[str, ...]
+    state_units: tuple[str, ...]
     tol: float
     t1: float
     devices: int
@@ -237,9 +240,15 @@ class MonteCarloResult(eqx.Module):
 
     @property
     def converged(self) -> np.ndarray:
-        """Successful members with `max_j |x_j(t1)| < tol`."""
+        """Successful members with `max_j |x_j(t1)| < tol` (of `final_error`)."""
         with np.errstate(invalid="ignore"):
-            return self.successful & (np.max(np.abs(self.final_state), axis=1) < self.tol)
+            return self.successful & (np.max(self.final_error, axis=1) < self.tol)
+
+    @property
+    def final_error(self) -> np.ndarray:
+        """`|x_j(t1)|` per member and state, with angles (`rad` states) wrapped into
+        `[-pi, pi)`: the error to the goal that `converged` and the quantiles measure."""
+        return np.abs(np.asarray(wrap_angles(self.final_state, self.state_units)))
 
     @property
     def converged_fraction(self) -> float:
@@ -254,7 +263,7 @@ class MonteCarloResult(eqx.Module):
 
     def final_abs_quantiles(self, qs=(0.5, 0.9, 0.99)) -> dict[str, dict[str, float]]:
         """`{state: {"p50": ..., ...}}`: quantiles of `|x_j(t1)|` over successful members."""
-        final = np.abs(self.final_state[self.successful])
+        final = self.final_error[self.successful]
         return {name: _quantiles(final[:, j], qs) for j, name in enumerate(self.state_names)}
 
     def settling_time_quantiles(self, qs=(0.5, 0.9, 0.99)) -> dict[str, float]:
@@ -614,6 +623,7 @@ def montecarlo(
         ts=ts,
         within_tol_count=records.counts,
         state_names=tuple(system.state_names),
+        state_units=tuple(system.state_units),
         tol=float(tol),
         t1=t1,
         devices=len(devices),

@@ -33,7 +33,21 @@ __all__ = [
     "Unicycle",
     "UnicycleTrailer",
     "weighted_pseudoinverse",
+    "wrap_angle",
+    "wrap_angles",
 ]
+
+
+def wrap_angle(angle):
+    """`angle` wrapped into `[-pi, pi)`; angles already there are returned exactly."""
+    inside = (angle >= -jnp.pi) & (angle < jnp.pi)
+    return jnp.where(inside, angle, jnp.mod(angle + jnp.pi, 2 * jnp.pi) - jnp.pi)
+
+
+def wrap_angles(x: Float[Array, "... m"], state_units: tuple[str, ...]) -> Float[Array, "... m"]:
+    """`x` with every state whose unit is `rad` wrapped into `[-pi, pi)`."""
+    angular = np.array([unit == "rad" for unit in state_units])
+    return jnp.where(angular, wrap_angle(x), x) if angular.any() else jnp.asarray(x)
 
 
 def weighted_pseudoinverse(
@@ -81,6 +95,12 @@ class AbstractSystem(eqx.Module):
     ) -> Float[Array, "m m"]:
         """`P(x) = G G*`: the rank-n projection the restructured plant (4) moves along."""
         return self.input_matrix(x) @ self.pseudoinverse(x, weight)
+
+    def error(self, x: Float[Array, "... m"]) -> Float[Array, "... m"]:
+        """The deviation from the goal `x = 0` that costs and convergence tests measure:
+        `x` with every state whose unit is `rad` wrapped into `[-pi, pi)`, since a heading
+        of `2 pi` is the goal's heading (the polar law reaches it only modulo `2 pi`)."""
+        return wrap_angles(x, self.state_units)
 
     def default_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """`(low, high)`: where studies sample initial states unless told otherwise."""

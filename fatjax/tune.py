@@ -1,15 +1,16 @@
 """Gradient-based gain tuning: optax steps on `jax.value_and_grad` of a closed-loop cost.
 
-The paper picks `K(t)`, `Gamma`, `delta` by hand. Here a named subset of the FAT
-controller's parameters (`TUNABLE`) is moved by an optax optimiser to lower the batch
+The paper picks `K(t)`, `Gamma`, `delta` by hand. Here a named subset of a controller's
+parameters (`tunable(controller)`: the FAT controller's, and the baselines' own, so that a
+comparison can put tuned against tuned) is moved by an optax optimiser to lower the batch
 cost of `fatjax.loss.Objective`; everything else stays as given.
 
-- Parameters live in an unconstrained space: positive ones (`k`, `gamma`, `width`, and
-  the entries of `a`, `b`, `delta` that start positive) through `log`, `W` through a
-  Cholesky factor with a log-diagonal (so it stays symmetric positive definite), `rate`
-  and `dhat0` as they are. Entries of `a`, `b`, `delta` that start at exactly 0 are kept
-  at 0 (a structural zero, as in the paper's `K`); start them small and positive to tune
-  them.
+- Parameters live in an unconstrained space: positive ones (`k`, `gamma`, `width`, the
+  baselines' gains, and the entries of `a`, `b`, `delta` that start positive) through
+  `log`, `W` through a Cholesky factor with a log-diagonal (so it stays symmetric
+  positive definite), the gains' `rate` and `dhat0` as they are. Entries of `a`, `b`,
+  `delta` that start at exactly 0 are kept at 0 (a structural zero, as in the paper's
+  `K`); start them small and positive to tune them.
 - The optimised pytree is only the dict of named parameters; the rest of the
   controller is closed over, and `eqx.tree_at` puts the values back in.
 - One `jit`-compiled step computes `value_and_grad` over the batch and applies the
@@ -18,7 +19,7 @@ cost of `fatjax.loss.Objective`; everything else stays as given.
   replaces it by its smooth `tanh` version; `evaluate` reports both.
 
 Tuned values are saved as JSON (`save_params`) and put into any controller of the same
-structure with `load_params`.
+class and structure with `load_params`.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import dataclasses
 import functools
 import json
 import math
+import operator
 import os
 import sys
 import tempfile
@@ -40,7 +42,8 @@ import numpy as np
 import optax
 
 from ._checks import check_int, check_nonnegative, check_positive
-from .controller import FATController
+from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
+from .controller import AbstractController, FATController
 from .gains import ConstantGain, ExponentialGain
 from .loss import Objective
 from .systems import AbstractSystem
@@ -56,6 +59,7 @@ __all__ = [
     "save_params",
     "smooth",
     "tunable_values",
+    "tunable",
     "tune",
     "unconstrain",
     "with_robust",
@@ -68,36 +72,64 @@ _FORMAT = "fatjax-params"
 class _Field(NamedTuple):
     get: Callable  # controller -> the field (None where it defaults)
     kind: str  # "positive", "nonnegative" (structural zeros kept), "real", "spd"
-    gain: type | None  # the gain class the field belongs to, if any
+    shape: str = "state"  # tuned as: "state" one per state (m,); "scalar" (); "matrix" (m, m); "table" (N + 1, m)
+    gain: type | None = None  # the gain class the field belongs to, if any
 
 
-# name -> where it lives in a FATController and how it is constrained.
-_FIELDS = {
-    "k": _Field(lambda c: c.gain.k, "positive", ConstantGain),
-    "a": _Field(lambda c: c.gain.a, "nonnegative", ExponentialGain),
-    "b": _Field(lambda c: c.gain.b, "nonnegative", ExponentialGain),
-    "rate": _Field(lambda c: c.gain.rate, "real", ExponentialGain),
-    "gamma": _Field(lambda c: c.gamma, "positive", None),
-    "delta": _Field(lambda c: c.delta, "nonnegative", None),
-    "width": _Field(lambda c: c.width, "positive", None),
-    "weight": _Field(lambda c: c.weight, "spd", None),
-    "dhat0": _Field(lambda c: c.dhat0, "real", None),
+# The parameters of a gain schedule (`FATController.gain`, `ProjectedFeedback.gain`).
+_GAIN_FIELDS = {
+    "k": _Field(lambda c: c.gain.k, "positive", gain=ConstantGain),
+    "a": _Field(lambda c: c.gain.a, "nonnegative", gain=ExponentialGain),
+    "b": _Field(lambda c: c.gain.b, "nonnegative", gain=ExponentialGain),
+    "rate": _Field(lambda c: c.gain.rate, "real", gain=ExponentialGain),
 }
-TUNABLE = tuple(_FIELDS)
+
+
+def _positive_scalars(*names: str) -> dict[str, _Field]:
+    return {name: _Field(operator.attrgetter(name), "positive", "scalar") for name in names}
+
+
+# controller class -> name -> where the parameter lives in it and how it is constrained.
+_FIELDS: dict[type, dict[str, _Field]] = {
+    FATController: {
+        **_GAIN_FIELDS,
+        "gamma": _Field(lambda c: c.gamma, "positive"),
+        "delta": _Field(lambda c: c.delta, "nonnegative"),
+        "width": _Field(lambda c: c.width, "positive"),
+        "weight": _Field(lambda c: c.weight, "spd", "matrix"),
+        "dhat0": _Field(lambda c: c.dhat0, "real", "table"),
+    },
+    ProjectedFeedback: _GAIN_FIELDS,
+    PolarUnicycle: _positive_scalars("gamma", "k", "h"),
+    SamsonChained: _positive_scalars("k1", "rate", "excitation", "frequency"),
+}
+TUNABLE = {cls.__name__: tuple(fields) for cls, fields in _FIELDS.items()}
+
+
+def _fields(controller) -> dict[str, _Field]:
+    for cls in type(controller).__mro__:
+        if cls in _FIELDS:
+            return _FIELDS[cls]
+    raise TypeError(f"controller must be one of fatjax's {', '.join(TUNABLE)}, got {controller!r}")
+
+
+def tunable(controller: AbstractController) -> tuple[str, ...]:
+    """The names of `controller`'s parameters that `tune` can move."""
+    return tuple(_fields(controller))
 
 
 def _check_names(controller, names) -> tuple[str, ...]:
-    if not isinstance(controller, FATController):
-        raise TypeError(f"controller must be a fatjax.FATController, got {controller!r}")
+    fields = _fields(controller)
     if isinstance(names, str):
         names = tuple(n.strip() for n in names.split(",") if n.strip())
     names = tuple(names)
+    known = ", ".join(fields)
     if not names:
-        raise ValueError(f"names must name at least one of {', '.join(TUNABLE)}")
+        raise ValueError(f"names must name at least one of {known}")
     for name in names:
-        if name not in _FIELDS:
-            raise ValueError(f"cannot tune {name!r}: tunable parameters are {', '.join(TUNABLE)}")
-        gain = _FIELDS[name].gain
+        if name not in fields:
+            raise ValueError(f"cannot tune {name!r}: the parameters of {type(controller).__name__} are {known}")
+        gain = fields[name].gain
         if gain is not None and not isinstance(controller.gain, gain):
             raise ValueError(f"{name!r} is a parameter of {gain.__name__}, but the controller's gain is {type(controller.gain).__name__}")
     if len(set(names)) != len(names):
@@ -105,32 +137,40 @@ def _check_names(controller, names) -> tuple[str, ...]:
     return names
 
 
-def tunable_values(controller: FATController, system: AbstractSystem, names) -> dict[str, jax.Array]:
-    """The current values of the named parameters, per state (shape `(m,)`; `W`: `(m, m)`;
-    `dhat0`: `(N + 1, m)`), with `None` fields filled in (`W = I`, `dhat0 = 0`)."""
+def _shape(field: _Field, controller, system: AbstractSystem) -> tuple[int, ...]:
+    """The shape a parameter is tuned (and saved) in."""
+    m = system.state_dim
+    if field.shape == "table":
+        return (controller.basis.size, m)
+    return {"state": (m,), "scalar": (), "matrix": (m, m)}[field.shape]
+
+
+def tunable_values(controller: AbstractController, system: AbstractSystem, names) -> dict[str, jax.Array]:
+    """The current values of the named parameters: per-state ones broadcast to `(m,)`,
+    scalar ones `()`, `W` `(m, m)`, `dhat0` `(N + 1, m)`, with `None` fields filled in
+    (`W = I`, `dhat0 = 0`)."""
     names = _check_names(controller, names)
-    m, dtype = system.state_dim, jnp.result_type(float)
+    fields, dtype = _fields(controller), jnp.result_type(float)
     values = {}
     for name in names:
-        field = _FIELDS[name]
+        field = fields[name]
+        shape = _shape(field, controller, system)
         value = field.get(controller)
-        if name == "weight":
-            value = jnp.eye(m, dtype=dtype) if value is None else value
-        elif name == "dhat0":
-            value = jnp.zeros((controller.basis.size, m), dtype) if value is None else value
-        else:
-            value = jnp.broadcast_to(value, (m,))
+        if value is None:  # only W and dhat0 default to None
+            value = jnp.eye(shape[0], dtype=dtype) if field.kind == "spd" else jnp.zeros(shape, dtype)
+        value = jnp.broadcast_to(jnp.asarray(value, dtype), shape)
         if field.kind == "nonnegative" and not np.any(np.asarray(value) > 0):
             raise ValueError(f"{name!r} is 0 in every state, and zeros stay zero when tuned; give it a small positive start")
-        values[name] = jnp.asarray(value, dtype)
+        values[name] = value
     return values
 
 
-def unconstrain(values: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
-    """The unconstrained parameters that `constrain` maps back to `values`."""
-    theta = {}
+def unconstrain(values: Mapping[str, jax.Array], controller: AbstractController) -> dict[str, jax.Array]:
+    """The unconstrained parameters that `constrain` maps back to `values` (parameters of
+    `controller`, whose class says how each is constrained)."""
+    fields, theta = _fields(controller), {}
     for name, value in values.items():
-        kind = _FIELDS[name].kind
+        kind = fields[name].kind
         if kind in ("positive", "nonnegative"):
             # Zeros (structural, see the module docstring) get log 1 = 0 and a mask later.
             theta[name] = jnp.log(jnp.where(value > 0, value, jnp.ones_like(value)))
@@ -142,12 +182,12 @@ def unconstrain(values: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
     return theta
 
 
-def constrain(theta: Mapping[str, jax.Array], start: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
-    """Parameter values from unconstrained `theta`; `start` (the values tuning began from)
-    says where the structural zeros of `a`, `b`, `delta` are."""
-    values = {}
+def constrain(theta: Mapping[str, jax.Array], start: Mapping[str, jax.Array], controller: AbstractController) -> dict[str, jax.Array]:
+    """Parameter values of `controller` from unconstrained `theta`; `start` (the values
+    tuning began from) says where the structural zeros of `a`, `b`, `delta` are."""
+    fields, values = _fields(controller), {}
     for name, value in theta.items():
-        kind = _FIELDS[name].kind
+        kind = fields[name].kind
         if kind == "positive":
             values[name] = jnp.exp(value)
         elif kind == "nonnegative":
@@ -160,24 +200,28 @@ def constrain(theta: Mapping[str, jax.Array], start: Mapping[str, jax.Array]) ->
     return values
 
 
-def with_values(controller: FATController, values: Mapping[str, Any]) -> FATController:
+def with_values(controller: AbstractController, values: Mapping[str, Any]) -> AbstractController:
     """`controller` with the named parameters replaced (by `eqx.tree_at`; no recompile)."""
     names = _check_names(controller, tuple(values))
-    fields = [_FIELDS[name].get for name in names]
+    fields = [_fields(controller)[name].get for name in names]
     replace = [jnp.asarray(values[name]) for name in names]
     return eqx.tree_at(lambda c: [get(c) for get in fields], controller, replace, is_leaf=lambda v: v is None)
 
 
 def with_robust(controller: FATController, robust: str) -> FATController:
     """`controller` with the robust term's shape (`"sign"`, `"saturation"`, `"tanh"`) changed."""
+    if not isinstance(controller, FATController):
+        raise TypeError(f"only a FATController has a robust term to reshape, got {type(controller).__name__}")
     return dataclasses.replace(controller, robust=robust)
 
 
-def smooth(controller: FATController) -> FATController:
-    """`controller` with the sign robust term (eq. 15) replaced by `tanh` of the same
-    width: a boundary-layer version whose gradient is informative. `saturation` and
-    `tanh` are returned as they are."""
-    return with_robust(controller, "tanh") if controller.robust == "sign" else controller
+def smooth(controller: AbstractController) -> AbstractController:
+    """`controller` with the FAT sign robust term (eq. 15) replaced by `tanh` of the same
+    width: a boundary-layer version whose gradient is informative. Other controllers,
+    and FAT with `saturation` or `tanh`, are returned as they are."""
+    if isinstance(controller, FATController) and controller.robust == "sign":
+        return with_robust(controller, "tanh")
+    return controller
 
 
 def box_sampler(low, high, size: int, bias: float = 0.0) -> Callable:
@@ -229,7 +273,7 @@ def _step(theta, opt_state, start, controller, objective, optimizer, x0s, biases
     already masked) leaves parameters and optimiser state unchanged."""
 
     def parameterise(theta):
-        return with_values(controller, constrain(theta, start))
+        return with_values(controller, constrain(theta, start, controller))
 
     (value, members), grads = objective.value_and_grad(parameterise, theta, x0s, biases)
     finite = jnp.isfinite(value) & jnp.all(jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
@@ -249,7 +293,7 @@ def _step(theta, opt_state, start, controller, objective, optimizer, x0s, biases
 class TuneResult(NamedTuple):
     """What `tune` found. `controller` carries the best values (in the smooth shape tuned)."""
 
-    controller: FATController
+    controller: AbstractController
     values: dict[str, np.ndarray]  # the best parameter values, by name
     initial_loss: float  # loss of the starting values on the first batch
     final_loss: float  # loss of the returned values on that same batch
@@ -263,7 +307,7 @@ class TuneResult(NamedTuple):
 
 def tune(
     objective: Objective,
-    controller: FATController,
+    controller: AbstractController,
     names,
     batch,
     *,
@@ -278,7 +322,7 @@ def tune(
     resume: bool = False,
     progress: bool = True,
 ) -> TuneResult:
-    """Tune the parameters `names` (see `TUNABLE`) of `controller` to lower `objective`.
+    """Tune the parameters `names` (of `tunable(controller)`) of `controller` to lower `objective`.
 
     - `batch`: the initial states, shape `(B, m)`, or a pair `(x0s, biases)` (constant
       disturbances, shape `(B, m)`), used at every step; or a function `key -> batch`
@@ -321,12 +365,12 @@ def tune(
         return _split_batch(batch(jax.random.fold_in(root, step)) if fresh else batch)
 
     start = tunable_values(controller, objective.system, names)
-    theta, history, failed, first = unconstrain(start), [], [], 0
+    theta, history, failed, first = unconstrain(start, controller), [], [], 0
     if resume and os.path.exists(checkpoint):
         values, meta = read_params(checkpoint)
         if set(values) != set(names):
             raise ValueError(f"checkpoint {os.fspath(checkpoint)!r} holds {sorted(values)}, not the parameters tuned here {sorted(names)}")
-        theta = unconstrain({name: jnp.asarray(values[name], start[name].dtype) for name in names})
+        theta = unconstrain({name: jnp.asarray(values[name], start[name].dtype) for name in names}, controller)
         history, failed = list(meta.get("loss_history", [])), list(meta.get("failed_history", []))
         first = len(history)
     opt_state = optimizer.init(theta)
@@ -345,7 +389,7 @@ def tune(
             improved = loss < best_loss - min_delta * abs(best_loss)
             best_loss, best_theta, best_step = loss, theta, step
             if checkpoint is not None:
-                save_params(checkpoint, _host(constrain(best_theta, start)), step=best_step, loss=best_loss, loss_history=history, failed_history=failed)
+                save_params(checkpoint, _host(constrain(best_theta, start, controller)), controller=type(controller).__name__, step=best_step, loss=best_loss, loss_history=history, failed_history=failed)
         else:
             improved = False
         since_best = 0 if improved else since_best + 1
@@ -357,7 +401,7 @@ def tune(
             break
     if hasattr(bar, "close"):
         bar.close()
-    values = constrain(best_theta, start)
+    values = constrain(best_theta, start, controller)
     values = {name: values[name] for name in names}  # in the caller's order, not sorted
     best = with_values(controller, values)
     if fresh:
@@ -392,15 +436,15 @@ def _host(values: Mapping[str, Any]) -> dict[str, np.ndarray]:
     return {name: np.asarray(value) for name, value in values.items()}
 
 
-def evaluate(objective: Objective, controller: FATController, batch, *, tol: float = 0.05) -> dict:
-    """Held-out facts of `controller`: loss, converged fraction (members with
-    `max_j |x_j(t1)| < tol`; failed members count as not converged), failures, quantiles
-    of the final error `max_j |x_j(t1)|`, and the peak input `max_t |u(t)|_inf`."""
+def evaluate(objective: Objective, controller: AbstractController, batch, *, tol: float = 0.05) -> dict:
+    """Held-out facts of `controller`: loss, converged fraction (members with final error
+    `max_j |x_j(t1)| < tol`, angles wrapped by `system.error`; failed members count as not
+    converged), failures, quantiles of the final error, and the peak input `max_t |u(t)|_inf`."""
     check_positive("tol", tol)
     x0s, biases = _split_batch(batch)
     loss, members = _batch_cost(objective, controller, x0s, biases)
     failed = np.asarray(members.failed)
-    errors = np.max(np.abs(np.asarray(members.final_state)), axis=-1)
+    errors = np.max(np.abs(np.asarray(objective.system.error(members.final_state))), axis=-1)
     errors = np.where(failed, np.inf, errors)
     peak = np.asarray(members.peak_input)[~failed]
     quantiles = (0.5, 0.9, 0.99)
@@ -444,8 +488,6 @@ def read_params(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict]:
         raise ValueError(f"{os.fspath(path)!r} is not a fatjax parameter file (written by fatjax tune --out)")
     values = {}
     for name, value in document.pop("params").items():
-        if name not in _FIELDS:
-            raise ValueError(f"{os.fspath(path)!r}: unknown parameter {name!r}; known are {', '.join(TUNABLE)}")
         try:
             values[name] = np.asarray(value, dtype=float)
         except (TypeError, ValueError):
@@ -453,17 +495,26 @@ def read_params(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict]:
     return values, document
 
 
-def load_params(path: str | os.PathLike, controller: FATController, system: AbstractSystem) -> FATController:
-    """`controller` with the parameter values saved in `path` (by `fatjax tune --out`)."""
-    values, _ = read_params(path)
-    _check_names(controller, tuple(values))
-    m, where = system.state_dim, os.fspath(path)
+def load_params(path: str | os.PathLike, controller: AbstractController, system: AbstractSystem) -> AbstractController:
+    """`controller` with the parameter values saved in `path` (by `fatjax tune --out`).
+    A file that says which controller class it was tuned for loads only into that class."""
+    values, meta = read_params(path)
+    where = os.fspath(path)
+    saved_for = meta.get("controller", type(controller).__name__)
+    if saved_for != type(controller).__name__:
+        raise ValueError(f"{where!r} holds parameters of a {saved_for}, not of a {type(controller).__name__}")
+    try:
+        _check_names(controller, tuple(values))
+    except ValueError as error:
+        raise ValueError(f"{where!r}: {error}") from None
+    fields = _fields(controller)
     for name, value in values.items():
-        kind = _FIELDS[name].kind
-        expected = {"weight": (m, m), "dhat0": (controller.basis.size, m)}.get(name, (m,))
-        allowed = (expected,) if name in ("weight", "dhat0") else (expected, ())
+        field = fields[name]
+        expected = _shape(field, controller, system)
+        allowed = (expected, ()) if field.shape == "state" else (expected,)
         if value.shape not in allowed:
             raise ValueError(f"{where!r}: parameter {name!r} must have shape {expected} for {type(system).__name__}, got {value.shape}")
+        kind = field.kind
         finite = np.all(np.isfinite(value))
         if not finite or (kind == "positive" and np.any(value <= 0)) or (kind == "nonnegative" and np.any(value < 0)):
             bound = {"positive": " and > 0", "nonnegative": " and >= 0"}.get(kind, "")

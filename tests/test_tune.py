@@ -49,13 +49,13 @@ def smooth():
     start = tuning.tunable_values(controller, system, NAMES)
 
     def parameterise(theta):
-        return tuning.with_values(controller, tuning.constrain(theta, start))
+        return tuning.with_values(controller, tuning.constrain(theta, start, controller))
 
     def batch(theta, x0s):
         return jnp.mean(jax.vmap(lambda x0: objective.member(parameterise(theta), x0).total)(x0s))
 
     return {
-        "theta": tuning.unconstrain(start),
+        "theta": tuning.unconstrain(start, controller),
         "objective": objective,
         "batch": jax.jit(batch),
         "plain_grad": jax.jit(jax.grad(batch)),  # of the mean, taken as is
@@ -71,13 +71,15 @@ def _flat(tree):
 def test_constrain_inverts_unconstrain():
     system, controller, _ = _smooth_setup()
     start = tuning.tunable_values(controller, system, NAMES)
-    back = tuning.constrain(tuning.unconstrain(start), start)
+    back = tuning.constrain(tuning.unconstrain(start, controller), start, controller)
     for name in NAMES:
         np.testing.assert_allclose(back[name], start[name], rtol=1e-12, atol=1e-15)
     # Structural zeros stay zero however theta moves; W stays symmetric positive definite.
     gain = fatjax.paper.unicycle_gain()
-    values = tuning.tunable_values(fatjax.FATController(gain=gain), system, ("a", "weight"))
-    moved = tuning.constrain({"a": jnp.array([0.3, -2.0, 5.0]), "weight": jnp.array([[-3.0, 0, 0], [4.0, 2.0, 0], [-1.0, 0.5, 0.1]])}, values)
+    controller = fatjax.FATController(gain=gain)
+    values = tuning.tunable_values(controller, system, ("a", "weight"))
+    theta = {"a": jnp.array([0.3, -2.0, 5.0]), "weight": jnp.array([[-3.0, 0, 0], [4.0, 2.0, 0], [-1.0, 0.5, 0.1]])}
+    moved = tuning.constrain(theta, values, controller)
     assert moved["a"][2] == 0 and np.all(moved["a"][:2] > 0)
     np.testing.assert_allclose(moved["weight"], moved["weight"].T)
     assert np.all(np.linalg.eigvalsh(np.asarray(moved["weight"])) > 0)
@@ -173,6 +175,76 @@ def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
     assert CountingBasis.traces[0] == traced
 
 
+# Each baseline on the plant its law is for, with the parameters `tune` moves in it.
+BASELINES = {
+    "polar": (fatjax.Unicycle, lambda: fatjax.PolarUnicycle(), "gamma,k,h", [[1.0, 0.5, 0.4], [-0.5, 1.0, -0.8], [0.3, -0.7, 1.2]]),
+    "samson": (lambda: fatjax.ChainedForm(3), lambda: fatjax.SamsonChained(), "k1,rate,excitation,frequency",
+               [[0.5, 0.3, 0.4], [-0.4, 0.6, -0.2], [0.2, -0.5, 0.6]]),
+    "plain": (fatjax.Unicycle, lambda: fatjax.ProjectedFeedback(_smooth_setup()[1].gain), "a,b,rate",
+              [[1.0, 0.5, 0.4], [-0.5, 1.0, -0.8], [0.3, -0.7, 1.2]]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BASELINES))
+def test_baseline_gradient_matches_central_differences_and_tune_lowers_the_loss(name):
+    make_system, make_controller, names, x0s = BASELINES[name]
+    system, controller, x0s = make_system(), make_controller(), jnp.array(x0s)
+    # These closed loops have kinks: Samson's |u1| where u1 = 0, and the wrapped heading
+    # error of the cost where the second polar member's heading crosses -pi. Across a
+    # kink the derivative of the discrete solve differs from that of the exact flow by
+    # about the solver's error there (up to 1e-4 relative, measured at this rtol, whatever
+    # the difference step), against O(1) for a wrong gradient.
+    objective = Objective(system, Cost(1.0, 0.1, 2.0), 1.5, n_points=3, rtol=1e-12, atol=1e-12, max_steps=4000)
+    start = tuning.tunable_values(controller, system, names)
+    theta = tuning.unconstrain(start, controller)
+
+    def parameterise(theta):
+        return tuning.with_values(controller, tuning.constrain(theta, start, controller))
+
+    batch = jax.jit(lambda theta: objective(parameterise(theta), x0s)[0])
+    (loss, members), gradient = eqx.filter_jit(objective.value_and_grad)(parameterise, theta, x0s)
+    assert not np.any(members.failed) and np.isclose(loss, batch(theta), rtol=1e-12)
+    flat, unflatten = ravel_pytree(theta)
+    gradient = ravel_pytree(gradient)[0]
+    assert np.all(gradient != 0)  # every parameter moves the cost
+    h = 1e-4
+    for direction in list(np.eye(flat.size)) + [np.random.default_rng(1).normal(size=flat.size)]:
+        direction = jnp.asarray(direction)
+        finite_difference = (batch(unflatten(flat + h * direction)) - batch(unflatten(flat - h * direction))) / (2 * h)
+        exact = gradient @ direction
+        assert abs(exact - finite_difference) <= 3e-4 * abs(exact), (exact, finite_difference)
+    result = tuning.tune(objective, controller, names, x0s, steps=6, learning_rate=0.1, progress=False)
+    assert type(result.controller) is type(controller) and list(result.values) == names.split(",")
+    assert result.final_loss == min(result.loss_history) < result.initial_loss
+    np.testing.assert_allclose(float(objective(result.controller, x0s)[0]), result.final_loss, rtol=1e-10)
+
+
+def test_baseline_params_save_load_and_the_cli(tmp_path, capsys):
+    out = tmp_path / "polar.json"
+    argv = ["tune", "unicycle", "--controller", "polar", "--steps", "3", "--batch", "2", "--heldout", "3", "--t1", "0.5",
+            "--max-steps", "500", "--json", "--out", str(out)]
+    assert main(argv) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["controller"] == "polar" and set(info["params"]) == {"gamma", "k", "h"}
+    assert set(info["heldout"]) == {"start", "tuned"}  # no sign term to put back
+    setup = fatjax.paper.unicycle(t1=0.5)
+    polar = tuning.load_params(out, fatjax.PolarUnicycle(), setup.system)
+    for name, value in info["params"].items():
+        np.testing.assert_allclose(getattr(polar, name), value)
+    assert main(["simulate", "unicycle", "--controller", "polar", "--t1", "0.5", "--json", "--params", str(out)]) == 0
+    loaded = json.loads(capsys.readouterr().out)
+    reference = fatjax.simulate(setup.system, polar, setup.x0, 0.5)
+    np.testing.assert_allclose(loaded["final_state"], reference.final_state, rtol=1e-6)
+    # The file says which controller it was tuned for: it loads into no other.
+    with pytest.raises(ValueError, match="holds parameters of a PolarUnicycle, not of a FATController"):
+        tuning.load_params(out, setup.controller, setup.system)
+    assert main(["simulate", "unicycle", "--t1", "0.5", "--params", str(out)]) == 2
+    assert "holds parameters of a PolarUnicycle" in capsys.readouterr().err
+    with pytest.raises(TypeError, match="only a FATController has a robust term"):
+        tuning.with_robust(polar, "sign")
+    assert tuning.smooth(polar) is polar
+
+
 def test_evaluate_counts_failures_as_not_converged():
     system = fatjax.Unicycle()
     objective = Objective(system, Cost(), 1.0, n_points=3, max_steps=300)
@@ -252,7 +324,7 @@ def test_cli_tune_json(tmp_path, capsys):
     assert {"initial_loss", "final_loss", "loss_history", "params", "heldout"} <= set(info)
     assert len(info["loss_history"]) == 3 and set(info["params"]) == {"a", "b", "gamma"}
     assert info["final_loss"] <= info["initial_loss"]
-    for name in ("paper", "tuned", "tuned_sign"):
+    for name in ("start", "tuned", "tuned_sign"):
         assert {"loss", "converged_fraction"} <= set(info["heldout"][name])
     values, meta = tuning.read_params(out)
     np.testing.assert_allclose(values["gamma"], info["params"]["gamma"])
@@ -265,8 +337,8 @@ def test_cli_tune_json(tmp_path, capsys):
         (["tune", "unicycle", "--tune", "bogus"], "cannot tune 'bogus'"),
         (["tune", "unicycle", "--steps", "0"], "expected an integer >= 1"),
         (["tune", "unicycle", "--resume"], "--resume needs --checkpoint"),
-        (["tune", "brockett"], "knows the paper's plants"),
-        (["tune", "unicycle", "--controller", "polar"], "tunes the FAT controller"),
+        (["tune", "brockett", "--controller", "polar"], "PolarUnicycle is a law for Unicycle plants"),
+        (["tune", "unicycle", "--controller", "polar", "--tune", "a"], "the parameters of PolarUnicycle are gamma, k, h"),
     ],
 )
 def test_cli_bad_input_is_one_line_and_exit_2(argv, message, capsys):

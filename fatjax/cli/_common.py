@@ -122,12 +122,10 @@ def setup_from_args(args) -> paper.Setup:
             names = ", ".join(setup.system.state_names)
             raise UsageError(f"--x0 takes {m} numbers for {args.system} ({names}), got {len(x0)}")
         setup = setup._replace(x0=np.asarray(x0, dtype=float))
-    name = getattr(args, "controller", "fat")
+    setup = setup._replace(controller=zoo.controller(getattr(args, "controller", "fat"), setup))
     if getattr(args, "params", None) is not None:
-        if name != "fat":
-            raise UsageError(f"--params holds FAT controller parameters; it does not apply to --controller {name}")
         setup = setup._replace(controller=load_params(args.params, setup.controller, setup.system))
-    return setup._replace(controller=zoo.controller(name, setup)) if name != "fat" else setup
+    return setup
 
 
 def jsonable(value):

@@ -1,15 +1,18 @@
-"""`fatjax tune SYSTEM ...`: tune the FAT controller's gains by gradient descent on a
-closed-loop cost, then compare them with the paper's on a held-out batch.
+"""`fatjax tune SYSTEM [--controller NAME] ...`: tune a controller's gains by gradient
+descent on a closed-loop cost, then compare them with the starting ones on a held-out
+batch.
 
 Defaults, and why:
 - `--t1 5`: the paper's gains grow like `e^t`, so past ~5 s the closed loop is stiff,
   each rollout needs thousands of steps and the cost is dominated by a tail that no
   gain choice changes much; 5 s keeps the solves short and the landscape smooth.
-- `--tune`: the parameters that matter and stay well conditioned: the unicycle's
-  constant position gains `a`, its heading gain's scale `b` and the adaptation gains
-  `gamma`; the ball's gain scales `b`, growth rates `rate` and `gamma`. (Tuning the
-  unicycle's `rate` too lets Adam walk into gains so stiff that every solve runs out of
-  steps; that shows up as failed members.)
+- `--tune`: the parameters that matter and stay well conditioned. FAT on the unicycle:
+  the constant position gains `a`, the heading gain's scale `b` and the adaptation gains
+  `gamma`; on the ball: the gain scales `b`, growth rates `rate` and `gamma`; on the
+  other plants (constant `K`): `k` and `gamma`. (Tuning the unicycle's `rate` too lets
+  Adam walk into gains so stiff that every solve runs out of steps; that shows up as
+  failed members.) `--controller plain`: the same gains without `gamma`; `polar` and
+  `samson`: all of their (scalar) parameters.
 - The cost: `Q = I`, `R = 0.01 I`, `Q_f = 10 I`: a small input weight so that faster
   convergence is not bought with unbounded inputs.
 - Initial states uniform in the Monte-Carlo studies' default box
@@ -25,20 +28,32 @@ import jax
 import numpy as np
 
 from .. import tune as tuning
+from ..controller import FATController
 from ..loss import Cost, Objective
 from ..samplers import default_box
 from ._common import UsageError, add_setup_arguments, nonnegative_float, positive_float, positive_int, print_json, setup_from_args
 
 DEFAULT_T1 = 5.0
-DEFAULT_TUNE = {"unicycle": "a,b,gamma", "rolling-ball": "b,rate,gamma"}
+# What of the paper's exponential gains to tune; the other setups have a constant K.
+PAPER_GAINS = {"unicycle": "a,b", "rolling-ball": "b,rate"}
+
+
+def default_names(system: str, controller_name: str, controller) -> str:
+    """The parameters `fatjax tune` tunes when `--tune` is not given (see the module docstring)."""
+    if controller_name not in ("fat", "plain"):
+        return ",".join(tuning.tunable(controller))
+    gains = PAPER_GAINS.get(system, "k")
+    return gains + ",gamma" if controller_name == "fat" else gains
 
 
 def add_parser(subparsers):
-    parser = subparsers.add_parser("tune", help="tune the controller's gains by gradient descent on a closed-loop cost")
+    parser = subparsers.add_parser("tune", help="tune a controller's gains by gradient descent on a closed-loop cost")
     add_setup_arguments(parser, x0=False)
     parser.set_defaults(t1=DEFAULT_T1)
-    parser.add_argument("--tune", metavar="NAMES", help=f"comma-separated parameters to tune, of {', '.join(tuning.TUNABLE)} "
-                        f"(default: {DEFAULT_TUNE['unicycle']} for the unicycle, {DEFAULT_TUNE['rolling-ball']} for the ball)")
+    parser.add_argument("--tune", metavar="NAMES", help="comma-separated parameters to tune, of "
+                        + "; ".join(f"{cls}: {','.join(names)}" for cls, names in tuning.TUNABLE.items())
+                        + ". Default: fat a,b,gamma (unicycle), b,rate,gamma (rolling-ball), k,gamma (others); "
+                        "plain the same without gamma; polar, samson all of theirs")
     parser.add_argument("--steps", type=positive_int, default=100, help="optimiser steps (default %(default)s)")
     parser.add_argument("--batch", type=positive_int, default=32, help="initial states per step (default %(default)s)")
     parser.add_argument("--heldout", type=positive_int, default=256, help="held-out initial states (default %(default)s)")
@@ -65,12 +80,8 @@ def add_parser(subparsers):
 def run(args):
     if args.resume and not args.checkpoint:
         raise UsageError("--resume needs --checkpoint FILE")
-    if args.system not in DEFAULT_TUNE:
-        raise UsageError(f"fatjax tune knows the paper's plants ({', '.join(DEFAULT_TUNE)}), not {args.system}; use fatjax.tune from Python")
-    if getattr(args, "controller", "fat") != "fat":
-        raise UsageError(f"fatjax tune tunes the FAT controller, not --controller {args.controller}")
     setup = setup_from_args(args)
-    names = args.tune or DEFAULT_TUNE[args.system]
+    names = args.tune or default_names(args.system, args.controller, setup.controller)
     cost = Cost(args.state_weight, args.input_weight, args.terminal_weight, peak_weight=args.peak_weight)
     objective = Objective(setup.system, cost, args.t1, max_steps=args.max_steps)
     low, high = default_box(setup.system)
@@ -95,12 +106,14 @@ def run(args):
     )
     tune_seconds = time.perf_counter() - start
     evaluations = {
-        "paper": tuning.evaluate(objective, setup.controller, heldout, tol=args.tol),
+        "start": tuning.evaluate(objective, setup.controller, heldout, tol=args.tol),
         "tuned": tuning.evaluate(objective, result.controller, heldout, tol=args.tol),
-        "tuned_sign": tuning.evaluate(objective, tuning.with_robust(result.controller, "sign"), heldout, tol=args.tol),
     }
+    if isinstance(result.controller, FATController):  # tuned as tanh: also with the exact sign term
+        evaluations["tuned_sign"] = tuning.evaluate(objective, tuning.with_robust(result.controller, "sign"), heldout, tol=args.tol)
     info = {
         "system": args.system,
+        "controller": args.controller,
         "t1": args.t1,
         "tuned": list(result.values),
         "steps": result.steps,
@@ -116,8 +129,9 @@ def run(args):
         "heldout": {name: {k: v for k, v in e.items() if k != "final_errors"} for name, e in evaluations.items()},
     }
     if args.out:
-        tuning.save_params(args.out, result.values, system=args.system, t1=args.t1, robust=result.controller.robust,
-                           loss=result.final_loss, heldout=info["heldout"])
+        robust = getattr(result.controller, "robust", None)
+        tuning.save_params(args.out, result.values, controller=type(result.controller).__name__, system=args.system,
+                           t1=args.t1, robust=robust, loss=result.final_loss, heldout=info["heldout"])
     if args.plot:
         _plot(args.plot, result, evaluations)
     if args.json:
@@ -134,7 +148,7 @@ def _plot(path, result, evaluations):
 
     figure, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
     plot.loss_curve(result.loss_history, ax=left)
-    plot.final_errors({"paper": evaluations["paper"]["final_errors"], "tuned": evaluations["tuned"]["final_errors"]},
+    plot.final_errors({"start": evaluations["start"]["final_errors"], "tuned": evaluations["tuned"]["final_errors"]},
                       tol=evaluations["tuned"]["tol"], ax=right)
     figure.savefig(path, dpi=120)
     plt.close(figure)
@@ -142,13 +156,13 @@ def _plot(path, result, evaluations):
 
 def _report(info) -> str:
     lines = [
-        f"{info['system']}: tuned {', '.join(info['tuned'])} over {info['steps']} steps in {info['tune_seconds']:.1f} s "
+        f"{info['system']}, {info['controller']}: tuned {', '.join(info['tuned'])} over {info['steps']} steps in {info['tune_seconds']:.1f} s "
         f"(best at step {info['best_step']}{', stopped early' if info['stopped_early'] else ''})",
         f"  training loss: {info['initial_loss']:.4g} -> {info['final_loss']:.4g}",
     ]
     for name, value in info["params"].items():
         lines.append(f"  {name:>6} = {np.array2string(np.asarray(value), precision=4, max_line_width=120)}")
-    lines.append(f"  held-out ({info['heldout']['paper']['members']} initial states, t1 = {info['t1']:g} s):")
+    lines.append(f"  held-out ({info['heldout']['start']['members']} initial states, t1 = {info['t1']:g} s):")
     lines.append(f"    {'':<11} {'loss':>10} {'converged':>10} {'failed':>7} {'err q50':>10} {'err q90':>10} {'peak |u|':>10}")
     for name, e in info["heldout"].items():
         q = e["final_error_quantiles"]

@@ -13,8 +13,8 @@ __all__ = ["convergence", "final_histogram", "region_of_attraction", "settling_t
 
 
 def _final_error(result) -> np.ndarray:
-    """`max_j |x_j(t1)|` per member (nan for failed members)."""
-    error = np.max(np.abs(result.final_state), axis=1)
+    """`max_j |x_j(t1)|` per member, angles wrapped (nan for failed members)."""
+    error = np.max(result.final_error, axis=1)
     return np.where(result.successful, error, np.nan)
 
 
@@ -64,7 +64,7 @@ def region_of_attraction(result, states=(0, 1), *, color: str = "final", shape=N
 def final_histogram(result, ax=None):
     """Histograms of `|x_j(t1)|` per state over successful members (log scale), `tol` marked."""
     (axis,) = _axes(ax, 1)
-    final = np.abs(result.final_state[result.successful])
+    final = result.final_error[result.successful]
     tiny = np.finfo(float).tiny
     floor = max(np.min(final[final > 0], initial=result.tol) / 2, tiny)
     edges = np.logspace(np.log10(floor), np.log10(max(final.max(initial=result.tol), result.tol) * 2), 41)
