@@ -22,7 +22,7 @@ from .samplers import (
     ScaleParameter,
     default_box,
 )
-from .compare import Summary, compare, state_error, summarize
+from .compare import Summary, compare, summarize
 from .simulate import Rollout, closed_loop, default_solver, result_name, simulate, simulate_batch
 from .systems import (
     AbstractSystem,

@@ -2,7 +2,6 @@
 
 import json
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -13,45 +12,62 @@ from fatjax.cli.compare import _applicable
 from fatjax.compare import QUANTILES
 
 
-def test_state_error_wraps_angles_only():
-    system = fatjax.Unicycle()
-    error = fatjax.state_error(system, np.array([[0.0, 0.0, 2 * np.pi], [0.0, 0.005, -2 * np.pi + 0.02], [7.0, 0.0, 0.0]]))
-    np.testing.assert_allclose(error, [0.0, 0.02, 7.0], atol=1e-12)
+def test_error_wraps_angles_only():
+    xs = np.array([[0.0, 0.0, 2 * np.pi], [0.0, 0.005, -2 * np.pi + 0.02], [7.0, 0.0, 3.0]])
+    error = np.asarray(fatjax.Unicycle().error(xs))
+    np.testing.assert_allclose(error, [[0.0, 0.0, 0.0], [0.0, 0.005, 0.02], [7.0, 0.0, 3.0]], atol=1e-12)
+    assert error[2, 2] == 3.0  # an angle already in [-pi, pi) comes back exactly
+    # Only states in rad wrap: the chained form's are plain numbers.
+    assert np.asarray(fatjax.ChainedForm(3).error(xs))[0, 2] == 2 * np.pi
+
+
+def _study(final_state, result, num_steps, settling_time, peak_input, tol=1e-2) -> fatjax.MonteCarloResult:
+    """A hand-made study of the unicycle, as `montecarlo` would reduce it."""
+    n = len(result)
+    return fatjax.MonteCarloResult(
+        x0=np.zeros((n, 3)), final_state=np.asarray(final_state, float), result=np.asarray(result), num_steps=np.asarray(num_steps),
+        settling_time=np.asarray(settling_time, float), peak_input=np.asarray(peak_input, float), peak_dhat=np.zeros(n),
+        retried=np.zeros(n, bool), ts=np.linspace(0.0, 4.0, 5), within_tol_count=np.zeros(5, int), state_names=("x", "y", "theta"),
+        state_units=("m", "m", "rad"), tol=tol, t1=4.0, devices=1, chunk_size=8, seconds=1.0, compile_seconds=0.0, computed=n,
+        config={}, config_hash="",
+    )
 
 
 def test_summary_of_a_known_batch():
-    ts = np.linspace(0.0, 4.0, 5)
-    decay = np.array([1.0, 0.5, 0.005, 0.001, 0.0005])
-    xs = np.zeros((4, 5, 3))
-    xs[0, :, 0] = decay  # settles at t = 2
-    xs[1, :, 1] = [1.0, 0.001, 0.5, 0.002, 0.001]  # dips below, leaves, settles at t = 3
-    xs[2, :, 0] = 2.0  # never settles
-    xs[3, :, 0] = decay  # converges, but its solve failed: counted apart
-    us = np.zeros((4, 5, 2))
-    us[:, 1, 1] = [3.0, -5.0, 1.0, 100.0]
-    rollouts = fatjax.Rollout(ts=np.tile(ts, (4, 1)), xs=xs, dhat=np.zeros((4, 5, 0)), us=us, ustar=xs,
-                              result=np.array([0, 0, 0, 2]), num_steps=np.array([10, 20, 30, 40]))
-    summary = fatjax.summarize(fatjax.Unicycle(), rollouts, tol=1e-2)
+    study = _study(
+        final_state=[[5e-4, 0, 0], [0, 1e-3, 2 * np.pi], [2.0, 0, 0], [5e-4, 0, 0]],  # the second parked at heading 2 pi
+        result=[0, 0, 0, 2],  # the last converged, but its solve failed: counted apart
+        num_steps=[10, 20, 30, 40],
+        settling_time=[2.0, 3.0, np.inf, 2.0],
+        peak_input=[3.0, 5.0, 1.0, 100.0],
+    )
+    summary = fatjax.summarize(study)
     assert summary.count == 4 and summary.failed == 1
     assert summary.converged == 0.5
     assert summary.settling_time == 2.5  # median of 2 and 3
-    np.testing.assert_allclose(summary.final_error, np.quantile([0.0005, 0.001, 2.0], QUANTILES))
+    np.testing.assert_allclose(summary.final_error, np.quantile([0.0005, 0.001, 2.0], QUANTILES, method="inverted_cdf"))
     assert summary.peak_input == 3.0  # median of 3, 5, 1 (the failed member's 100 left out)
     assert summary.steps == 25.0
 
 
-def test_compare_runs_each_controller_on_the_same_states():
+def test_compare_runs_each_controller_on_the_same_states(tmp_path):
     system = fatjax.Unicycle()
     setup = fatjax.paper.unicycle(order=1, t1=2.0)
     x0s = np.array([[1.0, 1.0, 0.5], [-1.0, 0.5, 2.0], [0.5, -2.0, -1.0]])
     controllers = {"fat": setup.controller, "polar": fatjax.PolarUnicycle()}
-    summaries = fatjax.compare(system, controllers, x0s, 2.0, n_points=21)
+    summaries = fatjax.compare(system, controllers, x0s, 2.0, n_points=21, out=tmp_path)
     assert list(summaries) == ["fat", "polar"] and all(s.count == 3 and s.failed == 0 for s in summaries.values())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fat", "polar"]  # one resumable study each
     # Each member is the rollout simulate gives for its own start.
-    singles = [fatjax.simulate(system, setup.controller, jnp.asarray(x0), 2.0, n_points=21) for x0 in x0s]
-    assert summaries["fat"].steps == pytest.approx(np.mean([int(r.num_steps) for r in singles]))
-    expected = fatjax.summarize(system, jax.tree.map(lambda *leaves: jnp.stack(leaves), *singles))
-    np.testing.assert_allclose(summaries["fat"].final_error, expected.final_error, rtol=1e-6)
+    for name, controller in controllers.items():
+        singles = [fatjax.simulate(system, controller, jnp.asarray(x0), 2.0, n_points=21) for x0 in x0s]
+        assert summaries[name].steps == pytest.approx(np.mean([int(r.num_steps) for r in singles]))
+        errors = [np.max(np.abs(system.error(r.final_state))) for r in singles]
+        np.testing.assert_allclose(summaries[name].final_error, np.quantile(errors, QUANTILES, method="inverted_cdf"), rtol=1e-6)
+    # Run again on the same folder: everything is read back, the same numbers come out.
+    again = fatjax.compare(system, controllers, x0s, 2.0, n_points=21, out=tmp_path)
+    for name in controllers:
+        np.testing.assert_equal(again[name], summaries[name])  # nan (nobody settled) equals nan here
 
 
 @pytest.mark.parametrize(
@@ -68,12 +84,15 @@ def test_bad_compare_arguments(call, error, match):
         call()
 
 
-def test_cli_compare_json(capsys):
+def test_cli_compare_json(capsys, tmp_path):
     # By default, every controller that applies to the plant.
     assert list(_applicable(fatjax.paper.unicycle(), None)) == ["fat", "plain", "polar"]
     assert list(_applicable(fatjax.zoo.chained(), None)) == ["fat", "plain", "samson"]
-    assert main(["compare", "unicycle", "--n", "3", "--t1", "1", "--controllers", "polar", "--json"]) == 0
+    argv = ["compare", "unicycle", "--n", "3", "--t1", "1", "--controllers", "polar", "--json", "--out", str(tmp_path)]
+    assert main(argv) == 0
     info = json.loads(capsys.readouterr().out)
+    assert [p.name for p in tmp_path.iterdir()] == ["polar"]
+    assert main(argv) == 0 and json.loads(capsys.readouterr().out) == info  # resumed: read back, not rerun
     assert set(info["controllers"]) == {"polar"} and info["n"] == 3
     for summary in info["controllers"].values():
         assert {"converged", "final_error", "settling_time", "peak_input", "steps", "failed", "count"} <= set(summary)

@@ -219,12 +219,17 @@ def test_baseline_gradient_matches_central_differences_and_tune_lowers_the_loss(
     np.testing.assert_allclose(float(objective(result.controller, x0s)[0]), result.final_loss, rtol=1e-10)
 
 
+def _cli_tune(out, capsys, *options):
+    """`fatjax tune unicycle` on a tiny budget, its JSON; the parameters go to `out`."""
+    argv = ["tune", "unicycle", "--steps", "3", "--batch", "2", "--heldout", "3", "--t1", "0.5", "--max-steps", "500",
+            "--json", "--out", str(out), *options]
+    assert main(argv) == 0
+    return json.loads(capsys.readouterr().out)
+
+
 def test_baseline_params_save_load_and_the_cli(tmp_path, capsys):
     out = tmp_path / "polar.json"
-    argv = ["tune", "unicycle", "--controller", "polar", "--steps", "3", "--batch", "2", "--heldout", "3", "--t1", "0.5",
-            "--max-steps", "500", "--json", "--out", str(out)]
-    assert main(argv) == 0
-    info = json.loads(capsys.readouterr().out)
+    info = _cli_tune(out, capsys, "--controller", "polar")
     assert info["controller"] == "polar" and set(info["params"]) == {"gamma", "k", "h"}
     assert set(info["heldout"]) == {"start", "tuned"}  # no sign term to put back
     setup = fatjax.paper.unicycle(t1=0.5)
@@ -317,10 +322,7 @@ def test_saved_params_load_into_simulate_and_the_cli(tmp_path, capsys):
 
 def test_cli_tune_json(tmp_path, capsys):
     out = tmp_path / "tuned.json"
-    argv = ["tune", "unicycle", "--steps", "3", "--batch", "2", "--heldout", "3", "--t1", "0.5", "--order", "1",
-            "--max-steps", "500", "--json", "--out", str(out)]
-    assert main(argv) == 0
-    info = json.loads(capsys.readouterr().out)
+    info = _cli_tune(out, capsys, "--order", "1")
     assert {"initial_loss", "final_loss", "loss_history", "params", "heldout"} <= set(info)
     assert len(info["loss_history"]) == 3 and set(info["params"]) == {"a", "b", "gamma"}
     assert info["final_loss"] <= info["initial_loss"]

@@ -19,6 +19,8 @@ def add_parser(subparsers):
     parser.add_argument("--n", type=positive_int, default=32, help="initial states, uniform on the plant's default box (default %(default)s)")
     parser.add_argument("--seed", type=nonnegative_int, default=0, help="random seed for the initial states (default %(default)s)")
     parser.add_argument("--tol", type=positive_float, default=1e-2, help="converged: |x(t1)|_inf < tol, angles wrapped (default %(default)s)")
+    parser.add_argument("--lockstep", action="store_true", help="solve each chunk as one ODE with one step size (faster; see fatjax montecarlo)")
+    parser.add_argument("--out", metavar="DIR", help="keep each controller's study in DIR/NAME; resume the studies found there")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -43,7 +45,7 @@ def run(args):
     setup = setup_from_args(args)
     controllers = _applicable(setup, args.controllers)
     x0s = initial_states(setup.system, args.n, args.seed)
-    summaries = compare(setup.system, controllers, x0s, setup.t1, tol=args.tol)
+    summaries = compare(setup.system, controllers, x0s, setup.t1, tol=args.tol, lockstep=args.lockstep, out=args.out)
     if args.json:
         print_json(
             {
