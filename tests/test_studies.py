@@ -1,6 +1,7 @@
 """Every plant and every controller runs through the study tools, not only simulate:
 a Monte-Carlo batch for each (plant, controller) pair the zoo offers, and gradient
-tuning of the FAT controller on each of the zoo's plants."""
+tuning of the FAT controller on each of the zoo's plants (the baselines' own parameters are
+tuned in test_tune)."""
 
 import jax
 import numpy as np
