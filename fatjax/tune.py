@@ -114,8 +114,9 @@ def _fields(controller) -> dict[str, _Field]:
 
 
 def tunable(controller: AbstractController) -> tuple[str, ...]:
-    """The names of `controller`'s parameters that `tune` can move."""
-    return tuple(_fields(controller))
+    """The names of `controller`'s parameters that `tune` can move (of its gain's, those
+    of the gain class it has: `k` for a `ConstantGain`, `a, b, rate` for an `ExponentialGain`)."""
+    return tuple(name for name, field in _fields(controller).items() if field.gain is None or isinstance(controller.gain, field.gain))
 
 
 def _check_names(controller, names) -> tuple[str, ...]:

@@ -219,6 +219,16 @@ def test_baseline_gradient_matches_central_differences_and_tune_lowers_the_loss(
     np.testing.assert_allclose(float(objective(result.controller, x0s)[0]), result.final_loss, rtol=1e-10)
 
 
+def test_tunable_names_fit_the_controller():
+    assert tuning.tunable(fatjax.paper.unicycle().controller) == ("a", "b", "rate", "gamma", "delta", "width", "weight", "dhat0")
+    assert tuning.tunable(fatjax.FATController(gain=2.0)) == ("k", "gamma", "delta", "width", "weight", "dhat0")
+    assert tuning.tunable(fatjax.ProjectedFeedback(2.0)) == ("k",)
+    assert tuning.tunable(fatjax.SamsonChained()) == ("k1", "rate", "excitation", "frequency")
+    assert set(tuning.TUNABLE) == {"FATController", "ProjectedFeedback", "PolarUnicycle", "SamsonChained"}
+    with pytest.raises(TypeError, match="controller must be one of fatjax's FATController"):
+        tuning.tunable(object())
+
+
 def _cli_tune(out, capsys, *options):
     """`fatjax tune unicycle` on a tiny budget, its JSON; the parameters go to `out`."""
     argv = ["tune", "unicycle", "--steps", "3", "--batch", "2", "--heldout", "3", "--t1", "0.5", "--max-steps", "500",
