@@ -14,6 +14,7 @@ solver step, fatjax's achieved rate against the machine's peak, and where the ti
 - Where the time goes, at batch 1 and at a batch, all with a constant step (the same
   number of steps, so only the cost per step differs):
   a. fatjax's closed loop in `diffrax.diffeqsolve` (Tsit5, constant step);
+  a2. the same with `fatjax.Tsit5Unrolled` (fatjax's default: the stages unrolled);
   b. the same solve with a trivial field of the same state shape (`-y`): diffrax's
      per-step machinery alone;
   c. a hand-written fixed-step Tsit5 loop (`lax.fori_loop`) with fatjax's field;
@@ -116,8 +117,8 @@ def _hand_tsit5(field, y0, h, steps):
     return jax.lax.fori_loop(0, steps, body, y0)
 
 
-def _diffrax_const(field, y0, h, steps):
-    solution = diffrax.diffeqsolve(diffrax.ODETerm(field), diffrax.Tsit5(), 0.0, h * steps, h, y0,
+def _diffrax_const(field, y0, h, steps, solver=diffrax.Tsit5()):
+    solution = diffrax.diffeqsolve(diffrax.ODETerm(field), solver, 0.0, h * steps, h, y0,
                                    saveat=diffrax.SaveAt(t1=True), stepsize_controller=diffrax.ConstantStepSize(),
                                    max_steps=steps + 1, throw=False)
     return solution.ys
@@ -129,6 +130,8 @@ def breakdown(system, controller, x0s, repeats) -> dict:
     h = 10.0 / STEPS
     variants = {
         "a_diffrax_fatjax_field": lambda x0: _diffrax_const(field, (x0, controller.init(system, x0)), h, STEPS),
+        "a2_diffrax_unrolled_tsit5_fatjax_field": lambda x0: _diffrax_const(field, (x0, controller.init(system, x0)), h, STEPS,
+                                                                             fatjax.Tsit5Unrolled()),
         "b_diffrax_trivial_field": lambda x0: _diffrax_const(trivial, (x0, controller.init(system, x0)), h, STEPS),
         "c_bare_loop_fatjax_field": lambda x0: _hand_tsit5(field, (x0, controller.init(system, x0)), h, STEPS),
         "d_bare_loop_trivial_field": lambda x0: _hand_tsit5(trivial, (x0, controller.init(system, x0)), h, STEPS),

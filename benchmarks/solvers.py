@@ -28,6 +28,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402
 
 SOLVERS = {
+    "Tsit5Unrolled": fatjax.Tsit5Unrolled,  # fatjax's default: diffrax's Tsit5, stages unrolled
     "Tsit5": diffrax.Tsit5,
     "Dopri5": diffrax.Dopri5,
     "Dopri8": diffrax.Dopri8,

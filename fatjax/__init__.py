@@ -24,6 +24,7 @@ from .samplers import (
 )
 from .compare import Summary, compare, summarize
 from .simulate import Rollout, closed_loop, default_solver, result_name, simulate, simulate_batch
+from .solvers import Tsit5Unrolled
 from .systems import (
     AbstractSystem,
     BrockettIntegrator,

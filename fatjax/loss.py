@@ -169,7 +169,7 @@ class Objective(eqx.Module):
     """The batch loss `mean_b J_b` of a controller on `system` over `[0, t1]`.
 
     `n_points` saved points (for the peak input); `rtol`, `atol`, `max_steps`, `solver`
-    (default Tsit5), `adjoint` (default `RecursiveCheckpointAdjoint`, whose memory is
+    (default `default_solver()`, Tsit5), `adjoint` (default `RecursiveCheckpointAdjoint`, whose memory is
     bounded through `max_steps`) go to `simulate`. Keep `max_steps` modest: under `vmap`
     every member runs as long as the slowest, and a member that needs more fails and is
     penalised rather than stalling the batch.

@@ -484,7 +484,7 @@ def montecarlo(
       the settling time, the peaks and the convergence curve) and reduced on device.
     - `chunk_size` members run at once (rounded up to a multiple of 8 per device);
       `devices` defaults to `jax.local_devices()`.
-    - `solver` (default Tsit5), `rtol`, `atol`, `dt0`, `max_steps` as in `simulate`;
+    - `solver` (default `default_solver()`, Tsit5), `rtol`, `atol`, `dt0`, `max_steps` as in `simulate`;
       `max_steps` is lower than `simulate`'s because under `vmap` a chunk runs as long as
       its slowest member. `retry_solver` / `retry_max_steps`, when either is given, re-run
       the failed members only (e.g. `diffrax.Kvaerno5()`, more steps).

@@ -177,7 +177,9 @@ def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
 
 # Each baseline on the plant its law is for, with the parameters `tune` moves in it.
 BASELINES = {
-    "polar": (fatjax.Unicycle, lambda: fatjax.PolarUnicycle(), "gamma,k,h", [[1.0, 0.5, 0.4], [-0.5, 1.0, -0.8], [0.3, -0.7, 1.2]]),
+    # Starts whose headings stay inside (-pi, pi): where one crosses, the wrapped heading
+    # error has a kink (see README, "Gain tuning").
+    "polar": (fatjax.Unicycle, lambda: fatjax.PolarUnicycle(), "gamma,k,h", [[-1.0, 0.5, 0.4], [-0.5, 1.0, -0.8], [0.3, -0.7, 1.2]]),
     "samson": (lambda: fatjax.ChainedForm(3), lambda: fatjax.SamsonChained(), "k1,rate,excitation,frequency",
                [[0.5, 0.3, 0.4], [-0.4, 0.6, -0.2], [0.2, -0.5, 0.6]]),
     "plain": (fatjax.Unicycle, lambda: fatjax.ProjectedFeedback(_smooth_setup()[1].gain), "a,b,rate",
@@ -189,11 +191,10 @@ BASELINES = {
 def test_baseline_gradient_matches_central_differences_and_tune_lowers_the_loss(name):
     make_system, make_controller, names, x0s = BASELINES[name]
     system, controller, x0s = make_system(), make_controller(), jnp.array(x0s)
-    # These closed loops have kinks: Samson's |u1| where u1 = 0, and the wrapped heading
-    # error of the cost where the second polar member's heading crosses -pi. Across a
-    # kink the derivative of the discrete solve differs from that of the exact flow by
-    # about the solver's error there (up to 1e-4 relative, measured at this rtol, whatever
-    # the difference step), against O(1) for a wrong gradient.
+    # Samson's law has kinks where u1 = 0 (|u1|). Across a kink the derivative of the
+    # discrete solve differs from that of the exact flow by about the solver's error there
+    # (up to 1e-4 relative, measured at this rtol, whatever the difference step), against
+    # O(1) for a wrong gradient.
     objective = Objective(system, Cost(1.0, 0.1, 2.0), 1.5, n_points=3, rtol=1e-12, atol=1e-12, max_steps=4000)
     start = tuning.tunable_values(controller, system, names)
     theta = tuning.unconstrain(start, controller)

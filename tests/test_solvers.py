@@ -1,0 +1,72 @@
+"""`Tsit5Unrolled` against `diffrax.Tsit5`: the same steps, solution, dense output and
+gradients; a closed form; float32; the lockstep batch solve."""
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fatjax
+
+
+def test_it_is_the_default_and_tsit5s_tableau_is_fsal():
+    assert isinstance(fatjax.default_solver(), fatjax.Tsit5Unrolled)
+    tableau = diffrax.Tsit5.tableau
+    # What the unrolled step relies on: the last stage is taken at the solution.
+    np.testing.assert_array_equal(tableau.a_lower[-1], tableau.b_sol[:-1])
+    assert tableau.b_sol[-1] == 0
+
+
+def test_closed_form_and_dense_output():
+    ts = jnp.linspace(0.0, 2.0, 9)
+    solution = diffrax.diffeqsolve(
+        diffrax.ODETerm(lambda t, y, args: -y + jnp.sin(t)), fatjax.Tsit5Unrolled(), 0.0, 2.0, None, jnp.array(1.0),
+        stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-12), saveat=diffrax.SaveAt(ts=ts),
+    )
+    # y' = -y + sin t, y(0) = 1: y = 1.5 e^-t + (sin t - cos t) / 2.
+    exact = 1.5 * jnp.exp(-ts) + (jnp.sin(ts) - jnp.cos(ts)) / 2
+    np.testing.assert_allclose(solution.ys, exact, rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("make", [fatjax.paper.unicycle, fatjax.paper.rolling_ball], ids=["unicycle", "ball"])
+def test_same_steps_and_solution_as_diffrax_tsit5(make):
+    setup = make(t1=4.0)
+    low, high = setup.system.default_box()
+    x0s = jax.random.uniform(jax.random.key(0), (6, setup.system.state_dim), minval=np.asarray(low), maxval=np.asarray(high))
+
+    def batch(solver):
+        return jax.vmap(lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, solver=solver, n_points=41))(x0s)
+
+    unrolled, reference = batch(fatjax.Tsit5Unrolled()), batch(diffrax.Tsit5())
+    np.testing.assert_array_equal(unrolled.num_steps, reference.num_steps)
+    np.testing.assert_allclose(unrolled.xs, reference.xs, rtol=1e-9, atol=1e-10)  # saved points: the dense output
+    np.testing.assert_allclose(unrolled.dhat, reference.dhat, rtol=1e-9, atol=1e-10)
+    # The lockstep batch solve (one step size for all) takes it as well.
+    lockstep = fatjax.simulate_batch(setup.system, setup.controller, x0s, setup.t1, n_points=41)
+    lockstep_reference = fatjax.simulate_batch(setup.system, setup.controller, x0s, setup.t1, n_points=41, solver=diffrax.Tsit5())
+    np.testing.assert_array_equal(lockstep.num_steps, lockstep_reference.num_steps)
+    np.testing.assert_allclose(lockstep.xs, lockstep_reference.xs, rtol=1e-9, atol=1e-10)
+
+
+def test_same_gradient_as_diffrax_tsit5():
+    setup = fatjax.paper.unicycle(t1=3.0)
+
+    def final_cost(gamma, solver):
+        controller = fatjax.FATController(setup.controller.basis, setup.controller.gain, gamma=gamma)
+        return jnp.sum(fatjax.simulate(setup.system, controller, setup.x0, setup.t1, solver=solver).final_state ** 2)
+
+    gamma = jnp.array([1.0, 0.8, 1.2])
+    unrolled = jax.grad(final_cost)(gamma, fatjax.Tsit5Unrolled())
+    reference = jax.grad(final_cost)(gamma, diffrax.Tsit5())
+    assert np.all(np.isfinite(unrolled)) and np.all(unrolled != 0)
+    np.testing.assert_allclose(unrolled, reference, rtol=1e-8)
+
+
+def test_float32_stays_float32():
+    setup = fatjax.paper.unicycle(t1=3.0)
+    x0 = jnp.asarray(setup.x0, jnp.float32)
+    rollout = fatjax.simulate(setup.system, setup.controller, x0, setup.t1)
+    reference = fatjax.simulate(setup.system, setup.controller, setup.x0, setup.t1)
+    assert rollout.xs.dtype == jnp.float32 and rollout.result == 0
+    np.testing.assert_allclose(rollout.final_state, reference.final_state, atol=2e-3)
