@@ -11,8 +11,11 @@ PID controller takes the same steps and the solutions agree to rounding; the tes
 both against `diffrax.Tsit5`.
 
 Use it like any diffrax solver: `fatjax.simulate(..., solver=fatjax.Tsit5Unrolled())`. It is
-`fatjax.default_solver()`. ODEs only (a term with a control other than `t1 - t0`, e.g. an
-SDE's Brownian motion, is outside what it was checked for).
+`fatjax.default_solver()`: 2-3x faster under `vmap` (Monte-Carlo, tuning, batches). One
+unbatched rollout with a dense save grid is the exception (501 saved points: 7.1 against
+3.6 ms on the unicycle; the README's solver section), where `diffrax.Tsit5()` is quicker.
+ODEs only (a term with a control other than `t1 - t0`, e.g. an SDE's Brownian motion, is
+outside what it was checked for).
 """
 
 from __future__ import annotations
