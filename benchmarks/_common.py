@@ -113,14 +113,16 @@ def child(code: str, env: dict | None = None, timeout: float = 1800) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def script_main(doc: str, run, print_table, filename: str) -> None:
+def script_main(doc: str, run, print_table, filename: str, *, smoke: bool = True) -> None:
     """The command line every part shares: `[--quick] [--smoke] [--out DIR]`, a table on
-    stdout, the results as JSON in `DIR/filename`."""
+    stdout, the results as JSON in `DIR/filename`. `smoke=False` for a part that has no
+    smoke size: no `--smoke`, and `run(quick)`."""
     parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--smoke", action="store_true")
+    if smoke:
+        parser.add_argument("--smoke", action="store_true")
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
-    results = run(args.quick, args.smoke)
+    results = run(args.quick, args.smoke) if smoke else run(args.quick)
     print_table(results)
     save(args.out, filename, results)

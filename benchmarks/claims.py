@@ -9,9 +9,8 @@ Prints, per (system, t1, N), how many states end within 1e-2 of zero, the larges
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
+import sys
 
 import jax
 
@@ -20,6 +19,9 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import fatjax  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common  # noqa: E402
 
 TOLERANCE = 1e-2
 
@@ -43,12 +45,7 @@ def run(quick: bool = False) -> list[dict]:
     return rows
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--out", default="benchmarks/results")
-    args = parser.parse_args()
-    rows = run(args.quick)
+def print_table(rows: list[dict]) -> None:
     print(f"{'system':<13} {'t1':>4} {'N':>2} {'within 1e-2':>11} {'max |x(t1)|':>12} {'steps':>7}")
     for row in rows:
         if row["states_within_tol"] is None:
@@ -56,9 +53,10 @@ def main():
         else:
             print(f"{row['system']:<13} {row['t1']:>4g} {row['order']:>2} {row['states_within_tol']:>5}/{row['state_dim']:<5} "
                   f"{row['max_abs_final']:>12.1e} {row['num_steps']:>7}")
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "claims.json"), "w") as file:
-        json.dump(rows, file, indent=2)
+
+
+def main():
+    _common.script_main(__doc__, run, print_table, "claims.json", smoke=False)
 
 
 if __name__ == "__main__":

@@ -16,8 +16,6 @@ difference from the default's.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import sys
 import statistics
@@ -119,12 +117,7 @@ def run(quick: bool = False) -> dict:
     return {name: _case(name, make, batch, repeats, adjoints) for name, make in cases}
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--out", default="benchmarks/results")
-    args = parser.parse_args()
-    results = run(args.quick)
+def print_table(results: dict) -> None:
     print(f"{'system':<13} {'what':<24} {'run ms':>9} {'spread':>8} {'compile s':>9} {'temp MiB':>9} {'x fwd':>6} {'grad diff':>9}")
     for row in results.values():
         forward = row["forward"]
@@ -135,9 +128,10 @@ def main():
                   f"{item['compile_s']:>9.2f} {item['temp_mib'] or float('nan'):>9.2f} {item['grad_over_forward']:>6.2f} "
                   f"{item['grad_rel_diff']:>9.1e}")
         print(f"{'':<13} batch {row['batch']}, solver steps mean {row['solver_steps_mean']:.0f}, max {row['solver_steps_max']}")
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "gradients.json"), "w") as file:
-        json.dump(results, file, indent=2)
+
+
+def main():
+    _common.script_main(__doc__, run, print_table, "gradients.json", smoke=False)
 
 
 if __name__ == "__main__":

@@ -9,8 +9,6 @@ Dopri8 reference at rtol = atol = 1e-12. All at fatjax's default tolerances.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import sys
 import statistics
@@ -60,19 +58,15 @@ def run(quick: bool = False) -> dict:
     return results
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--out", default="benchmarks/results")
-    args = parser.parse_args()
-    results = run(args.quick)
-    print(f"{'system':<13} {'solver':<9} {'steps':>7} {'run ms':>9} {'spread':>8} {'compile s':>9} {'final err':>10}")
+def print_table(results: dict) -> None:
+    print(f"{'system':<13} {'solver':<13} {'steps':>7} {'run ms':>9} {'spread':>8} {'compile s':>9} {'final err':>10}")
     for row in results.values():
-        print(f"{row['system']:<13} {row['solver']:<9} {row['num_steps']:>7} {row['run_ms_median']:>9.1f} "
+        print(f"{row['system']:<13} {row['solver']:<13} {row['num_steps']:>7} {row['run_ms_median']:>9.1f} "
               f"{row['run_ms_spread']:>8.1f} {row['compile_s']:>9.2f} {row['final_error']:>10.1e}")
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "solvers.json"), "w") as file:
-        json.dump(results, file, indent=2)
+
+
+def main():
+    _common.script_main(__doc__, run, print_table, "solvers.json", smoke=False)
 
 
 if __name__ == "__main__":

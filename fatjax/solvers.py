@@ -34,18 +34,9 @@ _B_ERROR = tuple(float(b) for b in _TABLEAU.b_error)
 _C = tuple(float(c) for c in _TABLEAU.c)
 
 
-def _weighted_sum(coefficients, ks, start=None):
-    """`start + sum_i coefficients[i] k_i` over pytrees, zero coefficients skipped."""
-
-    def leaf(*leaves):
-        first, stages = (leaves[0], leaves[1:]) if start is not None else (None, leaves)
-        total = first
-        for coefficient, k in zip(coefficients, stages):
-            if coefficient != 0.0:
-                total = coefficient * k if total is None else total + coefficient * k
-        return total
-
-    return jax.tree.map(leaf, *((start,) if start is not None else ()), *ks)
+def _weighted_sum(coefficients, ks):
+    """`sum_i coefficients[i] k_i` over pytrees, zero coefficients skipped."""
+    return jax.tree.map(lambda *stages: sum(c * k for c, k in zip(coefficients, stages) if c != 0.0), *ks)
 
 
 class Tsit5Unrolled(diffrax.AbstractAdaptiveSolver):
@@ -72,16 +63,15 @@ class Tsit5Unrolled(diffrax.AbstractAdaptiveSolver):
         # The last stage of a step is the field at its end (FSAL): the next step starts
         # from it, except on the first step and after a jump. Under vmap, every member
         # evaluates it if any one must (as diffrax does), so the `cond` stays a branch.
-        f0 = jax.lax.cond(eqxi.unvmap_any(stale | made_jump), lambda: terms.vf(t0, y0, args), lambda: f0)
-        fs = [f0]
-        ks = [terms.prod(f0, control)]
+        f = jax.lax.cond(eqxi.unvmap_any(stale | made_jump), lambda: terms.vf(t0, y0, args), lambda: f0)
+        ks = [terms.prod(f, control)]
         for c, a in zip(_C, _A):
-            y = _weighted_sum(a, ks, start=y0)
-            fs.append(terms.vf(t0 + c * dt, y, args))
-            ks.append(terms.prod(fs[-1], control))
+            y = jax.tree.map(jnp.add, y0, _weighted_sum(a, ks))
+            f = terms.vf(t0 + c * dt, y, args)
+            ks.append(terms.prod(f, control))
         # Tsit5's last row of `a` is its solution weights (`b_sol`, whose seventh is 0):
-        # the last stage was taken at the solution, which is what makes it FSAL.
+        # the last stage, f, was taken at the solution, which is what makes it FSAL.
         y1 = y
         y_error = _weighted_sum(_B_ERROR, ks)
         dense_info = dict(y0=y0, y1=y1, k=jax.tree.map(lambda *k: jnp.stack(k), *ks))
-        return y1, y_error, dense_info, (jnp.array(False), fs[-1]), diffrax.RESULTS.successful
+        return y1, y_error, dense_info, (jnp.array(False), f), diffrax.RESULTS.successful

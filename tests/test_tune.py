@@ -213,7 +213,7 @@ def test_baseline_gradient_matches_central_differences_and_tune_lowers_the_loss(
         direction = jnp.asarray(direction)
         finite_difference = (batch(unflatten(flat + h * direction)) - batch(unflatten(flat - h * direction))) / (2 * h)
         exact = gradient @ direction
-        assert abs(exact - finite_difference) <= 3e-4 * abs(exact), (exact, finite_difference)
+        assert abs(exact - finite_difference) <= 1e-4 * abs(exact), (exact, finite_difference)
     result = tuning.tune(objective, controller, names, x0s, steps=6, learning_rate=0.1, progress=False)
     assert type(result.controller) is type(controller) and list(result.values) == names.split(",")
     assert result.final_loss == min(result.loss_history) < result.initial_loss
