@@ -29,7 +29,13 @@ def measure(function, repeats: int, *, warmup: bool = True) -> dict:
     first = timed(function)[1] if warmup else None
     times = [timed(function)[1] for _ in range(repeats)]
     median = statistics.median(times)
-    out = {"median_s": median, "min_s": min(times), "max_s": max(times), "spread_s": max(times) - min(times), "repeats": repeats}
+    out = {
+        "median_s": median,
+        "min_s": min(times),
+        "max_s": max(times),
+        "spread_s": max(times) - min(times),
+        "repeats": repeats,
+    }
     if first is not None:
         out["first_call_s"] = first
         out["compile_s"] = max(first - median, 0.0)
@@ -51,7 +57,12 @@ def skipped(package: str) -> dict:
 
 def machine() -> dict:
     """The CPU model, core count, memory and library versions, for the README's table."""
-    info = {"python": platform.python_version(), "jax": jax.__version__, "platform": jax.default_backend(), "devices": jax.device_count()}
+    info = {
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "platform": jax.default_backend(),
+        "devices": jax.device_count(),
+    }
     model, flags = None, ""
     try:
         with open("/proc/cpuinfo") as file:
@@ -66,7 +77,9 @@ def machine() -> dict:
         pass
     info["cpu_model"] = model or platform.processor() or platform.machine()
     info["cores"] = os.cpu_count()
-    info["simd"] = "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "sse" if "sse2" in flags else "unknown"
+    info["simd"] = (
+        "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "sse" if "sse2" in flags else "unknown"
+    )
     info["fma"] = "fma" in flags.split()
     try:
         with open("/proc/meminfo") as file:
@@ -107,7 +120,9 @@ def child(code: str, env: dict | None = None, timeout: float = 1800) -> dict:
     """Run `code` (which prints one JSON object last) in a fresh interpreter: for settings
     that must be fixed before JAX starts (XLA_FLAGS, the number of host devices)."""
     environment = dict(os.environ, **(env or {}))
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=environment, timeout=timeout)
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=environment, timeout=timeout
+    )
     if done.returncode != 0:
         return {"error": done.stderr.strip().splitlines()[-1] if done.stderr.strip() else f"exit {done.returncode}"}
     return json.loads(done.stdout.strip().splitlines()[-1])

@@ -122,8 +122,12 @@ SETUPS = {
 def _steady(function, repeats):
     value, first = _common.timed(function)
     times = [_common.timed(function)[1] for _ in range(repeats)]
-    return value, {"first_call_s": first, "run_s": times, "run_s_median": statistics.median(times),
-                   "compile_s": max(first - statistics.median(times), 0.0)}
+    return value, {
+        "first_call_s": first,
+        "run_s": times,
+        "run_s_median": statistics.median(times),
+        "compile_s": max(first - statistics.median(times), 0.0),
+    }
 
 
 def _plain_diffrax(jax_field, m):
@@ -133,9 +137,16 @@ def _plain_diffrax(jax_field, m):
     def plain(x0s):
         def one(x0):
             solution = diffrax.diffeqsolve(
-                diffrax.ODETerm(jax_field), diffrax.Tsit5(), 0.0, T1, None, (x0, jnp.zeros((3, m))),
-                saveat=diffrax.SaveAt(ts=ts), stepsize_controller=diffrax.PIDController(rtol=RTOL, atol=ATOL),
-                max_steps=20_000, throw=False,
+                diffrax.ODETerm(jax_field),
+                diffrax.Tsit5(),
+                0.0,
+                T1,
+                None,
+                (x0, jnp.zeros((3, m))),
+                saveat=diffrax.SaveAt(ts=ts),
+                stepsize_controller=diffrax.PIDController(rtol=RTOL, atol=ATOL),
+                max_steps=20_000,
+                throw=False,
             )
             return solution.ys[0][-1], solution.stats["num_steps"]
 
@@ -157,8 +168,13 @@ def _loop(name, solve, x0s, reference, m):
         final, seconds = _common.timed(lambda: solve(x0))
         times.append(seconds)
         errors.append(float(np.max(np.abs(np.asarray(final)[:m] - ref))))
-    return {"members": len(times), "loop_s": sum(times), "per_trajectory_s_median": statistics.median(times),
-            "traj_per_s": len(times) / sum(times), "max_final_diff_vs_fatjax": max(errors)}
+    return {
+        "members": len(times),
+        "loop_s": sum(times),
+        "per_trajectory_s_median": statistics.median(times),
+        "traj_per_s": len(times) / sum(times),
+        "max_final_diff_vs_fatjax": max(errors),
+    }
 
 
 def run_setup(name: str, quick: bool, smoke: bool) -> dict:
@@ -177,28 +193,52 @@ def run_setup(name: str, quick: bool, smoke: bool) -> dict:
     rows: dict[str, dict] = {}
 
     def study(devices, lockstep):
-        return fatjax.montecarlo(system, controller, None, n, key=jax.random.key(0), t1=t1, chunk_size=min(n, 512),
-                                 n_points=N_POINTS, rtol=RTOL, atol=ATOL, devices=devices, lockstep=lockstep, quiet=True)
+        return fatjax.montecarlo(
+            system,
+            controller,
+            None,
+            n,
+            key=jax.random.key(0),
+            t1=t1,
+            chunk_size=min(n, 512),
+            n_points=N_POINTS,
+            rtol=RTOL,
+            atol=ATOL,
+            devices=devices,
+            lockstep=lockstep,
+            quiet=True,
+        )
 
     device_sets = {f"{len(jax.local_devices())} devices": jax.local_devices()}
     if len(jax.local_devices()) > 1 and not smoke:
         device_sets["1 device"] = jax.local_devices()[:1]
-    variants = {f"fatjax{' lockstep' if lockstep else ''} ({where})": (devices, lockstep)
-                for lockstep in (False, True) for where, devices in device_sets.items()}
+    variants = {
+        f"fatjax{' lockstep' if lockstep else ''} ({where})": (devices, lockstep)
+        for lockstep in (False, True)
+        for where, devices in device_sets.items()
+    }
     reference = None
     for label, (devices, lockstep) in variants.items():
         first = study(devices, lockstep)
         reference = first if reference is None else reference
         times = [study(devices, lockstep).seconds for _ in range(repeats)]
-        rows[label] = {"members": n, "first_call_s": first.seconds, "compile_s": first.compile_seconds, "run_s": times,
-                       "run_s_median": statistics.median(times)}
+        rows[label] = {
+            "members": n,
+            "first_call_s": first.seconds,
+            "compile_s": first.compile_seconds,
+            "run_s": times,
+            "run_s_median": statistics.median(times),
+        }
     x0s, finals = reference.x0, reference.final_state
 
     jax_field, numpy_field = fields()
     plain = _plain_diffrax(jax_field, m)
     (final, steps), timing = _steady(lambda: plain(jnp.asarray(x0s)), repeats)
-    rows["plain jax.vmap(diffrax)"] = {"members": n, **timing,
-                                        "max_final_diff_vs_fatjax": float(np.max(np.abs(np.asarray(final) - finals)))}
+    rows["plain jax.vmap(diffrax)"] = {
+        "members": n,
+        **timing,
+        "max_final_diff_vs_fatjax": float(np.max(np.abs(np.asarray(final) - finals))),
+    }
     for row in rows.values():
         row["traj_per_s"] = n / row["run_s_median"]
         row["traj_per_s_whole"] = n / row["first_call_s"]
@@ -207,15 +247,27 @@ def run_setup(name: str, quick: bool, smoke: bool) -> dict:
     y0 = lambda x0: np.concatenate([x0, np.zeros(3 * m)])  # noqa: E731
     for method in ("RK45", "LSODA"):
         rows[f"scipy solve_ivp {method} loop"] = _loop(
-            method, lambda x0: solve_ivp(numpy_field, (0.0, t1), y0(x0), method=method, t_eval=ts, rtol=RTOL, atol=ATOL).y[:, -1],
-            x0s[:subset], finals[:subset], m)
+            method,
+            lambda x0: solve_ivp(numpy_field, (0.0, t1), y0(x0), method=method, t_eval=ts, rtol=RTOL, atol=ATOL).y[
+                :, -1
+            ],
+            x0s[:subset],
+            finals[:subset],
+            m,
+        )
     if _common.have("control"):
         import control
 
         closed = _control_system(numpy_field, m)
         rows["python-control input_output_response loop"] = _loop(
-            "control", lambda x0: control.input_output_response(closed, ts, 0.0, y0(x0), solve_ivp_kwargs=dict(rtol=RTOL, atol=ATOL)).states[:, -1],
-            x0s[:subset], finals[:subset], m)
+            "control",
+            lambda x0: control.input_output_response(
+                closed, ts, 0.0, y0(x0), solve_ivp_kwargs=dict(rtol=RTOL, atol=ATOL)
+            ).states[:, -1],
+            x0s[:subset],
+            finals[:subset],
+            m,
+        )
     else:
         rows["python-control input_output_response loop"] = _common.skipped("control")
 
@@ -223,7 +275,12 @@ def run_setup(name: str, quick: bool, smoke: bool) -> dict:
     fat = max((rows[label] for label in variants), key=lambda row: row["traj_per_s"])
     fastest_scipy = max((k for k in rows if k.startswith("scipy")), key=lambda k: rows[k]["traj_per_s"])
     out = {
-        "system": name, "n": n, "t1": t1, "rtol": RTOL, "atol": ATOL, "n_points": N_POINTS,
+        "system": name,
+        "n": n,
+        "t1": t1,
+        "rtol": RTOL,
+        "atol": ATOL,
+        "n_points": N_POINTS,
         "steps": {"median": float(np.median(reference.num_steps)), "max": int(reference.num_steps.max())},
         "n_failed": int(reference.n_failed),
         "rows": rows,
@@ -258,18 +315,29 @@ def print_table(results: dict) -> None:
         if name not in results:
             continue
         setup = results[name]
-        print(f"{name}: t1 = {setup['t1']:g} s, n = {setup['n']}, steps median {setup['steps']['median']:g}, max {setup['steps']['max']}")
+        print(
+            f"{name}: t1 = {setup['t1']:g} s, n = {setup['n']}, steps median "
+            f"{setup['steps']['median']:g}, max {setup['steps']['max']}"
+        )
         print(f"  {'method':<44} {'members':>7} {'traj/s':>10} {'compile s':>9} {'final diff':>10}")
         for label, row in setup["rows"].items():
             if "skipped" in row:
                 print(f"  {label:<44} {row['skipped']}")
                 continue
             diff = row.get("max_final_diff_vs_fatjax")
-            print(f"  {label:<44} {row['members']:>7} {row['traj_per_s']:>10.1f} {row.get('compile_s', 0.0):>9.2f} "
-                  f"{'' if diff is None else f'{diff:.1e}':>10}")
-        print(f"  fatjax over fastest scipy ({setup['fastest_scipy']}): {setup['speedup_vs_scipy']:.1f}x (goal 500x); "
-              f"over plain diffrax: {setup['speedup_vs_plain_diffrax']:.2f}x (goal 2.5x)"
-              + (f"; over python-control: {setup['speedup_vs_python_control']:.1f}x" if "speedup_vs_python_control" in setup else ""))
+            print(
+                f"  {label:<44} {row['members']:>7} {row['traj_per_s']:>10.1f} {row.get('compile_s', 0.0):>9.2f} "
+                f"{'' if diff is None else f'{diff:.1e}':>10}"
+            )
+        print(
+            f"  fatjax over fastest scipy ({setup['fastest_scipy']}): {setup['speedup_vs_scipy']:.1f}x (goal 500x); "
+            f"over plain diffrax: {setup['speedup_vs_plain_diffrax']:.2f}x (goal 2.5x)"
+            + (
+                f"; over python-control: {setup['speedup_vs_python_control']:.1f}x"
+                if "speedup_vs_python_control" in setup
+                else ""
+            )
+        )
 
 
 def main():

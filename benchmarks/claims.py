@@ -35,13 +35,19 @@ def run(quick: bool = False) -> list[dict]:
                 rollout = fatjax.simulate(*make(order=order, t1=t1), max_steps=200_000)
                 final = np.abs(np.asarray(rollout.final_state))
                 ok = bool(rollout.result == 0)
-                rows.append({
-                    "system": name, "t1": t1, "order": order, "result": fatjax.result_name(rollout.result),
-                    "num_steps": int(rollout.num_steps),
-                    "states_within_tol": int(np.sum(final < TOLERANCE)) if ok else None,
-                    "state_dim": len(final), "max_abs_final": float(final.max()) if ok else None,
-                    "abs_final": final.tolist() if ok else None,
-                })
+                rows.append(
+                    {
+                        "system": name,
+                        "t1": t1,
+                        "order": order,
+                        "result": fatjax.result_name(rollout.result),
+                        "num_steps": int(rollout.num_steps),
+                        "states_within_tol": int(np.sum(final < TOLERANCE)) if ok else None,
+                        "state_dim": len(final),
+                        "max_abs_final": float(final.max()) if ok else None,
+                        "abs_final": final.tolist() if ok else None,
+                    }
+                )
     return rows
 
 
@@ -51,8 +57,11 @@ def print_table(rows: list[dict]) -> None:
         if row["states_within_tol"] is None:
             print(f"{row['system']:<13} {row['t1']:>4g} {row['order']:>2} {row['result']:>32}")
         else:
-            print(f"{row['system']:<13} {row['t1']:>4g} {row['order']:>2} {row['states_within_tol']:>5}/{row['state_dim']:<5} "
-                  f"{row['max_abs_final']:>12.1e} {row['num_steps']:>7}")
+            print(
+                f"{row['system']:<13} {row['t1']:>4g} {row['order']:>2} "
+                f"{row['states_within_tol']:>5}/{row['state_dim']:<5} "
+                f"{row['max_abs_final']:>12.1e} {row['num_steps']:>7}"
+            )
 
 
 def main():

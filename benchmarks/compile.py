@@ -105,8 +105,15 @@ def montecarlo_compile(counter: CompileCounter, smoke: bool) -> dict:
     with counter:
         second = fatjax.montecarlo(system, controller, None, n, key=key, t1=t1, chunk_size=chunk, quiet=True)
     two = counter.summary()
-    return {"chunk": first.chunk_size, "compile_s_reported": first.compile_seconds, "first_call": one, "first_call_s": first.seconds,
-            "second_call_new_values": two, "second_call_s": second.seconds, "recompiled": two["compiles"] > 0 or second.compile_seconds > 0}
+    return {
+        "chunk": first.chunk_size,
+        "compile_s_reported": first.compile_seconds,
+        "first_call": one,
+        "first_call_s": first.seconds,
+        "second_call_new_values": two,
+        "second_call_s": second.seconds,
+        "recompiled": two["compiles"] > 0 or second.compile_seconds > 0,
+    }
 
 
 def tune_compile(counter: CompileCounter, smoke: bool) -> dict:
@@ -127,7 +134,13 @@ def tune_compile(counter: CompileCounter, smoke: bool) -> dict:
     with counter:
         tune(new_controller, new_x0s)
     second = counter.summary()
-    return {"batch": int(x0s.shape[0]), "steps": 2, "first_call": first, "second_call_new_values": second, "recompiled": second["compiles"] > 0}
+    return {
+        "batch": int(x0s.shape[0]),
+        "steps": 2,
+        "first_call": first,
+        "second_call_new_values": second,
+        "recompiled": second["compiles"] > 0,
+    }
 
 
 def run(quick: bool = False, smoke: bool = False) -> dict:
@@ -137,20 +150,27 @@ def run(quick: bool = False, smoke: bool = False) -> dict:
         results["tune_step"] = {"skipped": "not run in --smoke mode (its compile takes tens of seconds)"}
     else:
         results["tune_step"] = tune_compile(counter, smoke)
-    results["no_recompile_on_new_values"] = not any(results[k].get("recompiled", False) for k in ("simulate", "montecarlo_chunk", "tune_step"))
+    results["no_recompile_on_new_values"] = not any(
+        results[k].get("recompiled", False) for k in ("simulate", "montecarlo_chunk", "tune_step")
+    )
     return results
 
 
 def print_table(results: dict) -> None:
-    print(f"{'program':<18} {'first call s':>12} {'compiles':>8} {'XLA compile s':>13} {'trace+lower s':>13} {'2nd call compiles':>17}")
+    print(
+        f"{'program':<18} {'first call s':>12} {'compiles':>8} "
+        f"{'XLA compile s':>13} {'trace+lower s':>13} {'2nd call compiles':>17}"
+    )
     for name in ("simulate", "montecarlo_chunk", "tune_step"):
         row = results[name]
         if "skipped" in row:
             print(f"{name:<18} {row['skipped']}")
             continue
         first, second = row["first_call"], row["second_call_new_values"]
-        print(f"{name:<18} {first['wall_s']:>12.2f} {first['compiles']:>8} {first['backend_compile_s']:>13.2f} "
-              f"{first['trace_s'] + first['lower_s']:>13.2f} {second['compiles']:>17}")
+        print(
+            f"{name:<18} {first['wall_s']:>12.2f} {first['compiles']:>8} {first['backend_compile_s']:>13.2f} "
+            f"{first['trace_s'] + first['lower_s']:>13.2f} {second['compiles']:>17}"
+        )
     print(f"second call with new gain values, x0, t1 compiles nothing: {results['no_recompile_on_new_values']}")
     for name in ("simulate", "montecarlo_chunk", "tune_step"):
         if results[name].get("recompiled"):

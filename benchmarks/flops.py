@@ -51,9 +51,12 @@ def _cost(function, *args) -> dict:
     analysis = compiled.cost_analysis()
     analysis = analysis[0] if isinstance(analysis, (list, tuple)) else analysis
     text = compiled.as_text()
-    return {"flops": float(analysis.get("flops", float("nan"))), "transcendentals": float(analysis.get("transcendentals", 0.0)),
-            "bytes_accessed": float(analysis.get("bytes accessed", float("nan"))),
-            "hlo_instructions": len(re.findall(r"^\s+\S+ = ", text, flags=re.M))}
+    return {
+        "flops": float(analysis.get("flops", float("nan"))),
+        "transcendentals": float(analysis.get("transcendentals", 0.0)),
+        "bytes_accessed": float(analysis.get("bytes accessed", float("nan"))),
+        "hlo_instructions": len(re.findall(r"^\s+\S+ = ", text, flags=re.M)),
+    }
 
 
 def counts(system, controller, x0) -> dict:
@@ -73,13 +76,23 @@ def counts(system, controller, x0) -> dict:
     size = int(sum(np.size(leaf) for leaf in jax.tree.leaves(y0)))
     a_lower, b, _ = _tsit5_tableau()
     tableau = diffrax.Tsit5().tableau
-    coefficients = sum(int(np.count_nonzero(row)) for row in a_lower) + int(np.count_nonzero(b)) + int(np.count_nonzero(np.asarray(tableau.b_error)))
+    coefficients = (
+        sum(int(np.count_nonzero(row)) for row in a_lower)
+        + int(np.count_nonzero(b))
+        + int(np.count_nonzero(np.asarray(tableau.b_error)))
+    )
     # By hand: 6 new field evaluations per step (FSAL), a multiply-add per tableau
     # coefficient per state for the stages, the solution and the error estimate, and the
     # PID controller's scaled RMS norm (about 4 flops per state).
     by_hand = 6 * rhs["flops"] + 2 * size * coefficients + 4 * size
-    return {"rhs": rhs, "tsit5_step": one_step, "state_size": size, "tableau_coefficients": coefficients,
-            "step_flops_by_hand": by_hand, "step_transcendentals_by_hand": 6 * rhs["transcendentals"]}
+    return {
+        "rhs": rhs,
+        "tsit5_step": one_step,
+        "state_size": size,
+        "tableau_coefficients": coefficients,
+        "step_flops_by_hand": by_hand,
+        "step_transcendentals_by_hand": 6 * rhs["transcendentals"],
+    }
 
 
 def peak(info: dict) -> dict:
@@ -87,10 +100,17 @@ def peak(info: dict) -> dict:
     fma_units = 2 if info["simd"] == "avx512" else 2 if info["fma"] else 1
     ghz = (info.get("cpu_mhz") or 2000.0) / 1e3
     cores = info["cores"]
-    return {"cores": cores, "ghz": ghz, "float64_lanes": lanes, "fma_units_per_core": fma_units, "flops_per_fma": 2,
-            "peak_gflops_float64": cores * ghz * lanes * fma_units * 2,
-            "peak_gflops_float64_one_core": ghz * lanes * fma_units * 2,
-            "assumptions": "clock from /proc/cpuinfo (no turbo), 2 FMA units per core, float64 SIMD width from the CPU flags"}
+    return {
+        "cores": cores,
+        "ghz": ghz,
+        "float64_lanes": lanes,
+        "fma_units_per_core": fma_units,
+        "flops_per_fma": 2,
+        "peak_gflops_float64": cores * ghz * lanes * fma_units * 2,
+        "peak_gflops_float64_one_core": ghz * lanes * fma_units * 2,
+        "assumptions": "clock from /proc/cpuinfo (no turbo), 2 "
+        "FMA units per core, float64 SIMD width from the CPU flags",
+    }
 
 
 def _tsit5_tableau():
@@ -118,9 +138,18 @@ def _hand_tsit5(field, y0, h, steps):
 
 
 def _diffrax_const(field, y0, h, steps, solver=diffrax.Tsit5()):
-    solution = diffrax.diffeqsolve(diffrax.ODETerm(field), solver, 0.0, h * steps, h, y0,
-                                   saveat=diffrax.SaveAt(t1=True), stepsize_controller=diffrax.ConstantStepSize(),
-                                   max_steps=steps + 1, throw=False)
+    solution = diffrax.diffeqsolve(
+        diffrax.ODETerm(field),
+        solver,
+        0.0,
+        h * steps,
+        h,
+        y0,
+        saveat=diffrax.SaveAt(t1=True),
+        stepsize_controller=diffrax.ConstantStepSize(),
+        max_steps=steps + 1,
+        throw=False,
+    )
     return solution.ys
 
 
@@ -130,8 +159,9 @@ def breakdown(system, controller, x0s, repeats) -> dict:
     h = 10.0 / STEPS
     variants = {
         "a_diffrax_fatjax_field": lambda x0: _diffrax_const(field, (x0, controller.init(system, x0)), h, STEPS),
-        "a2_diffrax_unrolled_tsit5_fatjax_field": lambda x0: _diffrax_const(field, (x0, controller.init(system, x0)), h, STEPS,
-                                                                             fatjax.Tsit5Unrolled()),
+        "a2_diffrax_unrolled_tsit5_fatjax_field": lambda x0: _diffrax_const(
+            field, (x0, controller.init(system, x0)), h, STEPS, fatjax.Tsit5Unrolled()
+        ),
         "b_diffrax_trivial_field": lambda x0: _diffrax_const(trivial, (x0, controller.init(system, x0)), h, STEPS),
         "c_bare_loop_fatjax_field": lambda x0: _hand_tsit5(field, (x0, controller.init(system, x0)), h, STEPS),
         "d_bare_loop_trivial_field": lambda x0: _hand_tsit5(trivial, (x0, controller.init(system, x0)), h, STEPS),
@@ -146,24 +176,33 @@ def breakdown(system, controller, x0s, repeats) -> dict:
             # Interleaving-free minimum of repeats: these are micro-benchmarks on a shared
             # machine, and the minimum is the least disturbed measurement.
             times = [_common.timed(lambda: run(xs))[1] for _ in range(repeats)]
-            row[name] = {"us_per_lane_step_min": 1e6 * min(times) / (batch * STEPS),
-                         "us_per_lane_step_median": 1e6 * statistics.median(times) / (batch * STEPS)}
+            row[name] = {
+                "us_per_lane_step_min": 1e6 * min(times) / (batch * STEPS),
+                "us_per_lane_step_median": 1e6 * statistics.median(times) / (batch * STEPS),
+            }
         rows[str(batch)] = row
     return rows
 
 
 def achieved(system, controller, x0s, flops_per_step, repeats) -> dict:
-    run = jax.jit(jax.vmap(lambda x: fatjax.simulate(system, controller, x, 10.0, n_points=2, max_steps=20_000).num_steps))
+    run = jax.jit(
+        jax.vmap(lambda x: fatjax.simulate(system, controller, x, 10.0, n_points=2, max_steps=20_000).num_steps)
+    )
     steps = np.asarray(run(x0s))
     times = [_common.timed(lambda: run(x0s))[1] for _ in range(repeats)]
     seconds = statistics.median(times)
     # Under vmap every lane runs until the slowest is done: the hardware does max-steps
     # lane-steps, of which the sum of each lane's own steps is useful work.
     executed = steps.max() * steps.size
-    return {"batch": int(steps.size), "run_s_median": seconds, "useful_lane_steps": int(steps.sum()), "executed_lane_steps": int(executed),
-            "lane_efficiency": float(steps.sum() / executed),
-            "us_per_lane_step": 1e6 * seconds / executed,
-            "achieved_gflops": flops_per_step * steps.sum() / seconds / 1e9}
+    return {
+        "batch": int(steps.size),
+        "run_s_median": seconds,
+        "useful_lane_steps": int(steps.sum()),
+        "executed_lane_steps": int(executed),
+        "lane_efficiency": float(steps.sum() / executed),
+        "us_per_lane_step": 1e6 * seconds / executed,
+        "achieved_gflops": flops_per_step * steps.sum() / seconds / 1e9,
+    }
 
 
 def run(quick: bool = False, smoke: bool = False) -> dict:
@@ -189,20 +228,35 @@ def print_table(results: dict) -> None:
         if "error" in row:
             print(f"  {name}: {row['error']}")
             continue
-        print(f"  {name:<20} {row['flops']:>7.0f} flops {row['transcendentals']:>4.0f} transcendentals "
-              f"{row['bytes_accessed']:>7.0f} bytes {row['hlo_instructions']:>5} HLO instructions")
-    print(f"  one step by hand: {c['step_flops_by_hand']:.0f} flops + {c['step_transcendentals_by_hand']:.0f} transcendentals "
-          f"(6 x field + 2 x {c['state_size']} states x {c['tableau_coefficients']} tableau coefficients + norm); XLA's count of "
-          f"solver.step is lower because it counts the stage loop's body once")
+        print(
+            f"  {name:<20} {row['flops']:>7.0f} flops {row['transcendentals']:>4.0f} transcendentals "
+            f"{row['bytes_accessed']:>7.0f} bytes {row['hlo_instructions']:>5} HLO instructions"
+        )
+    print(
+        f"  one step by hand: {c['step_flops_by_hand']:.0f} flops + "
+        f"{c['step_transcendentals_by_hand']:.0f} transcendentals "
+        f"(6 x field + 2 x {c['state_size']} states x {c['tableau_coefficients']} "
+        "tableau coefficients + norm); XLA's count of "
+        f"solver.step is lower because it counts the stage loop's body once"
+    )
     p, a = results["peak"], results["achieved"]
-    print(f"  peak: {p['cores']} cores x {p['ghz']:.2f} GHz x {p['float64_lanes']} lanes x {p['fma_units_per_core']} FMA x 2 = "
-          f"{p['peak_gflops_float64']:.0f} GFLOP/s float64 ({p['assumptions']})")
-    print(f"  achieved (batch {a['batch']}): {a['achieved_gflops']:.3f} GFLOP/s = {100 * a['fraction_of_peak']:.2f}% of peak "
-          f"({100 * a['fraction_of_one_core_peak']:.2f}% of one core); {a['us_per_lane_step']:.2f} us per lane-step; "
-          f"lane efficiency {100 * a['lane_efficiency']:.0f}%")
+    print(
+        f"  peak: {p['cores']} cores x {p['ghz']:.2f} GHz x "
+        f"{p['float64_lanes']} lanes x {p['fma_units_per_core']} FMA x 2 = "
+        f"{p['peak_gflops_float64']:.0f} GFLOP/s float64 ({p['assumptions']})"
+    )
+    print(
+        f"  achieved (batch {a['batch']}): {a['achieved_gflops']:.3f} "
+        f"GFLOP/s = {100 * a['fraction_of_peak']:.2f}% of peak "
+        f"({100 * a['fraction_of_one_core_peak']:.2f}% of one core); {a['us_per_lane_step']:.2f} us per lane-step; "
+        f"lane efficiency {100 * a['lane_efficiency']:.0f}%"
+    )
     print("  where the time goes (us per lane-step, min of repeats; constant step, 1000 steps)")
     for batch, row in results["breakdown"].items():
-        print(f"    batch {batch:>4}: " + "  ".join(f"{name}={value['us_per_lane_step_min']:.3f}" for name, value in row.items()))
+        print(
+            f"    batch {batch:>4}: "
+            + "  ".join(f"{name}={value['us_per_lane_step_min']:.3f}" for name, value in row.items())
+        )
 
 
 def main():

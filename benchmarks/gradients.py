@@ -17,8 +17,8 @@ difference from the default's.
 from __future__ import annotations
 
 import os
-import sys
 import statistics
+import sys
 import time
 
 import jax
@@ -44,7 +44,6 @@ ADJOINTS = {
     "backsolve": diffrax.BacksolveAdjoint,
     "direct": diffrax.DirectAdjoint,
 }
-
 
 
 def _measure(jitted, args, repeats: int) -> dict:
@@ -118,16 +117,26 @@ def run(quick: bool = False) -> dict:
 
 
 def print_table(results: dict) -> None:
-    print(f"{'system':<13} {'what':<24} {'run ms':>9} {'spread':>8} {'compile s':>9} {'temp MiB':>9} {'x fwd':>6} {'grad diff':>9}")
+    print(
+        f"{'system':<13} {'what':<24} {'run ms':>9} {'spread':>8} "
+        f"{'compile s':>9} {'temp MiB':>9} {'x fwd':>6} {'grad diff':>9}"
+    )
     for row in results.values():
         forward = row["forward"]
-        print(f"{row['system']:<13} {'forward':<24} {forward['run_ms_median']:>9.1f} {forward['run_ms_spread']:>8.1f} "
-              f"{forward['compile_s']:>9.2f} {forward['temp_mib'] or float('nan'):>9.2f} {1.0:>6.2f} {'':>9}")
+        print(
+            f"{row['system']:<13} {'forward':<24} {forward['run_ms_median']:>9.1f} {forward['run_ms_spread']:>8.1f} "
+            f"{forward['compile_s']:>9.2f} {forward['temp_mib'] or float('nan'):>9.2f} {1.0:>6.2f} {'':>9}"
+        )
         for name, item in row["adjoints"].items():
-            print(f"{'':<13} {'grad/' + name:<24} {item['run_ms_median']:>9.1f} {item['run_ms_spread']:>8.1f} "
-                  f"{item['compile_s']:>9.2f} {item['temp_mib'] or float('nan'):>9.2f} {item['grad_over_forward']:>6.2f} "
-                  f"{item['grad_rel_diff']:>9.1e}")
-        print(f"{'':<13} batch {row['batch']}, solver steps mean {row['solver_steps_mean']:.0f}, max {row['solver_steps_max']}")
+            print(
+                f"{'':<13} {'grad/' + name:<24} {item['run_ms_median']:>9.1f} {item['run_ms_spread']:>8.1f} "
+                f"{item['compile_s']:>9.2f} {item['temp_mib'] or float('nan'):>9.2f} {item['grad_over_forward']:>6.2f} "
+                f"{item['grad_rel_diff']:>9.1e}"
+            )
+        print(
+            f"{'':<13} batch {row['batch']}, solver steps mean "
+            f"{row['solver_steps_mean']:.0f}, max {row['solver_steps_max']}"
+        )
 
 
 def main():

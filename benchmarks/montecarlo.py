@@ -93,8 +93,19 @@ def run(quick: bool = False) -> dict:
 
     def fatjax_study(devices, lockstep):
         return fatjax.montecarlo(
-            setup.system, setup.controller, None, n, key=jax.random.key(0), t1=t1, chunk_size=chunk,
-            n_points=n_points, rtol=rtol, atol=atol, devices=devices, lockstep=lockstep, quiet=True,
+            setup.system,
+            setup.controller,
+            None,
+            n,
+            key=jax.random.key(0),
+            t1=t1,
+            chunk_size=chunk,
+            n_points=n_points,
+            rtol=rtol,
+            atol=atol,
+            devices=devices,
+            lockstep=lockstep,
+            quiet=True,
         )
 
     device_sets = {"1 device": jax.local_devices()[:1]}
@@ -118,11 +129,19 @@ def run(quick: bool = False) -> dict:
     def plain(x0s):
         def one(x0):
             solution = diffrax.diffeqsolve(
-                diffrax.ODETerm(jax_field), diffrax.Tsit5(), 0.0, t1, None, (x0, jnp.zeros((3, 3))),
-                saveat=diffrax.SaveAt(ts=jnp.asarray(ts)), stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
-                max_steps=20_000, throw=False,
+                diffrax.ODETerm(jax_field),
+                diffrax.Tsit5(),
+                0.0,
+                t1,
+                None,
+                (x0, jnp.zeros((3, 3))),
+                saveat=diffrax.SaveAt(ts=jnp.asarray(ts)),
+                stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+                max_steps=20_000,
+                throw=False,
             )
             return solution.ys, solution.result._value
+
         return jax.vmap(one)(x0s)
 
     def plain_all():
@@ -153,7 +172,9 @@ def run(quick: bool = False) -> dict:
         # A different solver: agreement to the tolerances, not to the last digit.
         np.testing.assert_allclose(final, reference.final_state[i], rtol=1e-3, atol=1e-4)
     seconds = statistics.median(per_trajectory)
-    rows["scipy solve_ivp loop (extrapolated)"] = dict(members=scipy_subset, first_call_s=seconds * n, compile_s=0.0, run_s=[seconds * n])
+    rows["scipy solve_ivp loop (extrapolated)"] = dict(
+        members=scipy_subset, first_call_s=seconds * n, compile_s=0.0, run_s=[seconds * n]
+    )
 
     for row in rows.values():
         row["run_s_median"] = statistics.median(row["run_s"])
@@ -169,7 +190,12 @@ def run(quick: bool = False) -> dict:
     steps = reference.num_steps
     return {
         "setup": dict(system="unicycle", t1=t1, rtol=rtol, atol=atol, n_points=n_points, n=n, chunk=chunk, quick=quick),
-        "machine": dict(cpus=os.cpu_count(), devices=[str(d) for d in jax.local_devices()], jax=jax.__version__, diffrax=diffrax.__version__),
+        "machine": dict(
+            cpus=os.cpu_count(),
+            devices=[str(d) for d in jax.local_devices()],
+            jax=jax.__version__,
+            diffrax=diffrax.__version__,
+        ),
         "steps": dict(min=int(steps.min()), median=float(np.median(steps)), max=int(steps.max())),
         "rows": rows,
         "ratios": ratios,
@@ -185,11 +211,16 @@ def main(argv=None):
     args = parser.parse_args(argv)
     _configure(args.cpu_devices)
     results = run(args.quick)
-    print(f"unicycle, t1 = {results['setup']['t1']:g} s, {results['setup']['n']} members, steps per member "
-          f"{results['steps']['min']}..{results['steps']['max']} (median {results['steps']['median']:g})")
+    print(
+        f"unicycle, t1 = {results['setup']['t1']:g} s, {results['setup']['n']} members, steps per member "
+        f"{results['steps']['min']}..{results['steps']['max']} (median {results['steps']['median']:g})"
+    )
     print(f"{'method':<38} {'traj/s':>9} {'incl. compile':>14} {'compile s':>10} {'run s (median)':>15}")
     for name, row in results["rows"].items():
-        print(f"{name:<38} {row['traj_per_s']:>9.0f} {row['traj_per_s_whole']:>14.0f} {row['compile_s']:>10.2f} {row['run_s_median']:>15.2f}")
+        print(
+            f"{name:<38} {row['traj_per_s']:>9.0f} {row['traj_per_s_whole']:>14.0f} "
+            f"{row['compile_s']:>10.2f} {row['run_s_median']:>15.2f}"
+        )
     for name, ratio in results["ratios"].items():
         print(f"{name}: {ratio['steady']:.1f}x steady, {ratio['whole']:.1f}x with compile")
     os.makedirs(args.out, exist_ok=True)

@@ -73,6 +73,7 @@ def fat(repeats: int) -> dict:
         def body(i, carry):
             u, zdot = law(i * 1e-4, carry, dhat)
             return carry + 1e-9 * (u[0] + zdot[0, 0])
+
         return jax.lax.fori_loop(0, 10_000, body, x)
 
     jax.block_until_ready(many(x0))
@@ -119,9 +120,18 @@ def mpc(horizon: int, bounds, steps: int) -> dict:
         constraints.append(X[:, k + 1] - _rk4(f, X[:, k], U[:, k], DT, 1))
     cost += 10 * ca.sumsqr(X[:, horizon])
     variables = ca.vertcat(ca.reshape(X, -1, 1), ca.reshape(U, -1, 1))
-    solver = ca.nlpsol("mpc", "ipopt", {"x": variables, "f": cost, "g": ca.vertcat(*constraints), "p": P},
-                       {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8,
-                        "ipopt.warm_start_init_point": "yes"})
+    solver = ca.nlpsol(
+        "mpc",
+        "ipopt",
+        {"x": variables, "f": cost, "g": ca.vertcat(*constraints), "p": P},
+        {
+            "ipopt.print_level": 0,
+            "print_time": False,
+            "ipopt.sb": "yes",
+            "ipopt.tol": 1e-8,
+            "ipopt.warm_start_init_point": "yes",
+        },
+    )
     nx = 3 * (horizon + 1)
     lbx, ubx = -np.inf * np.ones(variables.shape[0]), np.inf * np.ones(variables.shape[0])
     for k in range(horizon):
@@ -147,19 +157,27 @@ def mpc(horizon: int, bounds, steps: int) -> dict:
         u = inputs[0]
         x = _rk4(plant, x, u, DT, 10)
         # Warm start: the solution shifted one interval, its last interval repeated.
-        guess = np.concatenate([np.vstack([states[1:], states[-1:]]).ravel(), np.vstack([inputs[1:], inputs[-1:]]).ravel()])
+        guess = np.concatenate(
+            [np.vstack([states[1:], states[-1:]]).ravel(), np.vstack([inputs[1:], inputs[-1:]]).ravel()]
+        )
         ts.append((k + 1) * DT)
         xs.append(x.copy())
         us.append(u)
     ts, xs, us = np.asarray(ts), np.asarray(xs), np.asarray(us)
     solve_s = np.asarray(solve_s)
     return {
-        "horizon": horizon, "dt": DT, "input_bounds": list(bounds), "steps": steps,
-        "solve_ms_median": 1e3 * float(np.median(solve_s)), "solve_ms_p90": 1e3 * float(np.quantile(solve_s, 0.9)),
-        "solve_ms_max": 1e3 * float(solve_s.max()), "first_solve_ms": 1e3 * float(solve_s[0]),
+        "horizon": horizon,
+        "dt": DT,
+        "input_bounds": list(bounds),
+        "steps": steps,
+        "solve_ms_median": 1e3 * float(np.median(solve_s)),
+        "solve_ms_p90": 1e3 * float(np.quantile(solve_s, 0.9)),
+        "solve_ms_max": 1e3 * float(solve_s.max()),
+        "first_solve_ms": 1e3 * float(solve_s[0]),
         "ipopt_iterations_median": float(np.median(iterations)),
         "not_solved": int(sum(s != "Solve_Succeeded" for s in statuses)),
-        "final_state": xs[-1].tolist(), "final_time": float(ts[-1]),
+        "final_state": xs[-1].tolist(),
+        "final_time": float(ts[-1]),
         "peak_abs_input": np.max(np.abs(us), axis=0).tolist(),
         "settling_time": {str(th): _settling(ts, xs, th) for th in THRESHOLDS},
         "trajectory": {"t": ts.tolist(), "x": xs.tolist()},
@@ -187,14 +205,22 @@ def print_table(results: dict) -> None:
     print("per control step")
     print(f"  FAT law, one jitted call from Python:   {f['law_call_us']:10.1f} us")
     print(f"  FAT law, inside a compiled loop:        {f['law_in_loop_us']:10.3f} us")
-    print(f"  FAT closed loop, per solver step:       {f['closed_loop_step_us']:10.2f} us ({f['num_steps']} steps, {f['rollout_ms']:.1f} ms per 10 s)")
+    print(
+        f"  FAT closed loop, per solver step:       {f['closed_loop_step_us']:10.2f} "
+        f"us ({f['num_steps']} steps, {f['rollout_ms']:.1f} ms per 10 s)"
+    )
     m = results["mpc"]
     if "skipped" in m:
         print(f"  MPC: {m['skipped']}")
         return
-    print(f"  MPC (IPOPT, H = {m['horizon']}, warm start): {1e3 * m['solve_ms_median']:10.1f} us median, "
-          f"p90 {m['solve_ms_p90']:.1f} ms, max {m['solve_ms_max']:.1f} ms, {m['ipopt_iterations_median']:g} iterations")
-    print(f"  MPC step / FAT law call: {results['mpc_step_over_fat_law_call']:.0f}x; / FAT law in loop: {results['mpc_step_over_fat_law_in_loop']:.0f}x")
+    print(
+        f"  MPC (IPOPT, H = {m['horizon']}, warm start): {1e3 * m['solve_ms_median']:10.1f} us median, "
+        f"p90 {m['solve_ms_p90']:.1f} ms, max {m['solve_ms_max']:.1f} ms, {m['ipopt_iterations_median']:g} iterations"
+    )
+    print(
+        f"  MPC step / FAT law call: {results['mpc_step_over_fat_law_call']:.0f}x; "
+        f"/ FAT law in loop: {results['mpc_step_over_fat_law_in_loop']:.0f}x"
+    )
     print("closed loop from (5, 5, pi) over 10 s")
     for name, row in (("FAT", f), ("MPC", m)):
         final = ", ".join(f"{v:.2e}" for v in row["final_state"])

@@ -39,7 +39,11 @@ sys.path.insert(0, HERE)
 
 import _common  # noqa: E402
 
-GOALS = {"montecarlo.speedup_vs_scipy": (">=", 500.0), "montecarlo.speedup_vs_plain_diffrax": (">=", 2.5), "gradient.grad_over_forward": ("<=", 3.0)}
+GOALS = {
+    "montecarlo.speedup_vs_scipy": (">=", 500.0),
+    "montecarlo.speedup_vs_plain_diffrax": (">=", 2.5),
+    "gradient.grad_over_forward": ("<=", 3.0),
+}
 
 
 def _optional_script(name: str):
@@ -74,9 +78,16 @@ def _gradient(quick: bool, smoke: bool) -> dict:
     if script is None:
         return {"grad_over_forward": None, "skipped": "benchmarks/gradients.py not present"}
     if smoke:
-        return {"grad_over_forward": None, "skipped": "not run in --smoke mode (python benchmarks/gradients.py --quick)"}
+        return {
+            "grad_over_forward": None,
+            "skipped": "not run in --smoke mode (python benchmarks/gradients.py --quick)",
+        }
     results = script.run(quick)
-    by_system = {name: row["grad_over_forward"] for name, row in results.items() if isinstance(row, dict) and "grad_over_forward" in row}
+    by_system = {
+        name: row["grad_over_forward"]
+        for name, row in results.items()
+        if isinstance(row, dict) and "grad_over_forward" in row
+    }
     # The headline is the worst system's ratio (the goal must hold for each).
     headline = max(by_system.values()) if by_system else _find(results, "grad_over_forward")
     return {"grad_over_forward": headline, "by_system": by_system, "raw": results}
@@ -108,7 +119,11 @@ def _montecarlo(quick: bool, smoke: bool) -> dict:
     out = {
         "speedup_vs_scipy": results["speedup_vs_scipy"],
         "speedup_vs_plain_diffrax": results["speedup_vs_plain_diffrax"],
-        "by_system": {name: {key: results[name][key] for key in results[name] if key.startswith("speedup")} for name in baselines.SETUPS if name in results},
+        "by_system": {
+            name: {key: results[name][key] for key in results[name] if key.startswith("speedup")}
+            for name in baselines.SETUPS
+            if name in results
+        },
         "raw": results,
     }
     script = _optional_script("montecarlo")
@@ -157,10 +172,16 @@ def print_table(results: dict, out=sys.stdout) -> None:
 
     with contextlib.redirect_stdout(out):
         m = results["machine"]
-        print(f"machine: {m['cpu_model']}, {m['cores']} cores, {m['memory_gib']} GiB, {m['simd']}; jax {m['jax']}, "
-              f"{m['devices']} devices; mode {results['mode']}")
+        print(
+            f"machine: {m['cpu_model']}, {m['cores']} cores, {m['memory_gib']} GiB, {m['simd']}; jax {m['jax']}, "
+            f"{m['devices']} devices; mode {results['mode']}"
+        )
         for title, section, printer in (
-            ("1. Monte-Carlo throughput against scipy, python-control and plain diffrax", "montecarlo", lambda r: baselines.print_table(r["raw"])),
+            (
+                "1. Monte-Carlo throughput against scipy, python-control and plain diffrax",
+                "montecarlo",
+                lambda r: baselines.print_table(r["raw"]),
+            ),
             ("2. scaling", "scaling", scaling.print_table),
             ("4. compile time", "compile", compile_benchmark.print_table),
             ("5. FAT against nonlinear MPC (unicycle)", "mpc", mpc.print_table),
@@ -177,8 +198,11 @@ def print_table(results: dict, out=sys.stdout) -> None:
                 print(f"  (table not printable: {error!r})")
         print("\n3. gradients")
         g = results["gradient"]
-        print(f"  grad_over_forward (worst system) = {g.get('grad_over_forward')}" + (f" ({g['skipped']})" if "skipped" in g else "")
-              + (f"; by system {g['by_system']}" if g.get("by_system") else ""))
+        print(
+            f"  grad_over_forward (worst system) = {g.get('grad_over_forward')}"
+            + (f" ({g['skipped']})" if "skipped" in g else "")
+            + (f"; by system {g['by_system']}" if g.get("by_system") else "")
+        )
         print("\ngoals")
         for path, goal in results["goals"].items():
             value = goal["value"]
@@ -197,9 +221,11 @@ def plots(results: dict, folder: str) -> list[str]:
     rows = [r for r in results["scaling"].get("batch_size", []) if "traj_per_s" in r]
     if rows:
         figure, axis = plt.subplots(figsize=(6, 4))
-        for (system, devices) in sorted({(r["system"], r["devices"]) for r in rows}):
+        for system, devices in sorted({(r["system"], r["devices"]) for r in rows}):
             mine = sorted((r for r in rows if r["system"] == system and r["devices"] == devices), key=lambda r: r["n"])
-            axis.loglog([r["n"] for r in mine], [r["traj_per_s"] for r in mine], "o-", label=f"{system}, {devices} device(s)")
+            axis.loglog(
+                [r["n"] for r in mine], [r["traj_per_s"] for r in mine], "o-", label=f"{system}, {devices} device(s)"
+            )
         axis.set_xlabel("batch size n (members)")
         axis.set_ylabel("trajectories / s (steady state)")
         axis.set_title("fatjax.montecarlo throughput, t1 = 10 s, chunk min(n, 512)")
@@ -238,8 +264,12 @@ def main(argv=None) -> int:
     size = parser.add_mutually_exclusive_group()
     size.add_argument("--quick", action="store_true", help="about five minutes on 2 cores")
     size.add_argument("--smoke", action="store_true", help="tiny sizes, about a minute: checks that it runs")
-    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout (the table goes to stderr)")
-    parser.add_argument("--out", default=None, help="folder for results.json, each script's JSON and (full run) the plots")
+    parser.add_argument(
+        "--json", action="store_true", help="print one JSON object on stdout (the table goes to stderr)"
+    )
+    parser.add_argument(
+        "--out", default=None, help="folder for results.json, each script's JSON and (full run) the plots"
+    )
     args = parser.parse_args(argv)
     start = time.perf_counter()
     results = run(args.quick, args.smoke)

@@ -47,8 +47,9 @@ def _montecarlo(name: str, n: int, chunk: int, repeats: int, devices) -> dict:
     system, controller, _, t1 = SETUPS[name]()
 
     def study():
-        return fatjax.montecarlo(system, controller, n=n, key=jax.random.key(0), t1=t1, chunk_size=min(n, chunk), quiet=True,
-                                 devices=devices)
+        return fatjax.montecarlo(
+            system, controller, n=n, key=jax.random.key(0), t1=t1, chunk_size=min(n, chunk), quiet=True, devices=devices
+        )
 
     # Studies of more than 2048 members run once: every chunk after the first is steady
     # state already, and the chunk (512) was compiled by the smaller studies before.
@@ -79,7 +80,9 @@ def batch_size(quick: bool, smoke: bool) -> list[dict]:
     elif quick:
         jobs, repeats = [("unicycle", n) for n in (1, 8, 64, 512)] + [("rolling-ball", n) for n in (1, 64)], 2
     else:
-        jobs = [("unicycle", n) for n in (1, 10, 100, 1000, 10_000, 100_000)] + [("rolling-ball", n) for n in (1, 10, 100, 1000, 10_000)]
+        jobs = [("unicycle", n) for n in (1, 10, 100, 1000, 10_000, 100_000)] + [
+            ("rolling-ball", n) for n in (1, 10, 100, 1000, 10_000)
+        ]
         repeats = 3
     rows = []
     one = jax.local_devices()[:1]
@@ -107,12 +110,19 @@ def basis_order(quick: bool, smoke: bool) -> list[dict]:
             timing = _common.measure(call, repeats, warmup=False)
             timing["compile_s"] = max(first - timing["median_s"], 0.0)
             steps = int(rollout.num_steps)
-            rows.append({
-                "system": name, "order": order, "result": fatjax.result_name(rollout.result), "num_steps": steps,
-                "run_ms": 1e3 * timing["median_s"], "spread_ms": 1e3 * timing["spread_s"], "compile_s": timing["compile_s"],
-                "us_per_step": 1e6 * timing["median_s"] / steps,
-                "max_abs_final": float(np.max(np.abs(np.asarray(rollout.final_state)))),
-            })
+            rows.append(
+                {
+                    "system": name,
+                    "order": order,
+                    "result": fatjax.result_name(rollout.result),
+                    "num_steps": steps,
+                    "run_ms": 1e3 * timing["median_s"],
+                    "spread_ms": 1e3 * timing["spread_s"],
+                    "compile_s": timing["compile_s"],
+                    "us_per_step": 1e6 * timing["median_s"] / steps,
+                    "max_abs_final": float(np.max(np.abs(np.asarray(rollout.final_state)))),
+                }
+            )
     return rows
 
 
@@ -134,13 +144,20 @@ def state_dimension(quick: bool, smoke: bool) -> list[dict] | dict:
         many = eqx.filter_jit(jax.vmap(lambda x: fatjax.simulate(system, controller, x, 10.0, n_points=2).num_steps))
         steps = np.asarray(many(x0s))
         batched = _common.measure(lambda: many(x0s), repeats)
-        rows.append({
-            "n": n, "inputs": 2, "augmented_states": n + 3 * n, "result": fatjax.result_name(rollout.result),
-            "num_steps": int(rollout.num_steps), "us_per_step": 1e6 * single["median_s"] / int(rollout.num_steps),
-            "batch": batch, "batch_traj_per_s": batch / batched["median_s"],
-            "batch_us_per_lane_step": 1e6 * batched["median_s"] / (batch * int(steps.max())),
-            "compile_s": single["compile_s"],
-        })
+        rows.append(
+            {
+                "n": n,
+                "inputs": 2,
+                "augmented_states": n + 3 * n,
+                "result": fatjax.result_name(rollout.result),
+                "num_steps": int(rollout.num_steps),
+                "us_per_step": 1e6 * single["median_s"] / int(rollout.num_steps),
+                "batch": batch,
+                "batch_traj_per_s": batch / batched["median_s"],
+                "batch_us_per_lane_step": 1e6 * batched["median_s"] / (batch * int(steps.max())),
+                "compile_s": single["compile_s"],
+            }
+        )
     return rows
 
 
@@ -152,7 +169,9 @@ def float_width(quick: bool, smoke: bool) -> list[dict]:
         system, controller, _, t1 = SETUPS[name]()
         low, high = fatjax.default_box(system)
         x0s = np.random.default_rng(0).uniform(low, high, (batch, len(low)))
-        run = eqx.filter_jit(jax.vmap(lambda x: fatjax.simulate(system, controller, x, t1, n_points=2, max_steps=20_000)))
+        run = eqx.filter_jit(
+            jax.vmap(lambda x: fatjax.simulate(system, controller, x, t1, n_points=2, max_steps=20_000))
+        )
         finals = {}
         for dtype in (jnp.float64, jnp.float32):
             x = jnp.asarray(x0s, dtype)
@@ -161,12 +180,20 @@ def float_width(quick: bool, smoke: bool) -> list[dict]:
             timing["compile_s"] = max(first - timing["median_s"], 0.0)
             finals[dtype] = np.asarray(rollout.final_state, np.float64)
             ok = np.asarray(rollout.result) == 0
-            rows.append({
-                "system": name, "dtype": jnp.dtype(dtype).name, "batch": batch, "run_ms": 1e3 * timing["median_s"],
-                "spread_ms": 1e3 * timing["spread_s"], "traj_per_s": batch / timing["median_s"], "compile_s": timing["compile_s"],
-                "steps_mean": float(np.mean(rollout.num_steps)), "steps_max": int(np.max(rollout.num_steps)),
-                "n_failed": int(np.sum(~ok)),
-            })
+            rows.append(
+                {
+                    "system": name,
+                    "dtype": jnp.dtype(dtype).name,
+                    "batch": batch,
+                    "run_ms": 1e3 * timing["median_s"],
+                    "spread_ms": 1e3 * timing["spread_s"],
+                    "traj_per_s": batch / timing["median_s"],
+                    "compile_s": timing["compile_s"],
+                    "steps_mean": float(np.mean(rollout.num_steps)),
+                    "steps_max": int(np.max(rollout.num_steps)),
+                    "n_failed": int(np.sum(~ok)),
+                }
+            )
         both = np.isfinite(finals[jnp.float32]).all(axis=1) & np.isfinite(finals[jnp.float64]).all(axis=1)
         error = np.abs(finals[jnp.float32] - finals[jnp.float64])[both]
         rows[-1]["max_final_error_vs_float64"] = float(error.max()) if error.size else float("nan")
@@ -186,31 +213,52 @@ def run(quick: bool = False, smoke: bool = False) -> dict:
 
 def print_table(results: dict) -> None:
     print("throughput against batch size (fatjax.montecarlo, chunk = min(n, 512))")
-    print(f"  {'system':<13} {'n':>7} {'devices':>7} {'traj/s':>9} {'run s':>8} {'compile s':>9} {'steps mean/max':>15}")
+    print(
+        f"  {'system':<13} {'n':>7} {'devices':>7} {'traj/s':>9} {'run s':>8} {'compile s':>9} {'steps mean/max':>15}"
+    )
     for row in results["batch_size"]:
         if "traj_per_s" in row:
-            print(f"  {row['system']:<13} {row['n']:>7} {row['devices']:>7} {row['traj_per_s']:>9.1f} {row['run_s_median']:>8.2f} "
-                  f"{row['compile_s']:>9.2f} {row['steps_mean']:>8.0f}/{row['steps_max']:<6}")
+            print(
+                f"  {row['system']:<13} {row['n']:>7} {row['devices']:>7} "
+                f"{row['traj_per_s']:>9.1f} {row['run_s_median']:>8.2f} "
+                f"{row['compile_s']:>9.2f} {row['steps_mean']:>8.0f}/{row['steps_max']:<6}"
+            )
         else:
             print(f"  {row}")
     print("cost against basis order N (one rollout, t1 = 10)")
-    print(f"  {'system':<13} {'N':>2} {'steps':>7} {'run ms':>8} {'us/step':>8} {'compile s':>9} {'result':<18} {'max|x(t1)|':>10}")
+    print(
+        f"  {'system':<13} {'N':>2} {'steps':>7} {'run ms':>8} "
+        f"{'us/step':>8} {'compile s':>9} {'result':<18} {'max|x(t1)|':>10}"
+    )
     for row in results["basis_order"]:
-        print(f"  {row['system']:<13} {row['order']:>2} {row['num_steps']:>7} {row['run_ms']:>8.1f} {row['us_per_step']:>8.2f} "
-              f"{row['compile_s']:>9.2f} {row['result']:<18} {row['max_abs_final']:>10.1e}")
+        print(
+            f"  {row['system']:<13} {row['order']:>2} {row['num_steps']:>7} "
+            f"{row['run_ms']:>8.1f} {row['us_per_step']:>8.2f} "
+            f"{row['compile_s']:>9.2f} {row['result']:<18} {row['max_abs_final']:>10.1e}"
+        )
     print("cost against state dimension (chained form, N = 2)")
     if isinstance(results["state_dimension"], dict):
         print(f"  {results['state_dimension']}")
     else:
         print(f"  {'n':>3} {'steps':>7} {'us/step (1)':>11} {'us/lane-step (batch)':>21} {'batch traj/s':>12}")
         for row in results["state_dimension"]:
-            print(f"  {row['n']:>3} {row['num_steps']:>7} {row['us_per_step']:>11.2f} {row['batch_us_per_lane_step']:>21.2f} {row['batch_traj_per_s']:>12.1f}")
+            print(
+                f"  {row['n']:>3} {row['num_steps']:>7} {row['us_per_step']:>11.2f} "
+                f"{row['batch_us_per_lane_step']:>21.2f} {row['batch_traj_per_s']:>12.1f}"
+            )
     print("float32 against float64 (vmapped batch)")
-    print(f"  {'system':<13} {'dtype':<8} {'batch':>5} {'run ms':>8} {'traj/s':>8} {'steps mean/max':>15} {'failed':>6} {'max err vs f64':>14}")
+    print(
+        f"  {'system':<13} {'dtype':<8} {'batch':>5} {'run ms':>8} {'traj/s':>8} "
+        f"{'steps mean/max':>15} {'failed':>6} {'max err vs f64':>14}"
+    )
     for row in results["float_width"]:
         error = row.get("max_final_error_vs_float64")
-        print(f"  {row['system']:<13} {row['dtype']:<8} {row['batch']:>5} {row['run_ms']:>8.1f} {row['traj_per_s']:>8.1f} "
-              f"{row['steps_mean']:>8.0f}/{row['steps_max']:<6} {row['n_failed']:>6} {'' if error is None else f'{error:.1e}':>14}")
+        print(
+            f"  {row['system']:<13} {row['dtype']:<8} {row['batch']:>5} "
+            f"{row['run_ms']:>8.1f} {row['traj_per_s']:>8.1f} "
+            f"{row['steps_mean']:>8.0f}/{row['steps_max']:<6} "
+            f"{row['n_failed']:>6} {'' if error is None else f'{error:.1e}':>14}"
+        )
 
 
 def main():

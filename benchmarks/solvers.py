@@ -10,8 +10,8 @@ Dopri8 reference at rtol = atol = 1e-12. All at fatjax's default tolerances.
 from __future__ import annotations
 
 import os
-import sys
 import statistics
+import sys
 
 import jax
 
@@ -41,7 +41,9 @@ def run(quick: bool = False) -> dict:
     results = {}
     for name, make in (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball)):
         setup = make()
-        reference = fatjax.simulate(*setup, solver=diffrax.Dopri8(), rtol=1e-12, atol=1e-12, max_steps=10**6).final_state
+        reference = fatjax.simulate(
+            *setup, solver=diffrax.Dopri8(), rtol=1e-12, atol=1e-12, max_steps=10**6
+        ).final_state
         for solver_name, solver in SOLVERS.items():
             rollout, compile_and_run = _common.timed(lambda: fatjax.simulate(*setup, solver=solver()))
             times = [_common.timed(lambda: fatjax.simulate(*setup, solver=solver()))[1] for _ in range(repeats)]
@@ -61,8 +63,10 @@ def run(quick: bool = False) -> dict:
 def print_table(results: dict) -> None:
     print(f"{'system':<13} {'solver':<13} {'steps':>7} {'run ms':>9} {'spread':>8} {'compile s':>9} {'final err':>10}")
     for row in results.values():
-        print(f"{row['system']:<13} {row['solver']:<13} {row['num_steps']:>7} {row['run_ms_median']:>9.1f} "
-              f"{row['run_ms_spread']:>8.1f} {row['compile_s']:>9.2f} {row['final_error']:>10.1e}")
+        print(
+            f"{row['system']:<13} {row['solver']:<13} {row['num_steps']:>7} {row['run_ms_median']:>9.1f} "
+            f"{row['run_ms_spread']:>8.1f} {row['compile_s']:>9.2f} {row['final_error']:>10.1e}"
+        )
 
 
 def main():

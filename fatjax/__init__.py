@@ -1,11 +1,11 @@
 """fatjax: the FAT adaptive controller for nonholonomic robots, in JAX."""
 
-from . import loss, paper, tune
-from . import zoo
+from . import loss, paper, tune, zoo
 from .analysis import Accessibility, accessibility, accessibility_rank, bracket_words, lie_bracket
 from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
 from .basis import BASIS_NAMES, AbstractBasis, Chebyshev, Fourier, GaussianBumps, Legendre, Polynomial, make_basis
-from .controller import AbstractController, Feedback, FATController
+from .compare import Summary, compare, summarize
+from .controller import AbstractController, FATController, Feedback
 from .disturbances import AbstractDisturbance, BandLimitedNoise, ConstantBias, Sinusoid, Sum
 from .gains import AbstractGain, ConstantGain, ExponentialGain
 from .loss import Cost, Objective
@@ -22,7 +22,6 @@ from .samplers import (
     ScaleParameter,
     default_box,
 )
-from .compare import Summary, compare, summarize
 from .simulate import Rollout, closed_loop, default_solver, result_name, simulate, simulate_batch
 from .solvers import Tsit5Unrolled
 from .systems import (

@@ -7,8 +7,8 @@ composition, and a bad value there shows up in the result code instead).
 
 from __future__ import annotations
 
-import numpy as np
 import jax
+import numpy as np
 
 
 def concrete(value) -> np.ndarray | None:

@@ -151,8 +151,8 @@ def _accessibility(system, x, depth, restructured, weight, rtol):
         fields, n = (lambda y: system.input_matrix(y).T), system.input_dim
     matrix = jnp.concatenate(_all_levels(fields, n, depth)(x), axis=0)
     # Fewer fields than states (depth 1) still reports m values: the missing ones are 0.
-    singular_values = jnp.zeros(m, x.dtype).at[: min(m, matrix.shape[0])].set(
-        jnp.linalg.svd(matrix, compute_uv=False)[:m]
+    singular_values = (
+        jnp.zeros(m, x.dtype).at[: min(m, matrix.shape[0])].set(jnp.linalg.svd(matrix, compute_uv=False)[:m])
     )
     tolerance = rtol.astype(x.dtype) * singular_values[0]
     return Accessibility(

@@ -66,14 +66,18 @@ class ProjectedFeedback(AbstractController):
         m = system.state_dim
         shape = eqx.filter_eval_shape(self.gain, 0.0).shape
         if shape not in ((), (m,)):
-            raise ValueError(f"gain gives diag K(t) of shape {shape}, expected () or ({m},) for {type(system).__name__}")
+            raise ValueError(
+                f"gain gives diag K(t) of shape {shape}, expected () or ({m},) for {type(system).__name__}"
+            )
 
     def init(self, system, x0):
         return _no_state(x0)
 
     def __call__(self, t, x, z, system):
         ustar = -self.gain(t) * x
-        return Feedback(u=system.pseudoinverse(x) @ ustar, ustar=ustar, xdot=system.projector(x) @ ustar, zdot=_no_state(x))
+        return Feedback(
+            u=system.pseudoinverse(x) @ ustar, ustar=ustar, xdot=system.projector(x) @ ustar, zdot=_no_state(x)
+        )
 
 
 class PolarUnicycle(AbstractController):

@@ -15,9 +15,18 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._checks import check_int, check_positive, check_finite
+from ._checks import check_finite, check_int, check_positive
 
-__all__ = ["AbstractBasis", "BASIS_NAMES", "Chebyshev", "Fourier", "GaussianBumps", "Legendre", "Polynomial", "make_basis"]
+__all__ = [
+    "AbstractBasis",
+    "BASIS_NAMES",
+    "Chebyshev",
+    "Fourier",
+    "GaussianBumps",
+    "Legendre",
+    "Polynomial",
+    "make_basis",
+]
 
 
 class AbstractBasis(eqx.Module):

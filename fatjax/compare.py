@@ -59,7 +59,9 @@ def summarize(result: MonteCarloResult) -> Summary:
         count=result.n,
         failed=result.n_failed,
         converged=float(np.mean(converged)),
-        final_error=tuple(float(np.quantile(final, q, method="inverted_cdf")) if final.size else float("nan") for q in QUANTILES),
+        final_error=tuple(
+            float(np.quantile(final, q, method="inverted_cdf")) if final.size else float("nan") for q in QUANTILES
+        ),
         settling_time=median(result.settling_time, converged),
         peak_input=median(result.peak_input, ok),
         steps=float(np.mean(result.num_steps)),
@@ -100,7 +102,9 @@ def compare(
         controller.check(system)
     x0s = jnp.asarray(x0s, dtype=jnp.result_type(float))
     if x0s.ndim != 2 or x0s.shape[0] < 1 or x0s.shape[1] != system.state_dim:
-        raise ValueError(f"x0s must have shape (count, {system.state_dim}) for {type(system).__name__}, got {x0s.shape}")
+        raise ValueError(
+            f"x0s must have shape (count, {system.state_dim}) for {type(system).__name__}, got {x0s.shape}"
+        )
     check_finite("x0s", x0s)
     sampler = InitialStates(x0s)
     # The initial states are given, so the key draws nothing; it is the study's identity.
@@ -108,8 +112,19 @@ def compare(
     return {
         name: summarize(
             montecarlo(
-                system, controller, sampler, key=key, t1=t1, tol=tol, n_points=n_points, rtol=rtol, atol=atol,
-                max_steps=max_steps, chunk_size=chunk_size, lockstep=lockstep, quiet=quiet,
+                system,
+                controller,
+                sampler,
+                key=key,
+                t1=t1,
+                tol=tol,
+                n_points=n_points,
+                rtol=rtol,
+                atol=atol,
+                max_steps=max_steps,
+                chunk_size=chunk_size,
+                lockstep=lockstep,
+                quiet=quiet,
                 out=None if out is None else os.path.join(out, str(name)),
             )
         )

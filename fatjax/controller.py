@@ -131,7 +131,9 @@ class FATController(AbstractController):
         m = system.state_dim
         gain_shape = eqx.filter_eval_shape(self.gain, 0.0).shape
         if gain_shape not in ((), (m,)):
-            raise ValueError(f"gain gives diag K(t) of shape {gain_shape}, expected () or ({m},) for {type(system).__name__}")
+            raise ValueError(
+                f"gain gives diag K(t) of shape {gain_shape}, expected () or ({m},) for {type(system).__name__}"
+            )
         for name in ("delta", "gamma", "width"):
             check_vector(name, getattr(self, name), m)
         if self.weight is not None and self.weight.shape != (m, m):

@@ -59,7 +59,9 @@ class Sinusoid(AbstractDisturbance):
     def __call__(self, t, x):
         dtype = x.dtype
         t = jnp.asarray(t, dtype)
-        return self.amplitude.astype(dtype) * jnp.sin(2 * jnp.pi * self.frequency.astype(dtype) * t + self.phase.astype(dtype))
+        return self.amplitude.astype(dtype) * jnp.sin(
+            2 * jnp.pi * self.frequency.astype(dtype) * t + self.phase.astype(dtype)
+        )
 
 
 class BandLimitedNoise(AbstractDisturbance):

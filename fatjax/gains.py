@@ -8,8 +8,8 @@ from __future__ import annotations
 import abc
 
 import equinox as eqx
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._checks import check_finite, check_nonnegative, check_positive, concrete

@@ -92,7 +92,11 @@ class Cost(eqx.Module):
         dhat_weight=0.0,
         failure_penalty=1e4,
     ):
-        for name, value in (("state_weight", state_weight), ("input_weight", input_weight), ("terminal_weight", terminal_weight)):
+        for name, value in (
+            ("state_weight", state_weight),
+            ("input_weight", input_weight),
+            ("terminal_weight", terminal_weight),
+        ):
             check_finite(name, value)
             if np.ndim(value) == 2:
                 _check_weight(name, value, np.shape(value)[0])
@@ -101,8 +105,12 @@ class Cost(eqx.Module):
         check_nonnegative("peak_weight", peak_weight)
         check_nonnegative("dhat_weight", dhat_weight)
         check_positive("failure_penalty", failure_penalty)
-        self.state_weight, self.input_weight, self.terminal_weight = map(_as_float, (state_weight, input_weight, terminal_weight))
-        self.peak_weight, self.dhat_weight, self.failure_penalty = map(_as_float, (peak_weight, dhat_weight, failure_penalty))
+        self.state_weight, self.input_weight, self.terminal_weight = map(
+            _as_float, (state_weight, input_weight, terminal_weight)
+        )
+        self.peak_weight, self.dhat_weight, self.failure_penalty = map(
+            _as_float, (peak_weight, dhat_weight, failure_penalty)
+        )
 
     def check(self, system: AbstractSystem) -> None:
         """Raise `ValueError` if the weights' shapes do not fit `system`."""
@@ -231,7 +239,12 @@ class Objective(eqx.Module):
             adjoint=self.adjoint,
         )
         dhat, running = rollout.dhat
-        ok = rollout.successful & jnp.isfinite(running[-1]) & jnp.all(jnp.isfinite(rollout.xs)) & jnp.all(jnp.isfinite(dhat))
+        ok = (
+            rollout.successful
+            & jnp.isfinite(running[-1])
+            & jnp.all(jnp.isfinite(rollout.xs))
+            & jnp.all(jnp.isfinite(dhat))
+        )
         # Saved points a failed solve never reached hold inf; the inputs are recomputed
         # here from safe states (not taken from `rollout.us`) so that the zero cotangent
         # of a failed member never meets cos(inf) on the way back.
@@ -242,7 +255,12 @@ class Objective(eqx.Module):
         terminal = _quadratic(system.error(final_state), self.cost.terminal_weight)
         dhat_square = jnp.sum(final_dhat**2)
         dtype = x0.dtype
-        total = running + terminal + self.cost.peak_weight.astype(dtype) * peak + self.cost.dhat_weight.astype(dtype) * dhat_square
+        total = (
+            running
+            + terminal
+            + self.cost.peak_weight.astype(dtype) * peak
+            + self.cost.dhat_weight.astype(dtype) * dhat_square
+        )
         # The outer `where`: a failed member costs the (constant) penalty, so its gradient
         # is exactly zero, and the safe values above keep that zero from being 0 * NaN.
         total = jnp.where(ok, total, self.cost.failure_penalty.astype(dtype))

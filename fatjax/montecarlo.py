@@ -88,7 +88,14 @@ def _draw(problem: _Problem, key, index):
 
 
 def _solver_options(problem: _Problem) -> dict:
-    return dict(ts=problem.ts, solver=problem.solver, rtol=problem.rtol, atol=problem.atol, dt0=problem.dt0, max_steps=problem.max_steps)
+    return dict(
+        ts=problem.ts,
+        solver=problem.solver,
+        rtol=problem.rtol,
+        atol=problem.atol,
+        dt0=problem.dt0,
+        max_steps=problem.max_steps,
+    )
 
 
 def _reduce(problem: _Problem, x0, rollout):
@@ -97,7 +104,9 @@ def _reduce(problem: _Problem, x0, rollout):
     peak_input = jnp.max(jnp.abs(rollout.us))
     peak_dhat = functools.reduce(
         # Stateless controllers (the baselines) carry an empty state: nothing to take a peak of.
-        jnp.maximum, [jnp.max(jnp.abs(leaf)) for leaf in jax.tree_util.tree_leaves(rollout.dhat) if leaf.size], jnp.zeros((), xs.dtype)
+        jnp.maximum,
+        [jnp.max(jnp.abs(leaf)) for leaf in jax.tree_util.tree_leaves(rollout.dhat) if leaf.size],
+        jnp.zeros((), xs.dtype),
     )
     ok = (rollout.result == 0) & jnp.all(jnp.isfinite(xs)) & jnp.isfinite(peak_input)
     inside = jnp.max(jnp.abs(problem.system.error(xs)), axis=-1) < problem.tol
@@ -127,7 +136,9 @@ def _members(problem: _Problem, key, indices):
     if not problem.lockstep:
         return jax.vmap(_member, in_axes=(None, None, 0))(problem, key, indices)
     x0s, systems = eqx.filter_vmap(_draw, in_axes=(None, None, 0), out_axes=eqx.if_array(0))(problem, key, indices)
-    rollouts = simulate_batch(systems, problem.controller, x0s, problem.t1, batch_system=True, **_solver_options(problem))
+    rollouts = simulate_batch(
+        systems, problem.controller, x0s, problem.t1, batch_system=True, **_solver_options(problem)
+    )
     return jax.vmap(_reduce, in_axes=(None, 0, 0))(problem, x0s, rollouts)
 
 
@@ -291,7 +302,9 @@ class MonteCarloResult(eqx.Module):
             "state_names": list(self.state_names),
             "final_abs_quantiles": self.final_abs_quantiles(),
             "settling_time_quantiles": self.settling_time_quantiles(),
-            "settled_fraction": float(np.mean(np.isfinite(self.settling_time[self.successful]))) if self.n > self.n_failed else float("nan"),
+            "settled_fraction": float(np.mean(np.isfinite(self.settling_time[self.successful])))
+            if self.n > self.n_failed
+            else float("nan"),
             "num_steps_quantiles": _quantiles(self.num_steps[self.successful].astype(float), (0.5, 0.99, 1.0)),
             "peak_input_quantiles": _quantiles(self.peak_input[self.successful], (0.5, 0.99, 1.0)),
             "devices": self.devices,
@@ -341,7 +354,10 @@ class _Store:
                     "use a new folder to start a new study, or the same settings to resume that one"
                 )
         else:
-            self._write(path, lambda file: file.write(json.dumps({"config_hash": config_hash, "config": config}, indent=2).encode()))
+            self._write(
+                path,
+                lambda file: file.write(json.dumps({"config_hash": config_hash, "config": config}, indent=2).encode()),
+            )
 
     @staticmethod
     def _write(path: str, writer) -> None:
@@ -406,12 +422,23 @@ def _run_stage(stage, problem, key, todo, records, store, chunk, mesh, quiet):
     if processes > 1:
         # Every process has read `out` before any writes to it, so all split the same `todo`.
         multihost_utils.sync_global_devices(f"fatjax-montecarlo-{stage}-start")
-    mine = [(indices, valid) for number, (indices, valid) in enumerate(_chunks(todo, chunk)) if number % processes == me]
+    mine = [
+        (indices, valid) for number, (indices, valid) in enumerate(_chunks(todo, chunk)) if number % processes == me
+    ]
     index_dtype = jnp.result_type(int)
-    with tqdm(total=int(sum(v.sum() for _, v in mine)), desc=f"montecarlo {stage}", unit="member", file=sys.stderr, disable=quiet, dynamic_ncols=True) as bar:
+    with tqdm(
+        total=int(sum(v.sum() for _, v in mine)),
+        desc=f"montecarlo {stage}",
+        unit="member",
+        file=sys.stderr,
+        disable=quiet,
+        dynamic_ncols=True,
+    ) as bar:
 
         def launch(program, arrays, indices, valid):
-            return program(arrays, key, jax.device_put(indices.astype(index_dtype), batched), jax.device_put(valid, batched))
+            return program(
+                arrays, key, jax.device_put(indices.astype(index_dtype), batched), jax.device_put(valid, batched)
+            )
 
         def finish(pending):
             nonlocal compile_seconds
@@ -423,7 +450,9 @@ def _run_stage(stage, problem, key, todo, records, store, chunk, mesh, quiet):
                 alone = dataclasses.replace(problem, lockstep=False)
                 one_by_one, seconds = _compiled(alone, key, chunk, mesh)
                 compile_seconds += seconds
-                members, counts = launch(one_by_one, jax.device_put(eqx.filter(alone, eqx.is_array), replicated), indices, valid)
+                members, counts = launch(
+                    one_by_one, jax.device_put(eqx.filter(alone, eqx.is_array), replicated), indices, valid
+                )
             arrays = {name: np.asarray(value)[valid] for name, value in members.items()}
             arrays |= {"indices": indices[valid], "within_tol_count": np.asarray(counts)}
             records.put(arrays)
@@ -558,11 +587,15 @@ def montecarlo(
         lockstep=lockstep,
     )
     retrying = retry_solver is not None or retry_max_steps is not None
-    retry_problem = dataclasses.replace(
-        problem,
-        solver=solver if retry_solver is None else retry_solver,
-        max_steps=max_steps if retry_max_steps is None else retry_max_steps,
-    ) if retrying else None
+    retry_problem = (
+        dataclasses.replace(
+            problem,
+            solver=solver if retry_solver is None else retry_solver,
+            max_steps=max_steps if retry_max_steps is None else retry_max_steps,
+        )
+        if retrying
+        else None
+    )
     config = {
         "format": _FORMAT,
         "n": n,
@@ -575,7 +608,9 @@ def montecarlo(
         "lockstep": lockstep,
         "dtype": str(np.dtype(dtype)),
         "solver": type(solver).__name__,
-        "retry": {"solver": type(retry_problem.solver).__name__, "max_steps": retry_problem.max_steps} if retrying else None,
+        "retry": {"solver": type(retry_problem.solver).__name__, "max_steps": retry_problem.max_steps}
+        if retrying
+        else None,
         "state_names": list(system.state_names),
         "problem": _fingerprint((problem, retry_problem)),
         "key": _fingerprint(key),
@@ -608,7 +643,11 @@ def montecarlo(
         retried = ~_successful(members["final_state"], members["result"], members["peak_input"])
         # A fresh set of records for the retried members: their new values replace the
         # old ones, and only the new successes add to the counts.
-        again = _Records(members={name: value.copy() for name, value in records.members.items()}, counts=np.zeros_like(records.counts), done=~retried)
+        again = _Records(
+            members={name: value.copy() for name, value in records.members.items()},
+            counts=np.zeros_like(records.counts),
+            done=~retried,
+        )
         for saved in [] if store is None else store.load("retry"):
             again.put(saved)
         todo = np.flatnonzero(~again.done)

@@ -50,7 +50,12 @@ def _controller(basis, order, gain, **options) -> FATController:
 
 
 def unicycle(
-    *, order: int = DEFAULT_ORDER, basis: AbstractBasis | None = None, t1: float = DEFAULT_T1, x0=(5.0, 5.0, jnp.pi), **options
+    *,
+    order: int = DEFAULT_ORDER,
+    basis: AbstractBasis | None = None,
+    t1: float = DEFAULT_T1,
+    x0=(5.0, 5.0, jnp.pi),
+    **options,
 ) -> Setup:
     """Fig. 2: the unicycle from `x0 = (5 m, 5 m, pi rad)` under Fig. 2's gains.
 

@@ -128,7 +128,11 @@ class Gaussian(AbstractSampler):
 
 def _check_states(states, m: int) -> tuple[int, int]:
     states = tuple(states)
-    if len(states) != 2 or len(set(states)) != 2 or not all(isinstance(s, (int, np.integer)) and 0 <= s < m for s in states):
+    if (
+        len(states) != 2
+        or len(set(states)) != 2
+        or not all(isinstance(s, (int, np.integer)) and 0 <= s < m for s in states)
+    ):
         raise ValueError(f"states must be two different state indices in [0, {m}), got {states!r}")
     return states
 

@@ -97,7 +97,9 @@ def cast_floats(tree, dtype):
 
 
 @eqx.filter_jit
-def _simulate(system, controller, x0, t0, t1, ts, n_points, solver, rtol, atol, dt0, max_steps, adjoint, throw, lockstep):
+def _simulate(
+    system, controller, x0, t0, t1, ts, n_points, solver, rtol, atol, dt0, max_steps, adjoint, throw, lockstep
+):
     """One solve. `lockstep` is None for one member, else `batch_system` of a batch
     solved as one ODE (`x0` of shape `(B, m)`)."""
     system, controller = cast_floats((system, controller), x0.dtype)
@@ -136,7 +138,9 @@ def _simulate(system, controller, x0, t0, t1, ts, n_points, solver, rtol, atol, 
         # Saved as (T, B, ...); a batched rollout is (B, T, ...), like a vmapped one.
         xs, zs = jax.tree.map(lambda leaf: jnp.moveaxis(leaf, 0, 1), (xs, zs))
         batch = x0.shape[0]
-        feedback = eqx.filter_vmap(inputs, in_axes=(eqx.if_array(0) if lockstep else None, None, 0, 0))(system, solution.ts, xs, zs)
+        feedback = eqx.filter_vmap(inputs, in_axes=(eqx.if_array(0) if lockstep else None, None, 0, 0))(
+            system, solution.ts, xs, zs
+        )
         ts, result, num_steps = (jnp.broadcast_to(v, (batch,) + jnp.shape(v)) for v in (solution.ts, result, num_steps))
     return Rollout(ts=ts, xs=xs, dhat=zs, us=feedback.u, ustar=feedback.ustar, result=result, num_steps=num_steps)
 
@@ -212,7 +216,9 @@ def simulate(
     solver = default_solver() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     t0, t1 = jnp.asarray(t0, x0.dtype), jnp.asarray(t1, x0.dtype)
-    return _simulate(system, controller, x0, t0, t1, ts, n_points, solver, rtol, atol, dt0, max_steps, adjoint, throw, None)
+    return _simulate(
+        system, controller, x0, t0, t1, ts, n_points, solver, rtol, atol, dt0, max_steps, adjoint, throw, None
+    )
 
 
 def simulate_batch(
@@ -252,4 +258,6 @@ def simulate_batch(
     solver = default_solver() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     t0, t1 = jnp.asarray(t0, x0s.dtype), jnp.asarray(t1, x0s.dtype)
-    return _simulate(system, controller, x0s, t0, t1, ts, n_points, solver, rtol, atol, dt0, max_steps, adjoint, throw, batch_system)
+    return _simulate(
+        system, controller, x0s, t0, t1, ts, n_points, solver, rtol, atol, dt0, max_steps, adjoint, throw, batch_system
+    )

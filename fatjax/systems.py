@@ -50,9 +50,7 @@ def wrap_angles(x: Float[Array, "... m"], state_units: tuple[str, ...]) -> Float
     return jnp.where(angular, wrap_angle(x), x) if angular.any() else jnp.asarray(x)
 
 
-def weighted_pseudoinverse(
-    G: Float[Array, "m n"], weight: Float[Array, "m m"] | None = None
-) -> Float[Array, "n m"]:
+def weighted_pseudoinverse(G: Float[Array, "m n"], weight: Float[Array, "m m"] | None = None) -> Float[Array, "n m"]:
     """`G* = (G^T W G)^-1 G^T W` (eq. 3), by a Cholesky solve, never an explicit inverse.
 
     `weight=None` means `W = I`. `G^T W G` is symmetric positive definite whenever `G`
@@ -84,15 +82,11 @@ class AbstractSystem(eqx.Module):
     def input_dim(self) -> int:
         return len(self.input_names)
 
-    def pseudoinverse(
-        self, x: Float[Array, " m"], weight: Float[Array, "m m"] | None = None
-    ) -> Float[Array, "n m"]:
+    def pseudoinverse(self, x: Float[Array, " m"], weight: Float[Array, "m m"] | None = None) -> Float[Array, "n m"]:
         """`G*(x)` of eq. (3)."""
         return weighted_pseudoinverse(self.input_matrix(x), weight)
 
-    def projector(
-        self, x: Float[Array, " m"], weight: Float[Array, "m m"] | None = None
-    ) -> Float[Array, "m m"]:
+    def projector(self, x: Float[Array, " m"], weight: Float[Array, "m m"] | None = None) -> Float[Array, "m m"]:
         """`P(x) = G G*`: the rank-n projection the restructured plant (4) moves along."""
         return self.input_matrix(x) @ self.pseudoinverse(x, weight)
 
@@ -104,9 +98,7 @@ class AbstractSystem(eqx.Module):
 
     def default_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """`(low, high)`: where studies sample initial states unless told otherwise."""
-        raise ValueError(
-            f"no default box for {type(self).__name__}: pass fatjax.Box(low, high) as the sampler"
-        )
+        raise ValueError(f"no default box for {type(self).__name__}: pass fatjax.Box(low, high) as the sampler")
 
     def xi(self, t, x: Float[Array, " m"]) -> Float[Array, " m"]:
         """The disturbance `xi(t, x)` of eq. (1); zero when none was given."""
@@ -169,8 +161,7 @@ class ControlAffine(AbstractSystem):
         shape = jax.eval_shape(input_matrix, jax.ShapeDtypeStruct((state_dim,), jnp.result_type(float))).shape
         if shape != (state_dim, input_dim):
             raise ValueError(
-                f"input_matrix(x) returns shape {shape}, expected (state_dim, input_dim) = "
-                f"({state_dim}, {input_dim})"
+                f"input_matrix(x) returns shape {shape}, expected (state_dim, input_dim) = ({state_dim}, {input_dim})"
             )
         self.fn = input_matrix
         self.disturbance = disturbance
@@ -274,8 +265,12 @@ class RollingBall(AbstractSystem):
         zero = jnp.zeros_like(sp)
         return jnp.stack(
             [
-                jnp.stack([-R * sp * cp * s**2 / D, -R * (gamma1 * c**2 + cp**2 * s**2) / D, -sp * c / e, -cp / gamma1, zero]),
-                jnp.stack([R * (1 + R**2 * c**2 - cp**2 * s**2) / D, R * sp * cp * s**2 / D, -cp * c / e, sp / gamma1, zero]),
+                jnp.stack(
+                    [-R * sp * cp * s**2 / D, -R * (gamma1 * c**2 + cp**2 * s**2) / D, -sp * c / e, -cp / gamma1, zero]
+                ),
+                jnp.stack(
+                    [R * (1 + R**2 * c**2 - cp**2 * s**2) / D, R * sp * cp * s**2 / D, -cp * c / e, sp / gamma1, zero]
+                ),
                 jnp.stack([-R * cp * s * c / e, R * sp * s * c / e, s / e, zero, zero - 1]),
             ]
         )
@@ -308,7 +303,9 @@ def _stack_rows(rows) -> Array:
     the matrix is built in the state's dtype under strict promotion.
     """
     like = next(entry for row in rows for entry in row if isinstance(entry, jax.Array))
-    return jnp.stack([jnp.stack([jnp.full_like(like, e) if not isinstance(e, jax.Array) else e for e in row]) for row in rows])
+    return jnp.stack(
+        [jnp.stack([jnp.full_like(like, e) if not isinstance(e, jax.Array) else e for e in row]) for row in rows]
+    )
 
 
 class BrockettIntegrator(AbstractSystem):
@@ -402,7 +399,9 @@ class KinematicCar(AbstractSystem):
 
     def input_matrix(self, x):
         theta, phi = x[2], x[3]
-        return _stack_rows([[jnp.cos(theta), 0.0], [jnp.sin(theta), 0.0], [jnp.tan(phi) / self.wheelbase, 0.0], [0.0, 1.0]])
+        return _stack_rows(
+            [[jnp.cos(theta), 0.0], [jnp.sin(theta), 0.0], [jnp.tan(phi) / self.wheelbase, 0.0], [0.0, 1.0]]
+        )
 
     def default_box(self):
         """Where to sample initial states: `|x|, |y| <= 2 m`, `|theta| <= pi`, `|phi| <= 0.5 rad`."""

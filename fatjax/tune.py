@@ -116,7 +116,11 @@ def _fields(controller) -> dict[str, _Field]:
 def tunable(controller: AbstractController) -> tuple[str, ...]:
     """The names of `controller`'s parameters that `tune` can move (of its gain's, those
     of the gain class it has: `k` for a `ConstantGain`, `a, b, rate` for an `ExponentialGain`)."""
-    return tuple(name for name, field in _fields(controller).items() if field.gain is None or isinstance(controller.gain, field.gain))
+    return tuple(
+        name
+        for name, field in _fields(controller).items()
+        if field.gain is None or isinstance(controller.gain, field.gain)
+    )
 
 
 def _check_names(controller, names) -> tuple[str, ...]:
@@ -132,7 +136,10 @@ def _check_names(controller, names) -> tuple[str, ...]:
             raise ValueError(f"cannot tune {name!r}: the parameters of {type(controller).__name__} are {known}")
         gain = fields[name].gain
         if gain is not None and not isinstance(controller.gain, gain):
-            raise ValueError(f"{name!r} is a parameter of {gain.__name__}, but the controller's gain is {type(controller.gain).__name__}")
+            raise ValueError(
+                f"{name!r} is a parameter of {gain.__name__}, but the "
+                f"controller's gain is {type(controller.gain).__name__}"
+            )
     if len(set(names)) != len(names):
         raise ValueError(f"names must not repeat, got {list(names)}")
     return names
@@ -161,7 +168,9 @@ def tunable_values(controller: AbstractController, system: AbstractSystem, names
             value = jnp.eye(shape[0], dtype=dtype) if field.kind == "spd" else jnp.zeros(shape, dtype)
         value = jnp.broadcast_to(jnp.asarray(value, dtype), shape)
         if field.kind == "nonnegative" and not np.any(np.asarray(value) > 0):
-            raise ValueError(f"{name!r} is 0 in every state, and zeros stay zero when tuned; give it a small positive start")
+            raise ValueError(
+                f"{name!r} is 0 in every state, and zeros stay zero when tuned; give it a small positive start"
+            )
         values[name] = value
     return values
 
@@ -183,7 +192,9 @@ def unconstrain(values: Mapping[str, jax.Array], controller: AbstractController)
     return theta
 
 
-def constrain(theta: Mapping[str, jax.Array], start: Mapping[str, jax.Array], controller: AbstractController) -> dict[str, jax.Array]:
+def constrain(
+    theta: Mapping[str, jax.Array], start: Mapping[str, jax.Array], controller: AbstractController
+) -> dict[str, jax.Array]:
     """Parameter values of `controller` from unconstrained `theta`; `start` (the values
     tuning began from) says where the structural zeros of `a`, `b`, `delta` are."""
     fields, values = _fields(controller), {}
@@ -231,7 +242,9 @@ def box_sampler(low, high, size: int, bias: float = 0.0) -> Callable:
     gets a constant disturbance drawn uniformly from `[-bias, bias]^m`."""
     low, high = (np.asarray(v, dtype=float) for v in (low, high))
     if low.ndim != 1 or low.shape != high.shape or not np.all(low <= high):
-        raise ValueError(f"low and high must be 1-d, of one shape, with low <= high; got {low.tolist()} and {high.tolist()}")
+        raise ValueError(
+            f"low and high must be 1-d, of one shape, with low <= high; got {low.tolist()} and {high.tolist()}"
+        )
     check_int("size", size, minimum=1)
     check_nonnegative("bias", bias)
 
@@ -288,7 +301,13 @@ def _step(theta, opt_state, start, controller, objective, optimizer, x0s, biases
     def keep(new, old):
         return jnp.where(finite, new, old)
 
-    return jax.tree.map(keep, new_theta, theta), jax.tree.map(keep, new_state, opt_state), value, jnp.sum(members.failed), finite
+    return (
+        jax.tree.map(keep, new_theta, theta),
+        jax.tree.map(keep, new_state, opt_state),
+        value,
+        jnp.sum(members.failed),
+        finite,
+    )
 
 
 class TuneResult(NamedTuple):
@@ -370,7 +389,10 @@ def tune(
     if resume and os.path.exists(checkpoint):
         values, meta = read_params(checkpoint)
         if set(values) != set(names):
-            raise ValueError(f"checkpoint {os.fspath(checkpoint)!r} holds {sorted(values)}, not the parameters tuned here {sorted(names)}")
+            raise ValueError(
+                f"checkpoint {os.fspath(checkpoint)!r} holds {sorted(values)}, "
+                f"not the parameters tuned here {sorted(names)}"
+            )
         theta = unconstrain({name: jnp.asarray(values[name], start[name].dtype) for name in names}, controller)
         history, failed = list(meta.get("loss_history", [])), list(meta.get("failed_history", []))
         first = len(history)
@@ -381,7 +403,9 @@ def tune(
     bar = _progress(range(first, steps), progress)
     for step in bar:
         x0s, biases = batch_at(step)
-        new_theta, opt_state, loss, n_failed, finite = _step(theta, opt_state, start, controller, objective, optimizer, x0s, biases)
+        new_theta, opt_state, loss, n_failed, finite = _step(
+            theta, opt_state, start, controller, objective, optimizer, x0s, biases
+        )
         loss, n_failed = float(loss), int(n_failed)
         history.append(loss)
         failed.append(n_failed)
@@ -390,7 +414,15 @@ def tune(
             improved = loss < best_loss - min_delta * abs(best_loss)
             best_loss, best_theta, best_step = loss, theta, step
             if checkpoint is not None:
-                save_params(checkpoint, _host(constrain(best_theta, start, controller)), controller=type(controller).__name__, step=best_step, loss=best_loss, loss_history=history, failed_history=failed)
+                save_params(
+                    checkpoint,
+                    _host(constrain(best_theta, start, controller)),
+                    controller=type(controller).__name__,
+                    step=best_step,
+                    loss=best_loss,
+                    loss_history=history,
+                    failed_history=failed,
+                )
         else:
             improved = False
         since_best = 0 if improved else since_best + 1
@@ -407,7 +439,9 @@ def tune(
     best = with_values(controller, values)
     if fresh:
         x0s, biases = batch_at(0)
-        initial_loss = float(_batch_cost(objective, with_values(controller, start), x0s, biases)[0]) if first else history[0]
+        initial_loss = (
+            float(_batch_cost(objective, with_values(controller, start), x0s, biases)[0]) if first else history[0]
+        )
         final_loss = float(_batch_cost(objective, best, x0s, biases)[0])
     else:
         initial_loss, final_loss = history[0], best_loss
@@ -485,7 +519,11 @@ def read_params(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict]:
             document = json.load(file)
     except (OSError, json.JSONDecodeError) as error:
         raise ValueError(f"cannot read parameters from {os.fspath(path)!r}: {error}") from None
-    if not isinstance(document, dict) or document.get("format") != _FORMAT or not isinstance(document.get("params"), dict):
+    if (
+        not isinstance(document, dict)
+        or document.get("format") != _FORMAT
+        or not isinstance(document.get("params"), dict)
+    ):
         raise ValueError(f"{os.fspath(path)!r} is not a fatjax parameter file (written by fatjax tune --out)")
     values = {}
     for name, value in document.pop("params").items():
@@ -514,7 +552,10 @@ def load_params(path: str | os.PathLike, controller: AbstractController, system:
         expected = _shape(field, controller, system)
         allowed = (expected, ()) if field.shape == "state" else (expected,)
         if value.shape not in allowed:
-            raise ValueError(f"{where!r}: parameter {name!r} must have shape {expected} for {type(system).__name__}, got {value.shape}")
+            raise ValueError(
+                f"{where!r}: parameter {name!r} must have shape {expected} "
+                f"for {type(system).__name__}, got {value.shape}"
+            )
         kind = field.kind
         finite = np.all(np.isfinite(value))
         if not finite or (kind == "positive" and np.any(value <= 0)) or (kind == "nonnegative" and np.any(value < 0)):

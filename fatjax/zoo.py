@@ -28,12 +28,16 @@ __all__ = ["CONTROLLER_NAMES", "brockett", "car", "chained", "controller", "trai
 CONTROLLER_NAMES = ("fat", "plain", "polar", "samson")
 
 
-def _setup(system: AbstractSystem, x0, *, order: int, basis: AbstractBasis | None, t1: float, gain: Any, **options) -> Setup:
+def _setup(
+    system: AbstractSystem, x0, *, order: int, basis: AbstractBasis | None, t1: float, gain: Any, **options
+) -> Setup:
     check_positive("t1", t1)
     return Setup(system, _controller(basis, order, gain, **options), jnp.asarray(x0, dtype=jnp.result_type(float)), t1)
 
 
-def brockett(*, order: int = DEFAULT_ORDER, basis=None, t1: float = DEFAULT_T1, x0=(1.0, 1.0, 1.0), gain=1.0, **options) -> Setup:
+def brockett(
+    *, order: int = DEFAULT_ORDER, basis=None, t1: float = DEFAULT_T1, x0=(1.0, 1.0, 1.0), gain=1.0, **options
+) -> Setup:
     """Brockett's integrator (`fatjax.BrockettIntegrator`) from `x0 = (1, 1, 1)`."""
     return _setup(BrockettIntegrator(), x0, order=order, basis=basis, t1=t1, gain=gain, **options)
 
@@ -49,7 +53,14 @@ def chained(
 
 
 def car(
-    *, wheelbase=1.0, order: int = DEFAULT_ORDER, basis=None, t1: float = DEFAULT_T1, x0=(2.0, 2.0, 0.0, 0.0), gain=1.0, **options
+    *,
+    wheelbase=1.0,
+    order: int = DEFAULT_ORDER,
+    basis=None,
+    t1: float = DEFAULT_T1,
+    x0=(2.0, 2.0, 0.0, 0.0),
+    gain=1.0,
+    **options,
 ) -> Setup:
     """The kinematic car (`fatjax.KinematicCar`) from `x0 = (2 m, 2 m, 0, 0)`: parallel to
     its goal heading, offset sideways and behind."""
@@ -57,7 +68,14 @@ def car(
 
 
 def trailer(
-    *, length=1.0, order: int = DEFAULT_ORDER, basis=None, t1: float = DEFAULT_T1, x0=(2.0, 2.0, 0.0, 0.0), gain=1.0, **options
+    *,
+    length=1.0,
+    order: int = DEFAULT_ORDER,
+    basis=None,
+    t1: float = DEFAULT_T1,
+    x0=(2.0, 2.0, 0.0, 0.0),
+    gain=1.0,
+    **options,
 ) -> Setup:
     """The unicycle with a trailer (`fatjax.UnicycleTrailer`) from `x0 = (2 m, 2 m, 0, 0)`."""
     return _setup(UnicycleTrailer(length), x0, order=order, basis=basis, t1=t1, gain=gain, **options)

@@ -36,7 +36,9 @@ def paper_figures(out: str) -> list[str]:
     ):
         rollout = fatjax.simulate(*setup)
         figure = fatjax.plot.overview(rollout, setup.system)
-        figure.suptitle(f"{figure_name} as fatjax draws it (N = 2, t1 = {setup.t1:g} s): states, inputs, trace on the plane")
+        figure.suptitle(
+            f"{figure_name} as fatjax draws it (N = 2, t1 = {setup.t1:g} s): states, inputs, trace on the plane"
+        )
         paths.append(os.path.join(out, f"{name}.png"))
         figure.savefig(paths[-1], dpi=DPI)
         plt.close(figure)
@@ -51,8 +53,11 @@ def region_of_attraction(out: str, shape=(41, 41)) -> str:
     fatjax.plot.region_of_attraction(study, shape=shape, ax=axis)
     axis.set_xlabel("x0 [m]")
     axis.set_ylabel("y0 [m]")
-    axis.set_title(f"unicycle from (x0, y0, theta0 = pi), Fig. 2's controller:\n"
-                   f"{100 * study.converged_fraction:.0f} % of starts within 1e-2 at t1 = {setup.t1:g} s", fontsize="medium")
+    axis.set_title(
+        f"unicycle from (x0, y0, theta0 = pi), Fig. 2's controller:\n"
+        f"{100 * study.converged_fraction:.0f} % of starts within 1e-2 at t1 = {setup.t1:g} s",
+        fontsize="medium",
+    )
     path = os.path.join(out, "montecarlo_unicycle.png")
     figure.savefig(path, dpi=DPI)
     plt.close(figure)

@@ -21,8 +21,12 @@ def test_unicycle_bracket_closed_form():
     g1 = lambda x: unicycle_fields(x)[0]
     g2 = lambda x: unicycle_fields(x)[1]
     for x in np.random.default_rng(0).uniform(-3, 3, (5, 3)):
-        np.testing.assert_allclose(fatjax.lie_bracket(g1, g2)(jnp.asarray(x)), [np.sin(x[2]), -np.cos(x[2]), 0.0], atol=1e-14)
-        np.testing.assert_allclose(fatjax.lie_bracket(g2, g1)(jnp.asarray(x)), [-np.sin(x[2]), np.cos(x[2]), 0.0], atol=1e-14)
+        np.testing.assert_allclose(
+            fatjax.lie_bracket(g1, g2)(jnp.asarray(x)), [np.sin(x[2]), -np.cos(x[2]), 0.0], atol=1e-14
+        )
+        np.testing.assert_allclose(
+            fatjax.lie_bracket(g2, g1)(jnp.asarray(x)), [-np.sin(x[2]), np.cos(x[2]), 0.0], atol=1e-14
+        )
 
 
 def test_linear_fields_bracket_is_the_commutator():
@@ -55,7 +59,7 @@ def test_bracket_words_counts_and_jacobi_reduction_keep_the_span():
     system = fatjax.Unicycle()
     x = jnp.asarray(np.random.default_rng(3).uniform(-1, 1, 3))
     fields = lambda y: system.projector(y).T
-    column = lambda i: (lambda y: fields(y)[i])
+    column = lambda i: lambda y: fields(y)[i]
     levels = _all_levels(fields, 3, 3)(x)
     for words, values in zip(fatjax.bracket_words(3, 3), levels):
         for word, value in zip(words, values):
@@ -78,8 +82,14 @@ def test_paper_ranks_at_the_equilibrium(restructured):
 
 def dead_direction(x):
     # The unicycle with a fourth state nothing moves.
-    return jnp.stack([jnp.stack([jnp.cos(x[2]), 0 * x[0]]), jnp.stack([jnp.sin(x[2]), 0 * x[0]]),
-                      jnp.stack([0 * x[0], 1 + 0 * x[0]]), jnp.stack([0 * x[0], 0 * x[0]])])
+    return jnp.stack(
+        [
+            jnp.stack([jnp.cos(x[2]), 0 * x[0]]),
+            jnp.stack([jnp.sin(x[2]), 0 * x[0]]),
+            jnp.stack([0 * x[0], 1 + 0 * x[0]]),
+            jnp.stack([0 * x[0], 0 * x[0]]),
+        ]
+    )
 
 
 def test_unreachable_direction_is_reported():
@@ -92,8 +102,13 @@ def test_unreachable_direction_is_reported():
 
 def test_vmap_over_states_maps_where_the_rank_drops():
     # g1 = e1, g2 = (0, 1, x1^2): [g1, g2] = (0, 0, 2 x1), so depth 2 loses rank at x1 = 0.
-    system = fatjax.ControlAffine(lambda x: jnp.stack([jnp.stack([1 + 0 * x[0], 0 * x[0]]), jnp.stack([0 * x[0], 1 + 0 * x[0]]),
-                                                      jnp.stack([0 * x[0], x[0] ** 2])]), 3, 2)
+    system = fatjax.ControlAffine(
+        lambda x: jnp.stack(
+            [jnp.stack([1 + 0 * x[0], 0 * x[0]]), jnp.stack([0 * x[0], 1 + 0 * x[0]]), jnp.stack([0 * x[0], x[0] ** 2])]
+        ),
+        3,
+        2,
+    )
     xs = jnp.stack([jnp.linspace(-1.0, 1.0, 5), jnp.zeros(5), jnp.ones(5)], axis=1)
     ranks = jax.vmap(lambda x: fatjax.accessibility_rank(system, x, 2))(xs)
     assert ranks.tolist() == [3, 3, 2, 3, 3]
@@ -102,8 +117,13 @@ def test_vmap_over_states_maps_where_the_rank_drops():
 
 
 def test_rtol_is_relative_to_the_largest_singular_value():
-    system = fatjax.ControlAffine(lambda x: jnp.stack([jnp.stack([1 + 0 * x[0], 0 * x[0]]), jnp.stack([0 * x[0], 1 + 0 * x[0]]),
-                                                      jnp.stack([0 * x[0], x[0] ** 2])]), 3, 2)
+    system = fatjax.ControlAffine(
+        lambda x: jnp.stack(
+            [jnp.stack([1 + 0 * x[0], 0 * x[0]]), jnp.stack([0 * x[0], 1 + 0 * x[0]]), jnp.stack([0 * x[0], x[0] ** 2])]
+        ),
+        3,
+        2,
+    )
     x = jnp.array([1e-3, 0.0, 0.0])  # [g1, g2] = (0, 0, 2e-3)
     assert int(fatjax.accessibility_rank(system, x, 2)) == 3
     assert int(fatjax.accessibility_rank(system, x, 2, rtol=1e-2)) == 2
@@ -139,8 +159,12 @@ def test_cli_check_json(capsys):
 
 @pytest.mark.parametrize(
     ("args", "names"),
-    [(["check", "unicycle", "--at", "1", "2"], "--at"), (["check", "unicycle", "--depth", "0"], "--depth"),
-     (["check", "unicycle", "--at", "1", "nan", "0"], "--at"), (["check", "boat"], "system")],
+    [
+        (["check", "unicycle", "--at", "1", "2"], "--at"),
+        (["check", "unicycle", "--depth", "0"], "--depth"),
+        (["check", "unicycle", "--at", "1", "nan", "0"], "--at"),
+        (["check", "boat"], "system"),
+    ],
 )
 def test_cli_check_bad_input(capsys, args, names):
     assert main(args) == 2

@@ -35,7 +35,9 @@ def test_polar_law_matches_numpy():
     for x in [*rng.uniform(-3, 3, (6, 3)), np.array([-1.0, 0.0, 0.0]), np.array([0.5, 0.5, 5 * np.pi / 4])]:
         feedback = controller(0.0, jnp.asarray(x), controller.init(system, jnp.asarray(x)), system)
         np.testing.assert_allclose(feedback.u, polar_law(x), rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(feedback.xdot, np.array([[np.cos(x[2]), 0], [np.sin(x[2]), 0], [0, 1]]) @ polar_law(x), atol=1e-12)
+        np.testing.assert_allclose(
+            feedback.xdot, np.array([[np.cos(x[2]), 0], [np.sin(x[2]), 0], [0, 1]]) @ polar_law(x), atol=1e-12
+        )
         assert feedback.zdot.shape == (0,)
 
 
@@ -82,17 +84,25 @@ def test_samson_lyapunov_function_decreases_and_the_state_shrinks():
 
 @pytest.mark.parametrize(
     ("controller", "system"),
-    [(fatjax.PolarUnicycle(), fatjax.RollingBall()), (fatjax.SamsonChained(), fatjax.Unicycle()),
-     (fatjax.ProjectedFeedback(jnp.ones(4)), fatjax.Unicycle())],
+    [
+        (fatjax.PolarUnicycle(), fatjax.RollingBall()),
+        (fatjax.SamsonChained(), fatjax.Unicycle()),
+        (fatjax.ProjectedFeedback(jnp.ones(4)), fatjax.Unicycle()),
+    ],
 )
 def test_controller_checked_against_the_plant(controller, system):
     with pytest.raises(ValueError):
         fatjax.simulate(system, controller, jnp.zeros(system.state_dim), 1.0)
 
 
-@pytest.mark.parametrize(("build", "match"), [(lambda: fatjax.PolarUnicycle(k=0.0), "k"),
-                                              (lambda: fatjax.SamsonChained(rate=-1.0), "rate"),
-                                              (lambda: fatjax.ProjectedFeedback(-1.0), "k")])
+@pytest.mark.parametrize(
+    ("build", "match"),
+    [
+        (lambda: fatjax.PolarUnicycle(k=0.0), "k"),
+        (lambda: fatjax.SamsonChained(rate=-1.0), "rate"),
+        (lambda: fatjax.ProjectedFeedback(-1.0), "k"),
+    ],
+)
 def test_bad_gains(build, match):
     with pytest.raises(ValueError, match=match):
         build()

@@ -19,7 +19,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def test_run_smoke_json(tmp_path):
     done = subprocess.run(
         [sys.executable, os.path.join(ROOT, "benchmarks", "run.py"), "--smoke", "--json", "--out", str(tmp_path)],
-        capture_output=True, text=True, timeout=1200, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"),
+        capture_output=True,
+        text=True,
+        timeout=1200,
+        cwd=ROOT,
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
     )
     assert done.returncode == 0, done.stderr[-4000:]
     results = json.loads(done.stdout)
@@ -38,5 +42,9 @@ def test_run_smoke_json(tmp_path):
     assert "law_call_us" in results["mpc"]["fat"]
     assert "solve_ms_median" in results["mpc"]["mpc"] or "not installed" in results["mpc"]["mpc"]["skipped"]
     assert results["flops"]["counts"]["rhs"]["flops"] > 0
-    assert set(results["goals"]) == {"montecarlo.speedup_vs_scipy", "montecarlo.speedup_vs_plain_diffrax", "gradient.grad_over_forward"}
+    assert set(results["goals"]) == {
+        "montecarlo.speedup_vs_scipy",
+        "montecarlo.speedup_vs_plain_diffrax",
+        "gradient.grad_over_forward",
+    }
     assert os.path.exists(tmp_path / "results.json")

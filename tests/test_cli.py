@@ -59,8 +59,12 @@ def test_simulate_table_and_plot(capsys, tmp_path):
 def test_paper_writes_figures_and_claims(tmp_path):
     """The README's main job, run as a user would run it."""
     out = tmp_path / "paper"
-    result = subprocess.run([sys.executable, "-m", "fatjax", "paper", "--out", str(out), "--json"],
-                            capture_output=True, text=True, timeout=600)
+    result = subprocess.run(
+        [sys.executable, "-m", "fatjax", "paper", "--out", str(out), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert set(report) == {"unicycle", "rolling-ball"}

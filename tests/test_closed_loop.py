@@ -64,8 +64,15 @@ def test_user_plant_with_weight_delta_and_disturbance():
     def G_np(x):
         return np.array([[np.cos(x[2]), 0.0], [np.sin(x[2]), 0.0], [0.0, 1.0], [0.3 * np.sin(x[0]), 0.5]])
 
-    _compare(setup, G_np, lambda t: np.array([1.0, 2.0, 1.5, 1.0]), 1, gamma=0.5, W=W,
-             xi=lambda t, x: 0.05 * np.sin(t) * np.ones(4))
+    _compare(
+        setup,
+        G_np,
+        lambda t: np.array([1.0, 2.0, 1.5, 1.0]),
+        1,
+        gamma=0.5,
+        W=W,
+        xi=lambda t, x: 0.05 * np.sin(t) * np.ones(4),
+    )
 
 
 def test_sign_term_matches_reference_before_chattering():
@@ -74,7 +81,9 @@ def test_sign_term_matches_reference_before_chattering():
     _compare(setup, reference.unicycle_G, reference.paper_gain("unicycle"), 1, delta=0.2, tol=1e-7)
 
 
-@pytest.mark.parametrize(("system", "order", "radius"), [("unicycle", 1, None), ("rolling-ball", 2, 1.0), ("rolling-ball", 0, 0.5)])
+@pytest.mark.parametrize(
+    ("system", "order", "radius"), [("unicycle", 1, None), ("rolling-ball", 2, 1.0), ("rolling-ball", 0, 0.5)]
+)
 def test_cli_json_matches_reference(capsys, system, order, radius):
     import json
 
@@ -87,7 +96,11 @@ def test_cli_json_matches_reference(capsys, system, order, radius):
     if system == "unicycle":
         G, gain, x0 = reference.unicycle_G, reference.paper_gain("unicycle"), [5.0, 5.0, np.pi]
     else:
-        G, gain, x0 = (lambda x: reference.rolling_ball_G(x, radius)), reference.paper_gain("ball"), [1.0, 1.0, np.pi, np.pi, np.pi]
+        G, gain, x0 = (
+            (lambda x: reference.rolling_ball_G(x, radius)),
+            reference.paper_gain("ball"),
+            [1.0, 1.0, np.pi, np.pi, np.pi],
+        )
     rhs = reference.fat_closed_loop(G, gain, order, len(x0))
     expected = reference.simulate(rhs, x0, order, 10.0, [10.0])[-1]
     np.testing.assert_allclose(out["final_state"], expected, rtol=0, atol=1e-6)

@@ -25,17 +25,38 @@ def _study(final_state, result, num_steps, settling_time, peak_input, tol=1e-2) 
     """A hand-made study of the unicycle, as `montecarlo` would reduce it."""
     n = len(result)
     return fatjax.MonteCarloResult(
-        x0=np.zeros((n, 3)), final_state=np.asarray(final_state, float), result=np.asarray(result), num_steps=np.asarray(num_steps),
-        settling_time=np.asarray(settling_time, float), peak_input=np.asarray(peak_input, float), peak_dhat=np.zeros(n),
-        retried=np.zeros(n, bool), ts=np.linspace(0.0, 4.0, 5), within_tol_count=np.zeros(5, int), state_names=("x", "y", "theta"),
-        state_units=("m", "m", "rad"), tol=tol, t1=4.0, devices=1, chunk_size=8, seconds=1.0, compile_seconds=0.0, computed=n,
-        config={}, config_hash="",
+        x0=np.zeros((n, 3)),
+        final_state=np.asarray(final_state, float),
+        result=np.asarray(result),
+        num_steps=np.asarray(num_steps),
+        settling_time=np.asarray(settling_time, float),
+        peak_input=np.asarray(peak_input, float),
+        peak_dhat=np.zeros(n),
+        retried=np.zeros(n, bool),
+        ts=np.linspace(0.0, 4.0, 5),
+        within_tol_count=np.zeros(5, int),
+        state_names=("x", "y", "theta"),
+        state_units=("m", "m", "rad"),
+        tol=tol,
+        t1=4.0,
+        devices=1,
+        chunk_size=8,
+        seconds=1.0,
+        compile_seconds=0.0,
+        computed=n,
+        config={},
+        config_hash="",
     )
 
 
 def test_summary_of_a_known_batch():
     study = _study(
-        final_state=[[5e-4, 0, 0], [0, 1e-3, 2 * np.pi], [2.0, 0, 0], [5e-4, 0, 0]],  # the second parked at heading 2 pi
+        final_state=[
+            [5e-4, 0, 0],
+            [0, 1e-3, 2 * np.pi],
+            [2.0, 0, 0],
+            [5e-4, 0, 0],
+        ],  # the second parked at heading 2 pi
         result=[0, 0, 0, 2],  # the last converged, but its solve failed: counted apart
         num_steps=[10, 20, 30, 40],
         settling_time=[2.0, 3.0, np.inf, 2.0],
@@ -63,7 +84,9 @@ def test_compare_runs_each_controller_on_the_same_states(tmp_path):
         singles = [fatjax.simulate(system, controller, jnp.asarray(x0), 2.0, n_points=21) for x0 in x0s]
         assert summaries[name].steps == pytest.approx(np.mean([int(r.num_steps) for r in singles]))
         errors = [np.max(np.abs(system.error(r.final_state))) for r in singles]
-        np.testing.assert_allclose(summaries[name].final_error, np.quantile(errors, QUANTILES, method="inverted_cdf"), rtol=1e-6)
+        np.testing.assert_allclose(
+            summaries[name].final_error, np.quantile(errors, QUANTILES, method="inverted_cdf"), rtol=1e-6
+        )
     # Run again on the same folder: everything is read back, the same numbers come out.
     again = fatjax.compare(system, controllers, x0s, 2.0, n_points=21, out=tmp_path)
     for name in controllers:
@@ -74,9 +97,21 @@ def test_compare_runs_each_controller_on_the_same_states(tmp_path):
     ("call", "error", "match"),
     [
         (lambda: fatjax.compare(fatjax.Unicycle(), {}, np.zeros((1, 3)), 1.0), TypeError, "controllers"),
-        (lambda: fatjax.compare(fatjax.Unicycle(), {"p": fatjax.PolarUnicycle()}, np.zeros((2, 4)), 1.0), ValueError, "x0s"),
-        (lambda: fatjax.compare(fatjax.RollingBall(), {"p": fatjax.PolarUnicycle()}, np.zeros((1, 5)), 1.0), ValueError, "Unicycle"),
-        (lambda: fatjax.compare(fatjax.Unicycle(), {"p": fatjax.PolarUnicycle()}, np.zeros((1, 3)), 0.0), ValueError, "t1"),
+        (
+            lambda: fatjax.compare(fatjax.Unicycle(), {"p": fatjax.PolarUnicycle()}, np.zeros((2, 4)), 1.0),
+            ValueError,
+            "x0s",
+        ),
+        (
+            lambda: fatjax.compare(fatjax.RollingBall(), {"p": fatjax.PolarUnicycle()}, np.zeros((1, 5)), 1.0),
+            ValueError,
+            "Unicycle",
+        ),
+        (
+            lambda: fatjax.compare(fatjax.Unicycle(), {"p": fatjax.PolarUnicycle()}, np.zeros((1, 3)), 0.0),
+            ValueError,
+            "t1",
+        ),
     ],
 )
 def test_bad_compare_arguments(call, error, match):
@@ -101,8 +136,12 @@ def test_cli_compare_json(capsys, tmp_path):
 
 @pytest.mark.parametrize(
     ("args", "names"),
-    [(["compare", "unicycle", "--controllers", "samson"], "--controllers"), (["compare", "unicycle", "--n", "0"], "--n"),
-     (["compare", "car", "--controllers", "fat", "pid"], "--controllers"), (["compare", "unicycle", "--tol", "-1"], "--tol")],
+    [
+        (["compare", "unicycle", "--controllers", "samson"], "--controllers"),
+        (["compare", "unicycle", "--n", "0"], "--n"),
+        (["compare", "car", "--controllers", "fat", "pid"], "--controllers"),
+        (["compare", "unicycle", "--tol", "-1"], "--tol"),
+    ],
 )
 def test_cli_compare_bad_input(capsys, args, names):
     assert main(args) == 2

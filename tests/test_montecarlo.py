@@ -42,7 +42,14 @@ def assert_same_study(a, b):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     np.testing.assert_array_equal(a.within_tol_count, b.within_tol_count)
     sa, sb = a.summary(), b.summary()
-    for name in ("n", "n_failed", "converged_fraction", "final_abs_quantiles", "settling_time_quantiles", "config_hash"):
+    for name in (
+        "n",
+        "n_failed",
+        "converged_fraction",
+        "final_abs_quantiles",
+        "settling_time_quantiles",
+        "config_hash",
+    ):
         assert sa[name] == sb[name], name
 
 
@@ -120,7 +127,9 @@ def test_lockstep_study_agrees_within_tolerance_and_falls_back_on_failure(setup,
     limited = study(setup, max_steps=limit, lockstep=True)
     np.testing.assert_array_equal(limited.failed_indices, np.flatnonzero(reference.num_steps > limit))
     for name in MEMBER_FIELDS:
-        np.testing.assert_array_equal(getattr(limited, name), getattr(study(setup, max_steps=limit), name), err_msg=name)
+        np.testing.assert_array_equal(
+            getattr(limited, name), getattr(study(setup, max_steps=limit), name), err_msg=name
+        )
 
 
 def test_out_dir_round_trip_and_config_mismatch(setup, reference, tmp_path):
@@ -270,7 +279,9 @@ def test_perturbed_rolling_ball_study_runs(tmp_path):
     # The plant draws are part of the configuration.
     fatjax.montecarlo(setup.system, setup.controller, None, 8, **options, out=tmp_path)
     with pytest.raises(ValueError, match="different configuration"):
-        fatjax.montecarlo(setup.system, setup.controller, None, 8, **options | {"perturbations": perturbations[:1]}, out=tmp_path)
+        fatjax.montecarlo(
+            setup.system, setup.controller, None, 8, **options | {"perturbations": perturbations[:1]}, out=tmp_path
+        )
 
 
 @pytest.mark.parametrize(
@@ -310,12 +321,33 @@ def test_bad_samplers_are_refused(make, match):
 
 
 def test_cli_json(capsys, tmp_path):
-    argv = ["montecarlo", "unicycle", "--n", "16", "--t1", str(T1), "--chunk", "16", "--json", "--plot", str(tmp_path / "mc.png")]
+    argv = [
+        "montecarlo",
+        "unicycle",
+        "--n",
+        "16",
+        "--t1",
+        str(T1),
+        "--chunk",
+        "16",
+        "--json",
+        "--plot",
+        str(tmp_path / "mc.png"),
+    ]
     assert main(argv) == 0
     captured = capsys.readouterr()
     info = json.loads(captured.out)
     assert captured.err == ""  # no progress bar with --json
-    for name in ("n", "n_failed", "devices", "converged_fraction", "final_abs_quantiles", "settling_time_quantiles", "throughput_traj_per_s", "seconds"):
+    for name in (
+        "n",
+        "n_failed",
+        "devices",
+        "converged_fraction",
+        "final_abs_quantiles",
+        "settling_time_quantiles",
+        "throughput_traj_per_s",
+        "seconds",
+    ):
         assert name in info
     assert info["n"] == 16 and set(info["final_abs_quantiles"]["y"]) == {"p50", "p90", "p99"}
     assert (tmp_path / "mc.png").stat().st_size > 0

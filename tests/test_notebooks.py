@@ -22,12 +22,16 @@ def kernel(tmp_path_factory):
     folder = tmp_path_factory.mktemp("jupyter")
     spec = folder / "kernels" / KERNEL
     spec.mkdir(parents=True)
-    (spec / "kernel.json").write_text(json.dumps({
-        "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
-        "display_name": "fatjax tests",
-        "language": "python",
-        "env": {"FATJAX_NOTEBOOK_QUICK": "1"},  # small sizes: CI stays quick
-    }))
+    (spec / "kernel.json").write_text(
+        json.dumps(
+            {
+                "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+                "display_name": "fatjax tests",
+                "language": "python",
+                "env": {"FATJAX_NOTEBOOK_QUICK": "1"},  # small sizes: CI stays quick
+            }
+        )
+    )
     return folder
 
 
@@ -39,8 +43,13 @@ def test_there_are_notebooks():
 def test_notebook_runs(path, kernel, monkeypatch):
     monkeypatch.setenv("JUPYTER_PATH", str(kernel))
     notebook = nbformat.read(path, as_version=4)
-    client = NotebookClient(notebook, timeout=180, kernel_name=KERNEL, raise_on_iopub_timeout=True,
-                            resources={"metadata": {"path": str(path.parent)}})
+    client = NotebookClient(
+        notebook,
+        timeout=180,
+        kernel_name=KERNEL,
+        raise_on_iopub_timeout=True,
+        resources={"metadata": {"path": str(path.parent)}},
+    )
     client.execute()  # raises CellExecutionError, naming the cell, on any error
     errors = [output for cell in notebook.cells for output in cell.get("outputs", []) if output.output_type == "error"]
     assert not errors

@@ -79,7 +79,9 @@ def test_plots_draw_into_given_axes(rollouts):
 
 
 def test_trace_of_a_plant_without_heading(tmp_path):
-    brockett = fatjax.ControlAffine(lambda x: jnp.array([[1.0, 0.0], [0.0, 1.0], [-x[1], x[0]]]), state_dim=3, input_dim=2)
+    brockett = fatjax.ControlAffine(
+        lambda x: jnp.array([[1.0, 0.0], [0.0, 1.0], [-x[1], x[0]]]), state_dim=3, input_dim=2
+    )
     controller = fatjax.FATController(fatjax.Polynomial(1), fatjax.ConstantGain(2.0))
     rollout = fatjax.simulate(brockett, controller, np.array([1.0, -0.5, 0.5]), 2.0, n_points=51)
     render(plot.trace(rollout, brockett).figure, tmp_path / "trace.png")
@@ -106,7 +108,10 @@ def test_animation_is_a_gif_with_frames(rollouts, name, tmp_path):
 
 
 def test_import_fatjax_does_not_import_matplotlib():
-    code = "import sys, fatjax; assert 'matplotlib' not in sys.modules, sorted(m for m in sys.modules if 'matplotlib' in m)"
+    code = (
+        "import sys, fatjax; "
+        "assert 'matplotlib' not in sys.modules, sorted(m for m in sys.modules if 'matplotlib' in m)"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
@@ -115,13 +120,20 @@ def study():
     """A small region-of-attraction grid, long enough for some members to settle (t ~ 6 s)."""
     setup = fatjax.paper.unicycle(t1=8.0)
     grid = fatjax.Grid(np.array([0.0, 0.0, np.pi]), (-2.0, -2.0), (2.0, 2.0), shape=(4, 4))
-    return fatjax.montecarlo(setup.system, setup.controller, grid, key=jax.random.key(0), t1=setup.t1, chunk_size=16, quiet=True)
+    return fatjax.montecarlo(
+        setup.system, setup.controller, grid, key=jax.random.key(0), t1=setup.t1, chunk_size=16, quiet=True
+    )
 
 
 @pytest.mark.parametrize(
     "draw",
-    [lambda s: plot.region_of_attraction(s, shape=(4, 4)), plot.region_of_attraction, plot.final_histogram,
-     plot.convergence, plot.settling_times],
+    [
+        lambda s: plot.region_of_attraction(s, shape=(4, 4)),
+        plot.region_of_attraction,
+        plot.final_histogram,
+        plot.convergence,
+        plot.settling_times,
+    ],
     ids=["roa-map", "roa-scatter", "final-histogram", "convergence", "settling-times"],
 )
 def test_montecarlo_plots_render(study, draw, tmp_path):

@@ -46,7 +46,9 @@ def test_grad_wrt_gain_matches_finite_differences():
     x0 = jnp.array([1.0, 0.5, 0.4])
 
     def loss(k):
-        controller = fatjax.FATController(fatjax.Polynomial(1), fatjax.ConstantGain(k), delta=0.1, robust="tanh", width=0.2)
+        controller = fatjax.FATController(
+            fatjax.Polynomial(1), fatjax.ConstantGain(k), delta=0.1, robust="tanh", width=0.2
+        )
         rollout = fatjax.simulate(system, controller, x0, 2.0, n_points=2, rtol=1e-11, atol=1e-12)
         return jnp.sum(rollout.final_state**2)
 
@@ -61,7 +63,9 @@ def test_grad_wrt_gain_matches_finite_differences():
 def test_float32_runs_and_stays_close_to_float64():
     for setup in (fatjax.paper.unicycle(), fatjax.paper.rolling_ball()):
         r64 = fatjax.simulate(*setup, rtol=1e-5, atol=1e-7)
-        r32 = fatjax.simulate(setup.system, setup.controller, setup.x0.astype(jnp.float32), setup.t1, rtol=1e-5, atol=1e-7)
+        r32 = fatjax.simulate(
+            setup.system, setup.controller, setup.x0.astype(jnp.float32), setup.t1, rtol=1e-5, atol=1e-7
+        )
         assert r32.xs.dtype == jnp.float32 and r32.us.dtype == jnp.float32
         assert r32.result == 0
         np.testing.assert_allclose(np.asarray(r32.xs, float), np.asarray(r64.xs), atol=2e-3)
@@ -148,7 +152,9 @@ def test_dhat0_and_weight_are_used():
     x0 = jnp.array([1.0, 1.0, 0.5])
     plain = fatjax.simulate(system, fatjax.FATController(fatjax.Polynomial(0)), x0, 1.0)
     started = fatjax.simulate(system, fatjax.FATController(fatjax.Polynomial(0), dhat0=jnp.ones((1, 3))), x0, 1.0)
-    weighted = fatjax.simulate(system, fatjax.FATController(fatjax.Polynomial(0), weight=jnp.diag(jnp.array([1.0, 4.0, 1.0]))), x0, 1.0)
+    weighted = fatjax.simulate(
+        system, fatjax.FATController(fatjax.Polynomial(0), weight=jnp.diag(jnp.array([1.0, 4.0, 1.0]))), x0, 1.0
+    )
     assert not np.allclose(plain.xs, started.xs) and not np.allclose(plain.xs, weighted.xs)
     np.testing.assert_allclose(started.dhat[0], jnp.ones((1, 3)))
 

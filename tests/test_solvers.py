@@ -21,8 +21,14 @@ def test_it_is_the_default_and_tsit5s_tableau_is_fsal():
 def test_closed_form_and_dense_output():
     ts = jnp.linspace(0.0, 2.0, 9)
     solution = diffrax.diffeqsolve(
-        diffrax.ODETerm(lambda t, y, args: -y + jnp.sin(t)), fatjax.Tsit5Unrolled(), 0.0, 2.0, None, jnp.array(1.0),
-        stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-12), saveat=diffrax.SaveAt(ts=ts),
+        diffrax.ODETerm(lambda t, y, args: -y + jnp.sin(t)),
+        fatjax.Tsit5Unrolled(),
+        0.0,
+        2.0,
+        None,
+        jnp.array(1.0),
+        stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-12),
+        saveat=diffrax.SaveAt(ts=ts),
     )
     # y' = -y + sin t, y(0) = 1: y = 1.5 e^-t + (sin t - cos t) / 2.
     exact = 1.5 * jnp.exp(-ts) + (jnp.sin(ts) - jnp.cos(ts)) / 2
@@ -33,10 +39,14 @@ def test_closed_form_and_dense_output():
 def test_same_steps_and_solution_as_diffrax_tsit5(make):
     setup = make(t1=4.0)
     low, high = setup.system.default_box()
-    x0s = jax.random.uniform(jax.random.key(0), (6, setup.system.state_dim), minval=np.asarray(low), maxval=np.asarray(high))
+    x0s = jax.random.uniform(
+        jax.random.key(0), (6, setup.system.state_dim), minval=np.asarray(low), maxval=np.asarray(high)
+    )
 
     def batch(solver):
-        return jax.vmap(lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, solver=solver, n_points=41))(x0s)
+        return jax.vmap(
+            lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, solver=solver, n_points=41)
+        )(x0s)
 
     unrolled, reference = batch(fatjax.Tsit5Unrolled()), batch(diffrax.Tsit5())
     np.testing.assert_array_equal(unrolled.num_steps, reference.num_steps)
@@ -44,7 +54,9 @@ def test_same_steps_and_solution_as_diffrax_tsit5(make):
     np.testing.assert_allclose(unrolled.dhat, reference.dhat, rtol=1e-9, atol=1e-10)
     # The lockstep batch solve (one step size for all) takes it as well.
     lockstep = fatjax.simulate_batch(setup.system, setup.controller, x0s, setup.t1, n_points=41)
-    lockstep_reference = fatjax.simulate_batch(setup.system, setup.controller, x0s, setup.t1, n_points=41, solver=diffrax.Tsit5())
+    lockstep_reference = fatjax.simulate_batch(
+        setup.system, setup.controller, x0s, setup.t1, n_points=41, solver=diffrax.Tsit5()
+    )
     np.testing.assert_array_equal(lockstep.num_steps, lockstep_reference.num_steps)
     np.testing.assert_allclose(lockstep.xs, lockstep_reference.xs, rtol=1e-9, atol=1e-10)
 

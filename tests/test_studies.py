@@ -12,18 +12,34 @@ from fatjax import tune as tuning
 from fatjax import zoo
 from fatjax.loss import Cost, Objective
 
-SETUPS = {"brockett": zoo.brockett, "chained": zoo.chained, "car": zoo.car, "trailer": zoo.trailer,
-          "unicycle": fatjax.paper.unicycle}
-PAIRS = [("brockett", "fat"), ("brockett", "plain"), ("chained", "fat"), ("chained", "plain"), ("chained", "samson"),
-         ("car", "fat"), ("car", "plain"), ("trailer", "fat"), ("trailer", "plain"), ("unicycle", "polar")]
+SETUPS = {
+    "brockett": zoo.brockett,
+    "chained": zoo.chained,
+    "car": zoo.car,
+    "trailer": zoo.trailer,
+    "unicycle": fatjax.paper.unicycle,
+}
+PAIRS = [
+    ("brockett", "fat"),
+    ("brockett", "plain"),
+    ("chained", "fat"),
+    ("chained", "plain"),
+    ("chained", "samson"),
+    ("car", "fat"),
+    ("car", "plain"),
+    ("trailer", "fat"),
+    ("trailer", "plain"),
+    ("unicycle", "polar"),
+]
 
 
 @pytest.mark.parametrize(("plant", "name"), PAIRS)
 def test_montecarlo_runs_every_plant_and_controller(plant, name):
     setup = SETUPS[plant](t1=1.0)
     controller = zoo.controller(name, setup)
-    result = fatjax.montecarlo(setup.system, controller, None, 8, key=jax.random.key(0), t1=1.0, chunk_size=8,
-                               n_points=11, quiet=True)
+    result = fatjax.montecarlo(
+        setup.system, controller, None, 8, key=jax.random.key(0), t1=1.0, chunk_size=8, n_points=11, quiet=True
+    )
     single = fatjax.simulate(setup.system, controller, result.x0[3], 1.0, n_points=11)
     assert result.n == 8 and result.n_failed == 0
     np.testing.assert_allclose(result.final_state[3], single.final_state, atol=1e-9)
@@ -36,6 +52,8 @@ def test_tuning_lowers_the_cost_on_every_plant(plant):
     setup = SETUPS[plant](t1=1.0, robust="tanh")
     objective = Objective(setup.system, Cost(1.0, 0.01, 10.0), 1.0, n_points=11, max_steps=2000)
     low, high = setup.system.default_box()
-    x0s = jax.random.uniform(jax.random.key(1), (4, setup.system.state_dim), minval=np.asarray(low), maxval=np.asarray(high))
+    x0s = jax.random.uniform(
+        jax.random.key(1), (4, setup.system.state_dim), minval=np.asarray(low), maxval=np.asarray(high)
+    )
     result = tuning.tune(objective, setup.controller, "k,gamma", x0s, steps=4, learning_rate=0.05, progress=False)
     assert np.isfinite(result.final_loss) and result.final_loss < result.initial_loss

@@ -41,8 +41,9 @@ def test_generic_pseudoinverse_matches_numpy():
         G = reference.rolling_ball_G(x, 1.3)
         W = np.diag(rng.uniform(0.5, 2.0, 5))
         np.testing.assert_allclose(fatjax.weighted_pseudoinverse(jnp.asarray(G)), np.linalg.pinv(G), atol=1e-9)
-        np.testing.assert_allclose(fatjax.weighted_pseudoinverse(jnp.asarray(G), jnp.asarray(W)),
-                                   reference.pseudoinverse(G, W), atol=1e-9)
+        np.testing.assert_allclose(
+            fatjax.weighted_pseudoinverse(jnp.asarray(G), jnp.asarray(W)), reference.pseudoinverse(G, W), atol=1e-9
+        )
 
 
 @pytest.mark.parametrize("system", [fatjax.Unicycle(), fatjax.RollingBall(0.6)])
@@ -68,18 +69,22 @@ def test_ball_closed_forms_rederived_symbolically():
     P = G * Gstar
     g1, e = 1 + R**2, 1 + R**2 * c**2
     D = g1 * e
-    P_closed = sp.Matrix([
-        [R**2 * (R**2 * c**2 + a**2 + b**2 * c**2) / D, R**2 * a * b * s**2 / D, -R * b * c / e, R * a / g1, 0],
-        [R**2 * a * b * s**2 / D, R**2 * (1 + R**2 - R**2 * s**2 - a**2 * s**2) / D, R * a * c / e, R * b / g1, 0],
-        [-R * b * c / e, R * a * c / e, 1 / e, 0, 0],
-        [R * a / g1, R * b / g1, 0, 1 / g1, 0],
-        [0, 0, 0, 0, 1],
-    ])
-    Gstar_closed = sp.Matrix([
-        [-R * a * b * s**2 / D, -R * (g1 * c**2 + b**2 * s**2) / D, -a * c / e, -b / g1, 0],
-        [R * (1 + R**2 * c**2 - b**2 * s**2) / D, R * a * b * s**2 / D, -b * c / e, a / g1, 0],
-        [-R * b * s * c / e, R * a * s * c / e, s / e, 0, -1],
-    ])
+    P_closed = sp.Matrix(
+        [
+            [R**2 * (R**2 * c**2 + a**2 + b**2 * c**2) / D, R**2 * a * b * s**2 / D, -R * b * c / e, R * a / g1, 0],
+            [R**2 * a * b * s**2 / D, R**2 * (1 + R**2 - R**2 * s**2 - a**2 * s**2) / D, R * a * c / e, R * b / g1, 0],
+            [-R * b * c / e, R * a * c / e, 1 / e, 0, 0],
+            [R * a / g1, R * b / g1, 0, 1 / g1, 0],
+            [0, 0, 0, 0, 1],
+        ]
+    )
+    Gstar_closed = sp.Matrix(
+        [
+            [-R * a * b * s**2 / D, -R * (g1 * c**2 + b**2 * s**2) / D, -a * c / e, -b / g1, 0],
+            [R * (1 + R**2 * c**2 - b**2 * s**2) / D, R * a * b * s**2 / D, -b * c / e, a / g1, 0],
+            [-R * b * s * c / e, R * a * s * c / e, s / e, 0, -1],
+        ]
+    )
     ideal = [a**2 + b**2 - 1, s**2 + c**2 - 1]
     for derived, closed in ((Gstar, Gstar_closed), (P, P_closed)):
         for entry in derived - closed:
@@ -87,7 +92,10 @@ def test_ball_closed_forms_rederived_symbolically():
             assert sp.reduced(sp.expand(numerator), ideal, a, s, b, c, R)[1] == 0
 
     evaluate = {name: sp.lambdify((R, a, b, s, c), m, "numpy") for name, m in (("G*", Gstar_closed), ("P", P_closed))}
-    states = list(_states(5)) + [np.array([0.2, -0.1, 0.4, np.pi / 2, 0.9]), np.array([0.0, 0.0, 0.0, -np.pi / 2, -2.0])]
+    states = list(_states(5)) + [
+        np.array([0.2, -0.1, 0.4, np.pi / 2, 0.9]),
+        np.array([0.0, 0.0, 0.0, -np.pi / 2, -2.0]),
+    ]
     for radius in (0.5, 1.0, 1.7):
         ball = fatjax.RollingBall(radius)
         for x in states:
@@ -139,14 +147,20 @@ def test_bases_match_numpy():
     s = 2 * ts / 10 - 1
     poly = np.stack([fatjax.Polynomial(4)(t, x) for t in ts])
     np.testing.assert_allclose(poly, ts[:, None] ** np.arange(5), rtol=1e-12)
-    for basis, evaluate in ((fatjax.Legendre(5, 10.0), np.polynomial.legendre.legval),
-                            (fatjax.Chebyshev(5, 10.0), np.polynomial.chebyshev.chebval)):
+    for basis, evaluate in (
+        (fatjax.Legendre(5, 10.0), np.polynomial.legendre.legval),
+        (fatjax.Chebyshev(5, 10.0), np.polynomial.chebyshev.chebval),
+    ):
         got = np.stack([basis(t, x) for t in ts])
         want = np.stack([evaluate(s, np.eye(6)[i]) for i in range(6)], axis=1)
         np.testing.assert_allclose(got, want, atol=1e-12)
     fourier = np.stack([fatjax.Fourier(2, 5.0)(t, x) for t in ts])
     w = 2 * np.pi / 5
-    np.testing.assert_allclose(fourier, np.stack([np.ones_like(ts), np.cos(w * ts), np.sin(w * ts), np.cos(2 * w * ts), np.sin(2 * w * ts)], 1), atol=1e-12)
+    np.testing.assert_allclose(
+        fourier,
+        np.stack([np.ones_like(ts), np.cos(w * ts), np.sin(w * ts), np.cos(2 * w * ts), np.sin(2 * w * ts)], 1),
+        atol=1e-12,
+    )
     bumps = np.stack([fatjax.GaussianBumps([0.0, 5.0], 2.0)(t, x) for t in ts])
     np.testing.assert_allclose(bumps, np.exp(-0.5 * ((ts[:, None] - np.array([0.0, 5.0])) / 2.0) ** 2), rtol=1e-12)
 
@@ -154,7 +168,9 @@ def test_bases_match_numpy():
 def test_gains():
     gain = fatjax.paper.unicycle_gain()
     np.testing.assert_allclose(gain(1.0), [5.0, 5.0, np.exp(1.5) / 50])
-    np.testing.assert_allclose(fatjax.paper.rolling_ball_gain()(0.0), np.exp(0.5) * np.array([0.1, 0.1, 0.1, 0.5, 0.04]))
+    np.testing.assert_allclose(
+        fatjax.paper.rolling_ball_gain()(0.0), np.exp(0.5) * np.array([0.1, 0.1, 0.1, 0.5, 0.04])
+    )
     with pytest.raises(ValueError, match="a \\+ b"):
         fatjax.ExponentialGain(a=0.0, b=0.0)
     with pytest.raises(ValueError, match="k must be"):

@@ -3,6 +3,7 @@ members), failed members, the optimiser loop with its checkpoint, the parameter 
 the CLI and the figures."""
 
 import json
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -36,7 +37,9 @@ def _smooth_setup():
         dhat0=jnp.array([[0.1, -0.1, 0.05], [0.0, 0.02, -0.03]]),
     )
     system = fatjax.Unicycle()
-    objective = Objective(system, Cost(1.0, 0.1, 2.0, dhat_weight=0.5), 1.0, n_points=3, rtol=1e-10, atol=1e-10, max_steps=2000)
+    objective = Objective(
+        system, Cost(1.0, 0.1, 2.0, dhat_weight=0.5), 1.0, n_points=3, rtol=1e-10, atol=1e-10, max_steps=2000
+    )
     return system, controller, objective
 
 
@@ -127,7 +130,9 @@ def test_failed_member_costs_the_penalty_and_keeps_the_gradient_finite(smooth):
     # The two batches split the members: a failed member adds the penalty to the loss and
     # exactly nothing to the gradient.
     np.testing.assert_allclose(loss + loss_last, smooth["batch"](theta, X0S) + penalty, rtol=1e-12)
-    np.testing.assert_allclose(_flat(gradient) + _flat(gradient_last), _flat(smooth["plain_grad"](theta, X0S)), rtol=1e-10)
+    np.testing.assert_allclose(
+        _flat(gradient) + _flat(gradient_last), _flat(smooth["plain_grad"](theta, X0S)), rtol=1e-10
+    )
     # Taken as is, the gradient of the mean is NaN: 0 * NaN inside the failed solve.
     assert not np.all(np.isfinite(_flat(smooth["plain_grad"](theta, first_two))))
 
@@ -141,12 +146,23 @@ def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
     checkpoint = tmp_path / "best.json"
     # A fresh batch each step: the losses are of different batches, so both ends are
     # measured again on the first one (a forward evaluation that compiles too).
-    fresh = tuning.tune(objective, controller, "a,b,gamma", sampler, steps=3, optimizer=optimizer, clip=None, progress=False)
+    fresh = tuning.tune(
+        objective, controller, "a,b,gamma", sampler, steps=3, optimizer=optimizer, clip=None, progress=False
+    )
     assert fresh.initial_loss == fresh.loss_history[0] and fresh.final_loss <= fresh.initial_loss
     traced = CountingBasis.traces[0]
     # A fixed batch of the same shape, with the same optimiser: no new compile.
-    first = tuning.tune(objective, controller, "a,b,gamma", sampler(jax.random.PRNGKey(0)), steps=8, optimizer=optimizer, clip=None,
-                        checkpoint=checkpoint, progress=False)
+    first = tuning.tune(
+        objective,
+        controller,
+        "a,b,gamma",
+        sampler(jax.random.PRNGKey(0)),
+        steps=8,
+        optimizer=optimizer,
+        clip=None,
+        checkpoint=checkpoint,
+        progress=False,
+    )
     assert CountingBasis.traces[0] == traced
     assert first.controller.robust == "tanh"  # tuned with the smooth term
     assert len(first.loss_history) == first.steps == 8
@@ -158,8 +174,18 @@ def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
     for name in first.values:
         np.testing.assert_allclose(saved[name], first.values[name])
     # Resuming continues the history from the checkpoint, still without compiling.
-    again = tuning.tune(objective, controller, "a,b,gamma", sampler(jax.random.PRNGKey(0)), steps=11, optimizer=optimizer, clip=None,
-                        checkpoint=checkpoint, resume=True, progress=False)
+    again = tuning.tune(
+        objective,
+        controller,
+        "a,b,gamma",
+        sampler(jax.random.PRNGKey(0)),
+        steps=11,
+        optimizer=optimizer,
+        clip=None,
+        checkpoint=checkpoint,
+        resume=True,
+        progress=False,
+    )
     assert CountingBasis.traces[0] == traced
     assert again.loss_history[:8] == first.loss_history and again.steps == 11
     assert again.final_loss <= first.final_loss
@@ -179,11 +205,24 @@ def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
 BASELINES = {
     # Starts whose headings stay inside (-pi, pi): where one crosses, the wrapped heading
     # error has a kink (see README, "Gain tuning").
-    "polar": (fatjax.Unicycle, lambda: fatjax.PolarUnicycle(), "gamma,k,h", [[-1.0, 0.5, 0.4], [-0.5, 1.0, -0.8], [0.3, -0.7, 1.2]]),
-    "samson": (lambda: fatjax.ChainedForm(3), lambda: fatjax.SamsonChained(), "k1,rate,excitation,frequency",
-               [[0.5, 0.3, 0.4], [-0.4, 0.6, -0.2], [0.2, -0.5, 0.6]]),
-    "plain": (fatjax.Unicycle, lambda: fatjax.ProjectedFeedback(_smooth_setup()[1].gain), "a,b,rate",
-              [[1.0, 0.5, 0.4], [-0.5, 1.0, -0.8], [0.3, -0.7, 1.2]]),
+    "polar": (
+        fatjax.Unicycle,
+        lambda: fatjax.PolarUnicycle(),
+        "gamma,k,h",
+        [[-1.0, 0.5, 0.4], [-0.5, 1.0, -0.8], [0.3, -0.7, 1.2]],
+    ),
+    "samson": (
+        lambda: fatjax.ChainedForm(3),
+        lambda: fatjax.SamsonChained(),
+        "k1,rate,excitation,frequency",
+        [[0.5, 0.3, 0.4], [-0.4, 0.6, -0.2], [0.2, -0.5, 0.6]],
+    ),
+    "plain": (
+        fatjax.Unicycle,
+        lambda: fatjax.ProjectedFeedback(_smooth_setup()[1].gain),
+        "a,b,rate",
+        [[1.0, 0.5, 0.4], [-0.5, 1.0, -0.8], [0.3, -0.7, 1.2]],
+    ),
 }
 
 
@@ -221,7 +260,16 @@ def test_baseline_gradient_matches_central_differences_and_tune_lowers_the_loss(
 
 
 def test_tunable_names_fit_the_controller():
-    assert tuning.tunable(fatjax.paper.unicycle().controller) == ("a", "b", "rate", "gamma", "delta", "width", "weight", "dhat0")
+    assert tuning.tunable(fatjax.paper.unicycle().controller) == (
+        "a",
+        "b",
+        "rate",
+        "gamma",
+        "delta",
+        "width",
+        "weight",
+        "dhat0",
+    )
     assert tuning.tunable(fatjax.FATController(gain=2.0)) == ("k", "gamma", "delta", "width", "weight", "dhat0")
     assert tuning.tunable(fatjax.ProjectedFeedback(2.0)) == ("k",)
     assert tuning.tunable(fatjax.SamsonChained()) == ("k1", "rate", "excitation", "frequency")
@@ -232,8 +280,24 @@ def test_tunable_names_fit_the_controller():
 
 def _cli_tune(out, capsys, *options):
     """`fatjax tune unicycle` on a tiny budget, its JSON; the parameters go to `out`."""
-    argv = ["tune", "unicycle", "--steps", "3", "--batch", "2", "--heldout", "3", "--t1", "0.5", "--max-steps", "500",
-            "--json", "--out", str(out), *options]
+    argv = [
+        "tune",
+        "unicycle",
+        "--steps",
+        "3",
+        "--batch",
+        "2",
+        "--heldout",
+        "3",
+        "--t1",
+        "0.5",
+        "--max-steps",
+        "500",
+        "--json",
+        "--out",
+        str(out),
+        *options,
+    ]
     assert main(argv) == 0
     return json.loads(capsys.readouterr().out)
 
@@ -351,7 +415,10 @@ def test_cli_tune_json(tmp_path, capsys):
         (["tune", "unicycle", "--steps", "0"], "expected an integer >= 1"),
         (["tune", "unicycle", "--resume"], "--resume needs --checkpoint"),
         (["tune", "brockett", "--controller", "polar"], "PolarUnicycle is a law for Unicycle plants"),
-        (["tune", "unicycle", "--controller", "polar", "--tune", "a"], "the parameters of PolarUnicycle are gamma, k, h"),
+        (
+            ["tune", "unicycle", "--controller", "polar", "--tune", "a"],
+            "the parameters of PolarUnicycle are gamma, k, h",
+        ),
     ],
 )
 def test_cli_bad_input_is_one_line_and_exit_2(argv, message, capsys):

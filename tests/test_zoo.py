@@ -45,7 +45,9 @@ PLANTS = [
 ]
 
 
-@pytest.mark.parametrize(("system", "G"), PLANTS, ids=lambda p: type(p).__name__ if isinstance(p, fatjax.AbstractSystem) else "")
+@pytest.mark.parametrize(
+    ("system", "G"), PLANTS, ids=lambda p: type(p).__name__ if isinstance(p, fatjax.AbstractSystem) else ""
+)
 def test_input_matrix_matches_numpy(system, G):
     low, high = system.default_box()
     assert len(low) == len(high) == system.state_dim and np.all(np.less(low, high))
@@ -57,7 +59,12 @@ def test_input_matrix_matches_numpy(system, G):
 
 @pytest.mark.parametrize(
     ("system", "full_depth"),
-    [(fatjax.BrockettIntegrator(), 2), (fatjax.ChainedForm(5), 4), (fatjax.KinematicCar(), 3), (fatjax.UnicycleTrailer(), 3)],
+    [
+        (fatjax.BrockettIntegrator(), 2),
+        (fatjax.ChainedForm(5), 4),
+        (fatjax.KinematicCar(), 3),
+        (fatjax.UnicycleTrailer(), 3),
+    ],
     ids=["brockett", "chained5", "car", "trailer"],
 )
 def test_accessible_only_with_brackets_of_the_expected_depth(system, full_depth):
@@ -68,9 +75,12 @@ def test_accessible_only_with_brackets_of_the_expected_depth(system, full_depth)
 
 @pytest.mark.parametrize(
     ("build", "G"),
-    [(fatjax.zoo.brockett, brockett_G), (lambda **o: fatjax.zoo.chained(n=4, **o), chained_G),
-     (lambda **o: fatjax.zoo.car(wheelbase=0.8, **o), lambda x: car_G(x, 0.8)),
-     (lambda **o: fatjax.zoo.trailer(length=1.3, **o), lambda x: trailer_G(x, 1.3))],
+    [
+        (fatjax.zoo.brockett, brockett_G),
+        (lambda **o: fatjax.zoo.chained(n=4, **o), chained_G),
+        (lambda **o: fatjax.zoo.car(wheelbase=0.8, **o), lambda x: car_G(x, 0.8)),
+        (lambda **o: fatjax.zoo.trailer(length=1.3, **o), lambda x: trailer_G(x, 1.3)),
+    ],
     ids=["brockett", "chained", "car", "trailer"],
 )
 def test_fat_closed_loop_matches_reference(build, G):
@@ -91,9 +101,13 @@ def test_disturbance_enters_the_plant():
 
 @pytest.mark.parametrize(
     ("build", "match"),
-    [(lambda: fatjax.ChainedForm(2), "n "), (lambda: fatjax.ChainedForm(3.0), "n "),
-     (lambda: fatjax.KinematicCar(wheelbase=0.0), "wheelbase"), (lambda: fatjax.UnicycleTrailer(length=-1.0), "length"),
-     (lambda: fatjax.zoo.car(t1=0.0), "t1")],
+    [
+        (lambda: fatjax.ChainedForm(2), "n "),
+        (lambda: fatjax.ChainedForm(3.0), "n "),
+        (lambda: fatjax.KinematicCar(wheelbase=0.0), "wheelbase"),
+        (lambda: fatjax.UnicycleTrailer(length=-1.0), "length"),
+        (lambda: fatjax.zoo.car(t1=0.0), "t1"),
+    ],
 )
 def test_bad_plant_parameters(build, match):
     with pytest.raises(ValueError, match=match):
@@ -107,8 +121,13 @@ def test_cli_simulates_a_new_plant_under_a_baseline(capsys):
     assert len(info["final_state"]) == len(info["state_names"]) == 4
 
 
-@pytest.mark.parametrize(("args", "names"), [(["simulate", "unicycle", "--controller", "samson"], "SamsonChained"),
-                                             (["simulate", "car", "--controller", "pid"], "--controller")])
+@pytest.mark.parametrize(
+    ("args", "names"),
+    [
+        (["simulate", "unicycle", "--controller", "samson"], "SamsonChained"),
+        (["simulate", "car", "--controller", "pid"], "--controller"),
+    ],
+)
 def test_cli_controller_that_does_not_apply(capsys, args, names):
     assert main(args) == 2
     captured = capsys.readouterr()

@@ -11,7 +11,9 @@ COMMANDS = ("paper", "simulate", "check", "compare", "montecarlo", "tune")
 
 
 def main(argv=None) -> int:
-    parser = ArgumentParser(prog="fatjax", description="Simulate, study and tune the FAT controller for nonholonomic robots.")
+    parser = ArgumentParser(
+        prog="fatjax", description="Simulate, study and tune the FAT controller for nonholonomic robots."
+    )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=ArgumentParser)
     modules = {name: importlib.import_module(f".{name}", __name__) for name in COMMANDS}
     for name, module in modules.items():

@@ -86,18 +86,35 @@ def add_setup_arguments(parser: argparse.ArgumentParser, *, x0: bool = True, con
     parser.add_argument("system", choices=sorted(SYSTEMS), help="which plant")
     if controller:
         parser.add_argument(
-            "--controller", choices=zoo.CONTROLLER_NAMES, default="fat", help="FAT or a baseline to compare with (default %(default)s)"
+            "--controller",
+            choices=zoo.CONTROLLER_NAMES,
+            default="fat",
+            help="FAT or a baseline to compare with (default %(default)s)",
         )
-    parser.add_argument("--order", type=nonnegative_int, default=paper.DEFAULT_ORDER, help="basis order N (default %(default)s)")
-    parser.add_argument("--basis", choices=BASIS_NAMES, default="polynomial", help="basis family (default %(default)s, the paper's t^i)")
-    parser.add_argument("--t1", type=positive_float, default=paper.DEFAULT_T1, help="final time in s (default %(default)s)")
+    parser.add_argument(
+        "--order", type=nonnegative_int, default=paper.DEFAULT_ORDER, help="basis order N (default %(default)s)"
+    )
+    parser.add_argument(
+        "--basis", choices=BASIS_NAMES, default="polynomial", help="basis family (default %(default)s, the paper's t^i)"
+    )
+    parser.add_argument(
+        "--t1", type=positive_float, default=paper.DEFAULT_T1, help="final time in s (default %(default)s)"
+    )
     if x0:
-        parser.add_argument("--x0", type=finite_float, nargs="+", metavar="V", help="initial state (default: the paper's)")
-    parser.add_argument("--delta", type=nonnegative_float, default=0.0, help="robust-term bound delta (default 0, the paper's)")
+        parser.add_argument(
+            "--x0", type=finite_float, nargs="+", metavar="V", help="initial state (default: the paper's)"
+        )
+    parser.add_argument(
+        "--delta", type=nonnegative_float, default=0.0, help="robust-term bound delta (default 0, the paper's)"
+    )
     parser.add_argument("--robust", choices=("sign", "saturation", "tanh"), default="sign", help="robust term's shape")
     parser.add_argument("--width", type=positive_float, default=0.05, help="boundary-layer width for saturation/tanh")
-    parser.add_argument("--radius", type=positive_float, help=f"ball radius R in m (rolling-ball only; default {paper.DEFAULT_RADIUS})")
-    parser.add_argument("--params", metavar="FILE", help="controller parameters to use (JSON written by fatjax tune --out)")
+    parser.add_argument(
+        "--radius", type=positive_float, help=f"ball radius R in m (rolling-ball only; default {paper.DEFAULT_RADIUS})"
+    )
+    parser.add_argument(
+        "--params", metavar="FILE", help="controller parameters to use (JSON written by fatjax tune --out)"
+    )
 
 
 def setup_from_args(args) -> paper.Setup:

@@ -11,10 +11,18 @@ from ._common import SYSTEMS, UsageError, finite_float, positive_float, positive
 def add_parser(subparsers):
     parser = subparsers.add_parser("check", help="Lie-bracket accessibility rank of a plant at a state")
     parser.add_argument("system", choices=sorted(SYSTEMS), help="which plant")
-    parser.add_argument("--at", type=finite_float, nargs="+", metavar="V", help="the state (default: the equilibrium, 0)")
-    parser.add_argument("--depth", type=positive_int, default=3, help="bracket depth; 1 = the fields alone (default %(default)s)")
-    parser.add_argument("--restructured", action="store_true", help="test the columns of P = G G* (the paper's g_i*) instead of G's")
-    parser.add_argument("--rtol", type=positive_float, help="relative singular-value tolerance (default: sqrt of float64 epsilon)")
+    parser.add_argument(
+        "--at", type=finite_float, nargs="+", metavar="V", help="the state (default: the equilibrium, 0)"
+    )
+    parser.add_argument(
+        "--depth", type=positive_int, default=3, help="bracket depth; 1 = the fields alone (default %(default)s)"
+    )
+    parser.add_argument(
+        "--restructured", action="store_true", help="test the columns of P = G G* (the paper's g_i*) instead of G's"
+    )
+    parser.add_argument(
+        "--rtol", type=positive_float, help="relative singular-value tolerance (default: sqrt of float64 epsilon)"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -45,5 +53,8 @@ def run(args):
     verdict = "locally accessible" if info["full_rank"] else "NOT full rank"
     print(f"{args.system} at ({', '.join(f'{v:g}' for v in at)}): rank {info['rank']} of {m}, {verdict}")
     print(f"  {info['num_fields']} fields and brackets up to depth {args.depth} of the {fields}")
-    print(f"  singular values: {', '.join(f'{s:.4g}' for s in info['singular_values'])} (tolerance {info['tolerance']:.3g})")
+    print(
+        f"  singular values: {', '.join(f'{s:.4g}' for s in info['singular_values'])} "
+        f"(tolerance {info['tolerance']:.3g})"
+    )
     return 0

@@ -6,21 +6,50 @@ import numpy as np
 
 from .. import samplers, zoo
 from ..compare import QUANTILES, compare
-from ._common import UsageError, add_setup_arguments, nonnegative_int, positive_float, positive_int, print_json, setup_from_args
+from ._common import (
+    UsageError,
+    add_setup_arguments,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+    print_json,
+    setup_from_args,
+)
 
 
 def add_parser(subparsers):
     parser = subparsers.add_parser("compare", help="FAT against the baselines on one batch of initial states")
     add_setup_arguments(parser, x0=False, controller=False)
     parser.add_argument(
-        "--controllers", nargs="+", choices=zoo.CONTROLLER_NAMES, metavar="NAME",
+        "--controllers",
+        nargs="+",
+        choices=zoo.CONTROLLER_NAMES,
+        metavar="NAME",
         help=f"which of {', '.join(zoo.CONTROLLER_NAMES)} (default: all that apply to the plant)",
     )
-    parser.add_argument("--n", type=positive_int, default=32, help="initial states, uniform on the plant's default box (default %(default)s)")
-    parser.add_argument("--seed", type=nonnegative_int, default=0, help="random seed for the initial states (default %(default)s)")
-    parser.add_argument("--tol", type=positive_float, default=1e-2, help="converged: |x(t1)|_inf < tol, angles wrapped (default %(default)s)")
-    parser.add_argument("--lockstep", action="store_true", help="solve each chunk as one ODE with one step size (faster; see fatjax montecarlo)")
-    parser.add_argument("--out", metavar="DIR", help="keep each controller's study in DIR/NAME; resume the studies found there")
+    parser.add_argument(
+        "--n",
+        type=positive_int,
+        default=32,
+        help="initial states, uniform on the plant's default box (default %(default)s)",
+    )
+    parser.add_argument(
+        "--seed", type=nonnegative_int, default=0, help="random seed for the initial states (default %(default)s)"
+    )
+    parser.add_argument(
+        "--tol",
+        type=positive_float,
+        default=1e-2,
+        help="converged: |x(t1)|_inf < tol, angles wrapped (default %(default)s)",
+    )
+    parser.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="solve each chunk as one ODE with one step size (faster; see fatjax montecarlo)",
+    )
+    parser.add_argument(
+        "--out", metavar="DIR", help="keep each controller's study in DIR/NAME; resume the studies found there"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -59,12 +88,16 @@ def run(args):
             }
         )
         return 0
-    print(f"{args.system}: {args.n} initial states (seed {args.seed}), t1 = {setup.t1:g} s, converged: |x(t1)|_inf < {args.tol:g}")
+    print(
+        f"{args.system}: {args.n} initial states (seed {args.seed}), "
+        f"t1 = {setup.t1:g} s, converged: |x(t1)|_inf < {args.tol:g}"
+    )
     quantiles = " ".join(f"{'q' + format(q, 'g'):>9}" for q in QUANTILES)
     print(f"  {'controller':<10} {'conv.':>6} {'failed':>6} {quantiles} {'settle s':>9} {'peak |u|':>9} {'steps':>8}")
     for name, s in summaries.items():
         finals = " ".join(f"{q:>9.2e}" for q in s.final_error)
         print(
-            f"  {name:<10} {s.converged:>6.2f} {s.failed:>6d} {finals} {s.settling_time:>9.3g} {s.peak_input:>9.3g} {s.steps:>8.0f}"
+            f"  {name:<10} {s.converged:>6.2f} {s.failed:>6d} {finals} "
+            f"{s.settling_time:>9.3g} {s.peak_input:>9.3g} {s.steps:>8.0f}"
         )
     return 0

@@ -25,13 +25,34 @@ GAUSS_SPREAD = 0.1  # default std of --sampler gauss, as a fraction of the defau
 def add_parser(subparsers):
     parser = subparsers.add_parser("montecarlo", help="a Monte-Carlo stability study over many initial conditions")
     add_setup_arguments(parser, x0=False)
-    parser.add_argument("--n", type=positive_int, required=True, help="number of members (for --sampler grid, a square: 1681 = 41^2)")
+    parser.add_argument(
+        "--n", type=positive_int, required=True, help="number of members (for --sampler grid, a square: 1681 = 41^2)"
+    )
     parser.add_argument("--seed", type=nonnegative_int, default=0, help="root random seed (default %(default)s)")
-    parser.add_argument("--chunk", type=positive_int, default=512, help="members per compiled chunk (default %(default)s)")
-    parser.add_argument("--tol", type=positive_float, default=1e-2, help="converged means max_j |x_j(t1)| < tol (default %(default)s)")
-    parser.add_argument("--n-points", type=positive_int, default=101, help="save times over [0, t1] for settling time and peaks (default %(default)s)")
-    parser.add_argument("--max-steps", type=positive_int, default=20_000, help="solver steps per member before it counts as failed (default %(default)s)")
-    parser.add_argument("--lockstep", action="store_true", help="solve each chunk as one ODE with one step size: ~2-3x faster, numbers then depend on the chunk within the tolerance")
+    parser.add_argument(
+        "--chunk", type=positive_int, default=512, help="members per compiled chunk (default %(default)s)"
+    )
+    parser.add_argument(
+        "--tol", type=positive_float, default=1e-2, help="converged means max_j |x_j(t1)| < tol (default %(default)s)"
+    )
+    parser.add_argument(
+        "--n-points",
+        type=positive_int,
+        default=101,
+        help="save times over [0, t1] for settling time and peaks (default %(default)s)",
+    )
+    parser.add_argument(
+        "--max-steps",
+        type=positive_int,
+        default=20_000,
+        help="solver steps per member before it counts as failed (default %(default)s)",
+    )
+    parser.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="solve each chunk as one ODE with one step size: ~2-3x faster, "
+        "numbers then depend on the chunk within the tolerance",
+    )
     parser.add_argument("--retry", action="store_true", help="re-run failed members with Kvaerno5 and 10x --max-steps")
     parser.add_argument(
         "--sampler",
@@ -40,12 +61,45 @@ def add_parser(subparsers):
         help="box: uniform on the default box; gauss: normal around the paper's x0 (--std); "
         "grid: a square grid over two states (--grid-states), the others at the paper's x0",
     )
-    parser.add_argument("--std", type=nonnegative_float, nargs="+", metavar="S", help=f"--sampler gauss std, one or one per state (default {GAUSS_SPREAD:g} x the box width)")
-    parser.add_argument("--grid-states", type=nonnegative_int, nargs=2, default=(0, 1), metavar=("I", "J"), help="--sampler grid: the two states spanned (default 0 1)")
-    parser.add_argument("--bias", type=nonnegative_float, metavar="B", help="add a constant disturbance, uniform in [-B, B] per state and member")
-    parser.add_argument("--sinusoid", type=nonnegative_float, metavar="A", help="add a 1 Hz sinusoidal disturbance of amplitude A and random phase")
-    parser.add_argument("--radius-spread", type=nonnegative_float, metavar="S", help="rolling-ball: scale the radius by a factor uniform in [1-S, 1+S]")
-    parser.add_argument("--cpu-devices", type=positive_int, metavar="K", help="split the host CPU into K devices (before JAX starts; e.g. one per core)")
+    parser.add_argument(
+        "--std",
+        type=nonnegative_float,
+        nargs="+",
+        metavar="S",
+        help=f"--sampler gauss std, one or one per state (default {GAUSS_SPREAD:g} x the box width)",
+    )
+    parser.add_argument(
+        "--grid-states",
+        type=nonnegative_int,
+        nargs=2,
+        default=(0, 1),
+        metavar=("I", "J"),
+        help="--sampler grid: the two states spanned (default 0 1)",
+    )
+    parser.add_argument(
+        "--bias",
+        type=nonnegative_float,
+        metavar="B",
+        help="add a constant disturbance, uniform in [-B, B] per state and member",
+    )
+    parser.add_argument(
+        "--sinusoid",
+        type=nonnegative_float,
+        metavar="A",
+        help="add a 1 Hz sinusoidal disturbance of amplitude A and random phase",
+    )
+    parser.add_argument(
+        "--radius-spread",
+        type=nonnegative_float,
+        metavar="S",
+        help="rolling-ball: scale the radius by a factor uniform in [1-S, 1+S]",
+    )
+    parser.add_argument(
+        "--cpu-devices",
+        type=positive_int,
+        metavar="K",
+        help="split the host CPU into K devices (before JAX starts; e.g. one per core)",
+    )
     parser.add_argument("--out", metavar="DIR", help="write each finished chunk to DIR; resume a study found there")
     parser.add_argument("--plot", metavar="FILE", help="write an overview figure (PNG, PDF, ...)")
     parser.add_argument("--json", action="store_true", help="print one JSON object (and no progress bar)")
@@ -64,7 +118,9 @@ def _sampler(args, setup):
         return Gaussian(setup.x0, std)
     side = math.isqrt(args.n)
     if side * side != args.n:
-        raise UsageError(f"--sampler grid needs --n to be a square number (e.g. {side * side} or {(side + 1) ** 2}), got {args.n}")
+        raise UsageError(
+            f"--sampler grid needs --n to be a square number (e.g. {side * side} or {(side + 1) ** 2}), got {args.n}"
+        )
     if max(args.grid_states) >= m or args.grid_states[0] == args.grid_states[1]:
         raise UsageError(f"--grid-states takes two different state indices below {m} for {args.system}")
     return Grid.default(setup.system, setup.x0, states=args.grid_states, shape=(side, side))
@@ -89,8 +145,10 @@ def _perturbations(args):
 
 def _table(info: dict) -> str:
     lines = [
-        f"{info['system']}: {info['n']} members, t1 = {info['t1']:g} s, tol = {info['tol']:g}, sampler {info['sampler']}",
-        f"  failed: {info['n_failed']} ({', '.join(f'{k} {v}' for k, v in info['failures'].items()) or 'none'}), retried: {info['n_retried']}",
+        f"{info['system']}: {info['n']} members, t1 = {info['t1']:g} "
+        f"s, tol = {info['tol']:g}, sampler {info['sampler']}",
+        f"  failed: {info['n_failed']} "
+        f"({', '.join(f'{k} {v}' for k, v in info['failures'].items()) or 'none'}), retried: {info['n_retried']}",
         f"  every state within tol at t1: {info['n_converged']} of {info['n'] - info['n_failed']} successful members "
         f"({100 * info['converged_fraction']:.2f} %)",
         f"  {'state':>8} {'p50 |x(t1)|':>12} {'p90':>12} {'p99':>12}",
@@ -98,7 +156,10 @@ def _table(info: dict) -> str:
     for name, q in info["final_abs_quantiles"].items():
         lines.append(f"  {name:>8} {q['p50']:>12.3e} {q['p90']:>12.3e} {q['p99']:>12.3e}")
     st = info["settling_time_quantiles"]
-    lines.append(f"  settling time [s]: p50 {st['p50']:.3g}, p90 {st['p90']:.3g}, p99 {st['p99']:.3g} (inf: never within tol to t1)")
+    lines.append(
+        f"  settling time [s]: p50 {st['p50']:.3g}, p90 {st['p90']:.3g}, "
+        f"p99 {st['p99']:.3g} (inf: never within tol to t1)"
+    )
     lines.append(
         f"  {info['computed']} simulated on {info['devices']} device(s) in {info['seconds']:.1f} s "
         f"(compile {info['compile_seconds']:.1f} s): {info['throughput_traj_per_s']:.0f} trajectories/s"
@@ -139,7 +200,14 @@ def run(args):
         lockstep=args.lockstep,
         quiet=args.json,
     )
-    info = {"system": args.system, "sampler": args.sampler, "seed": args.seed, "order": args.order, "basis": args.basis, "delta": args.delta}
+    info = {
+        "system": args.system,
+        "sampler": args.sampler,
+        "seed": args.seed,
+        "order": args.order,
+        "basis": args.basis,
+        "delta": args.delta,
+    }
     info |= result.summary()
     if args.plot:
         from .. import plot

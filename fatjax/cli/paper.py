@@ -17,9 +17,15 @@ TOLERANCE = 1e-2  # |x_j(t1)| below this counts as "converged"
 def add_parser(subparsers):
     parser = subparsers.add_parser("paper", help="reproduce the paper's Figs. 2 and 4 and check its claims")
     parser.add_argument("--out", default="fatjax-paper", help="folder for the figures (default %(default)s)")
-    parser.add_argument("--order", type=nonnegative_int, default=paper.DEFAULT_ORDER, help="polynomial order N (default %(default)s)")
-    parser.add_argument("--t1", type=positive_float, default=paper.DEFAULT_T1, help="final time in s (default %(default)s)")
-    parser.add_argument("--radius", type=positive_float, default=paper.DEFAULT_RADIUS, help="ball radius R (default %(default)s)")
+    parser.add_argument(
+        "--order", type=nonnegative_int, default=paper.DEFAULT_ORDER, help="polynomial order N (default %(default)s)"
+    )
+    parser.add_argument(
+        "--t1", type=positive_float, default=paper.DEFAULT_T1, help="final time in s (default %(default)s)"
+    )
+    parser.add_argument(
+        "--radius", type=positive_float, default=paper.DEFAULT_RADIUS, help="ball radius R (default %(default)s)"
+    )
     parser.add_argument("--json", action="store_true", help="print the claims as one JSON object")
 
 
@@ -30,7 +36,8 @@ def _claims(info: dict) -> dict:
 
 def _table(info: dict, figure: str) -> str:
     lines = [
-        f"{figure} -- {info['system']}: {info['result']}, {info['num_steps']} steps, t1 = {info['t1']:g} s, N = {info['order']}",
+        f"{figure} -- {info['system']}: {info['result']}, {info['num_steps']} "
+        f"steps, t1 = {info['t1']:g} s, N = {info['order']}",
         f"  {'state':>8} {'x0':>10} {'x(t1)':>12}  |x(t1)| < {TOLERANCE:g}",
     ]
     for name, start, end in zip(info["state_names"], info["x0"], info["final_state"]):
@@ -39,13 +46,16 @@ def _table(info: dict, figure: str) -> str:
     peak_text = ", ".join(f"{v:.3g}" for v in peak) if peak is not None else "non-finite"
     lines.append(f"  peak |u|: {peak_text}")
     held = sum(info["converged"].values())
-    lines.append(f"  paper's claim (every state -> 0): {held} of {len(info['converged'])} states within {TOLERANCE:g} at t1")
+    lines.append(
+        f"  paper's claim (every state -> 0): {held} of {len(info['converged'])} states within {TOLERANCE:g} at t1"
+    )
     return "\n".join(lines)
 
 
 def run(args):
-    from .. import plot
     import matplotlib.pyplot as plt
+
+    from .. import plot
 
     os.makedirs(args.out, exist_ok=True)
     cases = [

@@ -31,7 +31,15 @@ from .. import tune as tuning
 from ..controller import FATController
 from ..loss import Cost, Objective
 from ..samplers import default_box
-from ._common import UsageError, add_setup_arguments, nonnegative_float, positive_float, positive_int, print_json, setup_from_args
+from ._common import (
+    UsageError,
+    add_setup_arguments,
+    nonnegative_float,
+    positive_float,
+    positive_int,
+    print_json,
+    setup_from_args,
+)
 
 DEFAULT_T1 = 5.0
 # What of the paper's exponential gains to tune; the other setups have a constant K.
@@ -50,29 +58,64 @@ def add_parser(subparsers):
     parser = subparsers.add_parser("tune", help="tune a controller's gains by gradient descent on a closed-loop cost")
     add_setup_arguments(parser, x0=False)
     parser.set_defaults(t1=DEFAULT_T1)
-    parser.add_argument("--tune", metavar="NAMES", help="comma-separated parameters to tune, of "
-                        + "; ".join(f"{cls}: {','.join(names)}" for cls, names in tuning.TUNABLE.items())
-                        + ". Default: fat a,b,gamma (unicycle), b,rate,gamma (rolling-ball), k,gamma (others); "
-                        "plain the same without gamma; polar, samson all of theirs")
+    parser.add_argument(
+        "--tune",
+        metavar="NAMES",
+        help="comma-separated parameters to tune, of "
+        + "; ".join(f"{cls}: {','.join(names)}" for cls, names in tuning.TUNABLE.items())
+        + ". Default: fat a,b,gamma (unicycle), b,rate,gamma (rolling-ball), k,gamma (others); "
+        "plain the same without gamma; polar, samson all of theirs",
+    )
     parser.add_argument("--steps", type=positive_int, default=100, help="optimiser steps (default %(default)s)")
     parser.add_argument("--batch", type=positive_int, default=32, help="initial states per step (default %(default)s)")
-    parser.add_argument("--heldout", type=positive_int, default=256, help="held-out initial states (default %(default)s)")
+    parser.add_argument(
+        "--heldout", type=positive_int, default=256, help="held-out initial states (default %(default)s)"
+    )
     parser.add_argument("--lr", type=positive_float, default=0.05, help="Adam learning rate (default %(default)s)")
-    parser.add_argument("--clip", type=positive_float, default=1.0, help="gradient clipping, global norm (default %(default)s)")
-    parser.add_argument("--patience", type=positive_int, default=25, help="stop after this many steps without improvement (default %(default)s)")
+    parser.add_argument(
+        "--clip", type=positive_float, default=1.0, help="gradient clipping, global norm (default %(default)s)"
+    )
+    parser.add_argument(
+        "--patience",
+        type=positive_int,
+        default=25,
+        help="stop after this many steps without improvement (default %(default)s)",
+    )
     parser.add_argument("--resample", action="store_true", help="a fresh batch each step (default: one fixed batch)")
     parser.add_argument("--seed", type=int, default=0, help="random seed of the batches (default %(default)s)")
-    parser.add_argument("--bias", type=nonnegative_float, default=0.0, help="constant disturbances uniform in [-BIAS, BIAS] per state (default 0: none)")
-    parser.add_argument("--state-weight", type=nonnegative_float, default=1.0, help="Q = this * I (default %(default)s)")
-    parser.add_argument("--input-weight", type=nonnegative_float, default=0.01, help="R = this * I (default %(default)s)")
-    parser.add_argument("--terminal-weight", type=nonnegative_float, default=10.0, help="Q_f = this * I (default %(default)s)")
-    parser.add_argument("--peak-weight", type=nonnegative_float, default=0.0, help="weight of the peak input (default %(default)s)")
-    parser.add_argument("--max-steps", type=positive_int, default=4096, help="solver steps per rollout before it counts as failed (default %(default)s)")
-    parser.add_argument("--tol", type=positive_float, default=0.05, help="converged: max_j |x_j(t1)| < TOL (default %(default)s)")
+    parser.add_argument(
+        "--bias",
+        type=nonnegative_float,
+        default=0.0,
+        help="constant disturbances uniform in [-BIAS, BIAS] per state (default 0: none)",
+    )
+    parser.add_argument(
+        "--state-weight", type=nonnegative_float, default=1.0, help="Q = this * I (default %(default)s)"
+    )
+    parser.add_argument(
+        "--input-weight", type=nonnegative_float, default=0.01, help="R = this * I (default %(default)s)"
+    )
+    parser.add_argument(
+        "--terminal-weight", type=nonnegative_float, default=10.0, help="Q_f = this * I (default %(default)s)"
+    )
+    parser.add_argument(
+        "--peak-weight", type=nonnegative_float, default=0.0, help="weight of the peak input (default %(default)s)"
+    )
+    parser.add_argument(
+        "--max-steps",
+        type=positive_int,
+        default=4096,
+        help="solver steps per rollout before it counts as failed (default %(default)s)",
+    )
+    parser.add_argument(
+        "--tol", type=positive_float, default=0.05, help="converged: max_j |x_j(t1)| < TOL (default %(default)s)"
+    )
     parser.add_argument("--out", metavar="FILE", help="write the tuned parameters here (JSON; load with --params FILE)")
     parser.add_argument("--checkpoint", metavar="FILE", help="keep the best parameters so far here (JSON)")
     parser.add_argument("--resume", action="store_true", help="start from --checkpoint's values")
-    parser.add_argument("--plot", metavar="FILE", help="write the loss curve and the held-out final errors (PNG, PDF, ...)")
+    parser.add_argument(
+        "--plot", metavar="FILE", help="write the loss curve and the held-out final errors (PNG, PDF, ...)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -110,7 +153,9 @@ def run(args):
         "tuned": tuning.evaluate(objective, result.controller, heldout, tol=args.tol),
     }
     if isinstance(result.controller, FATController):  # tuned as tanh: also with the exact sign term
-        evaluations["tuned_sign"] = tuning.evaluate(objective, tuning.with_robust(result.controller, "sign"), heldout, tol=args.tol)
+        evaluations["tuned_sign"] = tuning.evaluate(
+            objective, tuning.with_robust(result.controller, "sign"), heldout, tol=args.tol
+        )
     info = {
         "system": args.system,
         "controller": args.controller,
@@ -130,8 +175,16 @@ def run(args):
     }
     if args.out:
         robust = getattr(result.controller, "robust", None)
-        tuning.save_params(args.out, result.values, controller=type(result.controller).__name__, system=args.system,
-                           t1=args.t1, robust=robust, loss=result.final_loss, heldout=info["heldout"])
+        tuning.save_params(
+            args.out,
+            result.values,
+            controller=type(result.controller).__name__,
+            system=args.system,
+            t1=args.t1,
+            robust=robust,
+            loss=result.final_loss,
+            heldout=info["heldout"],
+        )
     if args.plot:
         _plot(args.plot, result, evaluations)
     if args.json:
@@ -148,24 +201,33 @@ def _plot(path, result, evaluations):
 
     figure, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
     plot.loss_curve(result.loss_history, ax=left)
-    plot.final_errors({"start": evaluations["start"]["final_errors"], "tuned": evaluations["tuned"]["final_errors"]},
-                      tol=evaluations["tuned"]["tol"], ax=right)
+    plot.final_errors(
+        {"start": evaluations["start"]["final_errors"], "tuned": evaluations["tuned"]["final_errors"]},
+        tol=evaluations["tuned"]["tol"],
+        ax=right,
+    )
     figure.savefig(path, dpi=120)
     plt.close(figure)
 
 
 def _report(info) -> str:
     lines = [
-        f"{info['system']}, {info['controller']}: tuned {', '.join(info['tuned'])} over {info['steps']} steps in {info['tune_seconds']:.1f} s "
+        f"{info['system']}, {info['controller']}: tuned {', '.join(info['tuned'])} "
+        f"over {info['steps']} steps in {info['tune_seconds']:.1f} s "
         f"(best at step {info['best_step']}{', stopped early' if info['stopped_early'] else ''})",
         f"  training loss: {info['initial_loss']:.4g} -> {info['final_loss']:.4g}",
     ]
     for name, value in info["params"].items():
         lines.append(f"  {name:>6} = {np.array2string(np.asarray(value), precision=4, max_line_width=120)}")
     lines.append(f"  held-out ({info['heldout']['start']['members']} initial states, t1 = {info['t1']:g} s):")
-    lines.append(f"    {'':<11} {'loss':>10} {'converged':>10} {'failed':>7} {'err q50':>10} {'err q90':>10} {'peak |u|':>10}")
+    lines.append(
+        f"    {'':<11} {'loss':>10} {'converged':>10} {'failed':>7} {'err q50':>10} {'err q90':>10} {'peak |u|':>10}"
+    )
     for name, e in info["heldout"].items():
         q = e["final_error_quantiles"]
         peak = e["peak_input"]["max"] if e["peak_input"] else float("nan")
-        lines.append(f"    {name:<11} {e['loss']:>10.4g} {e['converged_fraction']:>10.3f} {e['failed']:>7d} {q['0.5']:>10.3g} {q['0.9']:>10.3g} {peak:>10.3g}")
+        lines.append(
+            f"    {name:<11} {e['loss']:>10.4g} {e['converged_fraction']:>10.3f} "
+            f"{e['failed']:>7d} {q['0.5']:>10.3g} {q['0.9']:>10.3g} {peak:>10.3g}"
+        )
     return "\n".join(lines)

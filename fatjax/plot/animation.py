@@ -49,8 +49,15 @@ def animate(rollout, system, path=None, *, frames: int = 60, fps: int = 15, dpi:
     if isinstance(system, RollingBall):
         radius = float(system.radius)
         to_scale = radius <= 2 * size
-        body = Circle(tuple(xy[0]), radius if to_scale else size, fc="C1", ec="k", alpha=0.8, zorder=3,
-                      label="ball" + ("" if to_scale else " (not to scale)"))
+        body = Circle(
+            tuple(xy[0]),
+            radius if to_scale else size,
+            fc="C1",
+            ec="k",
+            alpha=0.8,
+            zorder=3,
+            label="ball" + ("" if to_scale else " (not to scale)"),
+        )
         (marker,) = ax.plot([], [], color="k", lw=2, zorder=4, label=heading_label)
     elif angle is not None:
         body = Polygon(xy[0] + size * _TRIANGLE, closed=True, fc="C1", ec="k", zorder=3, label=heading_label)

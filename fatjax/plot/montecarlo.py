@@ -46,13 +46,25 @@ def region_of_attraction(result, states=(0, 1), *, color: str = "final", shape=N
             raise ValueError(f"shape {tuple(shape)} has {rows * columns} cells, the study has {result.n} members")
         x = result.x0[:, i].reshape(rows, columns)[:, 0]
         y = result.x0[:, j].reshape(rows, columns)[0, :]
-        image = axis.pcolormesh(x, y, np.ma.masked_invalid(values.reshape(rows, columns).T), cmap=cmap, norm=norm, shading="nearest")
+        image = axis.pcolormesh(
+            x, y, np.ma.masked_invalid(values.reshape(rows, columns).T), cmap=cmap, norm=norm, shading="nearest"
+        )
         if color == "final" and norm is not None and norm.vmin < result.tol < norm.vmax:
             axis.contour(x, y, values.reshape(rows, columns).T, levels=[result.tol], colors="white", linewidths=1.0)
     else:
-        image = axis.scatter(result.x0[:, i], result.x0[:, j], c=np.ma.masked_invalid(values), cmap=cmap, norm=norm, s=8, plotnonfinite=True)
+        image = axis.scatter(
+            result.x0[:, i],
+            result.x0[:, j],
+            c=np.ma.masked_invalid(values),
+            cmap=cmap,
+            norm=norm,
+            s=8,
+            plotnonfinite=True,
+        )
     if np.any(~ok):
-        axis.scatter(result.x0[~ok, i], result.x0[~ok, j], marker="x", color="red", s=24, label=f"failed ({int(np.sum(~ok))})")
+        axis.scatter(
+            result.x0[~ok, i], result.x0[~ok, j], marker="x", color="red", s=24, label=f"failed ({int(np.sum(~ok))})"
+        )
         axis.legend(loc="upper right", fontsize="small")
     axis.figure.colorbar(image, ax=axis, label=label)
     axis.set_xlabel(f"{result.state_names[i]}(0)")
@@ -84,7 +96,9 @@ def convergence(result, ax=None):
     settled (stays within `tol` to `t1`) by each time."""
     (axis,) = _axes(ax, 1)
     settling = result.settling_time[result.successful]
-    settled = np.mean(settling[None, :] <= result.ts[:, None], axis=1) if settling.size else np.full(result.ts.shape, np.nan)
+    settled = (
+        np.mean(settling[None, :] <= result.ts[:, None], axis=1) if settling.size else np.full(result.ts.shape, np.nan)
+    )
     axis.plot(result.ts, result.convergence_fraction, label="within tol at t")
     axis.plot(result.ts, settled, ls="--", label="settled by t")
     axis.set_ylim(-0.02, 1.02)

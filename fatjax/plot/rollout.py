@@ -17,7 +17,9 @@ _LINESTYLES = ("-", "--", ":", "-.")
 def _axes(ax, count: int = 1, width: float = 6.0):
     if ax is not None:
         return list(np.atleast_1d(ax))
-    _, axes = plt.subplots(1, count, figsize=(width * count / (1 + 0.4 * (count - 1)), 3.6), squeeze=False, constrained_layout=True)
+    _, axes = plt.subplots(
+        1, count, figsize=(width * count / (1 + 0.4 * (count - 1)), 3.6), squeeze=False, constrained_layout=True
+    )
     return list(axes[0])
 
 
@@ -69,7 +71,9 @@ def states(rollout, system, ax=None, *, log: bool = False):
 def inputs(rollout, system, ax=None):
     """Plant inputs `u = G* u*` over time (Figs. 2b, 4b)."""
     (axis,) = _axes(ax, 1)
-    _series(axis, np.asarray(rollout.ts), np.asarray(rollout.us), system.input_names, system.input_units, "inputs u = G* u*")
+    _series(
+        axis, np.asarray(rollout.ts), np.asarray(rollout.us), system.input_names, system.input_units, "inputs u = G* u*"
+    )
     return axis
 
 
@@ -98,15 +102,28 @@ def trace(rollout, system, ax=None, arrows: int = 12):
     (axis,) = _axes(ax, 1, width=4.6)
     xs = np.asarray(rollout.xs)
     xs = xs[np.all(np.isfinite(xs), axis=1)]
-    axis.plot(xs[:, 0], xs[:, 1], color="C0", lw=1.5, label="contact path" if isinstance(system, RollingBall) else "path")
+    axis.plot(
+        xs[:, 0], xs[:, 1], color="C0", lw=1.5, label="contact path" if isinstance(system, RollingBall) else "path"
+    )
     axis.plot(*xs[0, :2], "o", color="C2", label="start")
     axis.plot(*xs[-1, :2], "s", color="C3", label="end")
     angle, label = _heading(system, xs)
     if angle is not None and arrows > 0:
         picks = _along_path(xs[:, :2], arrows)
         scale = max(np.ptp(xs[:, 0]), np.ptp(xs[:, 1]), 1e-9) * 0.07
-        axis.quiver(xs[picks, 0], xs[picks, 1], scale * np.cos(angle[picks]), scale * np.sin(angle[picks]), angles="xy",
-                    scale_units="xy", scale=1, width=0.005, color="C1", label=label, zorder=3)
+        axis.quiver(
+            xs[picks, 0],
+            xs[picks, 1],
+            scale * np.cos(angle[picks]),
+            scale * np.sin(angle[picks]),
+            angles="xy",
+            scale_units="xy",
+            scale=1,
+            width=0.005,
+            color="C1",
+            label=label,
+            zorder=3,
+        )
     axis.set_xlabel(_label(system.state_names[0], system.state_units[0]))
     axis.set_ylabel(_label(system.state_names[1], system.state_units[1]))
     axis.set_aspect("equal", adjustable="datalim")
@@ -124,7 +141,14 @@ def dhat(rollout, system, ax=None):
     ts = np.asarray(rollout.ts)
     for i in range(values.shape[1]):
         for j, name in enumerate(system.state_names):
-            axis.plot(ts, values[:, i, j], lw=1.2, color=f"C{j}", ls=_LINESTYLES[i % len(_LINESTYLES)], label=name if i == 0 else None)
+            axis.plot(
+                ts,
+                values[:, i, j],
+                lw=1.2,
+                color=f"C{j}",
+                ls=_LINESTYLES[i % len(_LINESTYLES)],
+                label=name if i == 0 else None,
+            )
     for i in range(min(values.shape[1], len(_LINESTYLES))):
         axis.plot([], [], color="0.3", ls=_LINESTYLES[i], label=f"i = {i}")
     axis.axhline(0.0, color="0.6", lw=0.8, zorder=0)
