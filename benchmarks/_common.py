@@ -12,8 +12,10 @@ import statistics
 import subprocess
 import sys
 import time
+import types
 
 import jax
+import numpy as np
 
 
 def timed(function):
@@ -141,3 +143,55 @@ def script_main(doc: str, run, print_table, filename: str, *, smoke: bool = True
     results = run(args.quick, args.smoke) if smoke else run(args.quick)
     print_table(results)
     save(args.out, filename, results)
+
+
+def draw_unicycle_x0s(n: int, seed: int = 0) -> np.ndarray:
+    """Members 0..n-1's initial states exactly as `fatjax.montecarlo(Unicycle(), ...,
+    key=jax.random.key(seed))` (and `fatjax montecarlo unicycle --seed S`) draws them with the
+    default sampler: montecarlo's own `_draw` (member `i` from `fold_in(key, i)`),
+    `Box.default`, in float64 (JAX's x64 must be on), so baselines run the same members."""
+    import importlib
+
+    import fatjax
+
+    montecarlo_module = importlib.import_module("fatjax.montecarlo")
+    system = fatjax.Unicycle()
+    # _draw reads these three fields of montecarlo's _Problem.
+    problem = types.SimpleNamespace(sampler=fatjax.Box.default(system), system=system, perturbations=())
+    key = jax.random.key(seed)
+    draw = jax.jit(jax.vmap(lambda index: montecarlo_module._draw(problem, key, index)[0]))
+    return np.asarray(draw(jax.numpy.arange(n, dtype=jax.numpy.result_type(int))))
+
+
+def quantiles(values: np.ndarray, qs) -> dict[str, float]:
+    """`fatjax.montecarlo`'s quantiles: no interpolation (`inverted_cdf`), `nan` if empty."""
+    if values.size == 0:
+        return {f"p{100 * q:g}": float("nan") for q in qs}
+    return {f"p{100 * q:g}": float(np.quantile(values, q, method="inverted_cdf")) for q in qs}
+
+
+def unicycle_statistics(final_state, successful, num_steps, tol: float = 1e-2, converged=None) -> dict:
+    """What `MonteCarloResult.summary()` (`fatjax montecarlo --json`) says about unicycle
+    members solved elsewhere: counts, the converged fraction (`max_j |error_j(x(t1))| < tol`,
+    the heading wrapped into [-pi, pi) as `AbstractSystem.error` does; `converged` if the
+    solver computed it), quantiles of `|error_j(x(t1))|` and of the steps over successful members."""
+    final_state, successful = np.asarray(final_state), np.asarray(successful, bool)
+    theta = final_state[:, 2]
+    wrapped = np.where((theta >= -np.pi) & (theta < np.pi), theta, np.mod(theta + np.pi, 2 * np.pi) - np.pi)
+    error = np.abs(np.stack([final_state[:, 0], final_state[:, 1], wrapped], axis=1))
+    if converged is None:
+        with np.errstate(invalid="ignore"):
+            converged = successful & (np.max(error, axis=1) < tol)
+    ok = int(np.sum(successful))
+    return {
+        "n": int(successful.size),
+        "n_failed": int(successful.size - ok),
+        "n_converged": int(np.sum(converged)),
+        "converged_fraction": float(np.sum(converged) / ok) if ok else float("nan"),
+        "tol": tol,
+        "final_abs_quantiles": {
+            name: quantiles(error[successful, j], (0.5, 0.9, 0.99)) for j, name in enumerate(("x", "y", "theta"))
+        },
+        "num_steps_quantiles": quantiles(np.asarray(num_steps)[successful].astype(float), (0.5, 0.99, 1.0)),
+        "num_steps_total": int(np.sum(num_steps)),
+    }

@@ -15,7 +15,12 @@ against fatjax's:
   montecarlo.py's);
 - scipy: a Python loop of `solve_ivp` (RK45, LSODA) with the same field in numpy;
 - python-control: a loop of `input_output_response` of the closed loop as a
-  `NonlinearIOSystem` (no inputs; its default solver, RK45, at the same tolerances).
+  `NonlinearIOSystem` (no inputs; its default solver, RK45, at the same tolerances);
+- numba (unicycle only): benchmarks/numba_baseline.py, the closed loop and diffrax's
+  Tsit5 + PID step control written by hand and compiled by numba, `prange` over members on
+  every core, on the same members; it must agree with fatjax member by member (final
+  states, steps) and in the statistics (converged fraction, final-error quantiles).
+  Its compile time (or numba cache load) is the first call on one member, apart.
 
 The loops run over a subset of the members; their trajectories/s is the subset's count
 over its total time (a loop's cost is linear in the count). Compile time is reported
@@ -44,6 +49,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402
 
 import fatjax  # noqa: E402
+from fatjax.montecarlo import MONTECARLO_OPTIONS  # noqa: E402
 
 T1, RTOL, ATOL, N_POINTS = 10.0, 1e-6, 1e-8, 101
 UNICYCLE_A, UNICYCLE_B = np.array([5.0, 5.0, 0.0]), np.array([0.0, 0.0, 1 / 50])
@@ -202,11 +208,10 @@ def run_setup(name: str, quick: bool, smoke: bool) -> dict:
             t1=t1,
             chunk_size=min(n, 512),
             n_points=N_POINTS,
-            rtol=RTOL,
-            atol=ATOL,
+            options=MONTECARLO_OPTIONS.replace(rtol=RTOL, atol=ATOL),
             devices=devices,
             lockstep=lockstep,
-            quiet=True,
+            progress=False,
         )
 
     device_sets = {f"{len(jax.local_devices())} devices": jax.local_devices()}
@@ -228,6 +233,10 @@ def run_setup(name: str, quick: bool, smoke: bool) -> dict:
             "compile_s": first.compile_seconds,
             "run_s": times,
             "run_s_median": statistics.median(times),
+            # Steps summed over members (a lockstep member counts its batch's steps) / wall / cores.
+            "steps_total": int(np.sum(first.num_steps)),
+            "cores": len(devices),
+            "us_per_member_step": statistics.median(times) * len(devices) / max(int(np.sum(first.num_steps)), 1) * 1e6,
         }
     x0s, finals = reference.x0, reference.final_state
 
@@ -271,6 +280,11 @@ def run_setup(name: str, quick: bool, smoke: bool) -> dict:
     else:
         rows["python-control input_output_response loop"] = _common.skipped("control")
 
+    if name == "unicycle":
+        rows["numba prange Tsit5 (hand-written)"] = (
+            _numba(reference, repeats) if _common.have("numba") else _common.skipped("numba")
+        )
+
     # fatjax's number is its best variant (one device can win on a loaded machine).
     fat = max((rows[label] for label in variants), key=lambda row: row["traj_per_s"])
     fastest_scipy = max((k for k in rows if k.startswith("scipy")), key=lambda k: rows[k]["traj_per_s"])
@@ -293,7 +307,75 @@ def run_setup(name: str, quick: bool, smoke: bool) -> dict:
     control_row = rows["python-control input_output_response loop"]
     if "traj_per_s" in control_row:
         out["speedup_vs_python_control"] = fat["traj_per_s"] / control_row["traj_per_s"]
+    numba_row = rows.get("numba prange Tsit5 (hand-written)", {})
+    if "traj_per_s" in numba_row:
+        out["speedup_vs_numba"] = fat["traj_per_s"] / numba_row["traj_per_s"]
+        out["fatjax_best"] = max(variants, key=lambda label: rows[label]["traj_per_s"])
+        out["us_per_member_step"] = {
+            label: rows[label]["us_per_member_step"] for label in [*variants, "numba prange Tsit5 (hand-written)"]
+        }
+        out["numba_statistics_check"] = numba_row["statistics_check"]
     return out
+
+
+def _numba(reference, repeats: int) -> dict:
+    """The numba baseline on fatjax's members (`reference`: a study without lockstep, whose
+    members are solved one by one as numba solves them), checked against it."""
+    import numba
+    import numba_baseline
+
+    x0s = reference.x0
+    _, compile_s = _common.timed(lambda: numba_baseline.solve(x0s[:1]))  # compile, or load numba's cache
+    cache = numba_baseline.cache_state()
+    out, timing = _steady(lambda: numba_baseline.solve(x0s), repeats)
+    threads = numba.get_num_threads()
+    steps_total = int(np.sum(out["num_steps"]))
+    return {
+        "members": len(x0s),
+        **timing,
+        "compile_s": compile_s,
+        "compile_note": "first call on one member: numba compile, or a load of its on-disk cache (cache_hits)",
+        **cache,
+        "threads": threads,
+        "threading_layer": numba.threading_layer(),
+        "traj_per_s": len(x0s) / timing["run_s_median"],
+        "traj_per_s_whole": len(x0s) / (compile_s + timing["first_call_s"]),
+        "steps_total": steps_total,
+        "cores": threads,
+        "us_per_member_step": timing["run_s_median"] * threads / max(steps_total, 1) * 1e6,
+        "max_final_diff_vs_fatjax": float(np.max(np.abs(out["final_state"] - reference.final_state))),
+        "tableau_max_diff_vs_diffrax": numba_baseline.check_tableau(),
+        "statistics_check": _compare_statistics(reference, out, numba_baseline.statistics(out, reference.tol)),
+    }
+
+
+def _compare_statistics(reference, out, mine) -> dict:
+    """numba's members against fatjax's: one by one (final states, steps, converged) and in
+    the statistics a study reports (converged fraction, quantiles of the final error).
+    They agree when they differ by no more than the two solvers' rounding could explain:
+    final states within 1e-5, at most max(1, n / 1000) members on the other side of tol,
+    quantiles within 1e-3 relative (1e-9 absolute below 1e-6)."""
+    n = len(reference.x0)
+    disagree = int(np.sum(out["converged"] != reference.converged))
+    theirs = reference.final_abs_quantiles()
+    rel = 0.0
+    for state, qs in theirs.items():
+        for q, value in qs.items():
+            other = mine["final_abs_quantiles"][state][q]
+            rel = max(rel, abs(other - value) / max(abs(value), 1e-6))
+    final_diff = float(np.max(np.abs(out["final_state"] - reference.final_state)))
+    agree = final_diff <= 1e-5 and disagree <= max(1, n // 1000) and rel <= 1e-3
+    return {
+        "members": n,
+        "max_final_diff": final_diff,
+        "steps_equal_fraction": float(np.mean(out["num_steps"] == reference.num_steps)),
+        "max_steps_diff": int(np.max(np.abs(out["num_steps"] - reference.num_steps))),
+        "converged_fraction": {"fatjax": reference.converged_fraction, "numba": mine["converged_fraction"]},
+        "converged_disagreements": disagree,
+        "final_abs_quantiles": {"fatjax": theirs, "numba": mine["final_abs_quantiles"]},
+        "final_abs_quantiles_max_rel_diff": rel,
+        "agree": bool(agree),
+    }
 
 
 def run(quick: bool = False, smoke: bool = False) -> dict:
@@ -303,6 +385,7 @@ def run(quick: bool = False, smoke: bool = False) -> dict:
     head = results["unicycle"]
     results["speedup_vs_scipy"] = head["speedup_vs_scipy"]
     results["speedup_vs_plain_diffrax"] = head["speedup_vs_plain_diffrax"]
+    results["speedup_vs_numba"] = head.get("speedup_vs_numba")
     results["goals"] = {"speedup_vs_scipy": 500.0, "speedup_vs_plain_diffrax": 2.5}
     return results
 
@@ -338,6 +421,21 @@ def print_table(results: dict) -> None:
                 else ""
             )
         )
+        if "speedup_vs_numba" in setup:
+            check = setup["numba_statistics_check"]
+            print(
+                f"  fatjax ({setup['fatjax_best']}) over numba: {setup['speedup_vs_numba']:.2f}x; us per member-step "
+                "(steps summed over members / wall / cores): "
+                + ", ".join(f"{label} {us:.3f}" for label, us in setup["us_per_member_step"].items())
+            )
+            fractions = check["converged_fraction"]
+            print(
+                f"  numba against fatjax, member by member: final states within {check['max_final_diff']:.1e}, "
+                f"steps equal for {100 * check['steps_equal_fraction']:.1f}% (max diff {check['max_steps_diff']}), "
+                f"converged {fractions['numba']:.4f} against {fractions['fatjax']:.4f} "
+                f"({check['converged_disagreements']} members differ), final-error quantiles within "
+                f"{check['final_abs_quantiles_max_rel_diff']:.1e} relative: {'agree' if check['agree'] else 'DISAGREE'}"
+            )
 
 
 def main():

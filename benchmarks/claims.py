@@ -32,9 +32,9 @@ def run(quick: bool = False) -> list[dict]:
     for name, make in (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball)):
         for t1 in final_times:
             for order in range(5):
-                rollout = fatjax.simulate(*make(order=order, t1=t1), max_steps=200_000)
+                rollout = fatjax.simulate(*make(order=order, t1=t1), options=fatjax.SolveOptions(max_steps=200_000))
                 final = np.abs(np.asarray(rollout.final_state))
-                ok = bool(rollout.result == 0)
+                ok = bool(rollout.successful)
                 rows.append(
                     {
                         "system": name,

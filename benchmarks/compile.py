@@ -98,12 +98,12 @@ def montecarlo_compile(counter: CompileCounter, smoke: bool) -> dict:
     key = jax.random.key(0)
     system, controller, _, t1 = fatjax.paper.unicycle()
     with counter:
-        first = fatjax.montecarlo(system, controller, None, n, key=key, t1=t1, chunk_size=chunk, quiet=True)
+        first = fatjax.montecarlo(system, controller, None, n, key=key, t1=t1, chunk_size=chunk, progress=False)
     one = counter.summary()
     system, controller, _, t1 = _new_unicycle_values()
     key = jax.random.key(1)
     with counter:
-        second = fatjax.montecarlo(system, controller, None, n, key=key, t1=t1, chunk_size=chunk, quiet=True)
+        second = fatjax.montecarlo(system, controller, None, n, key=key, t1=t1, chunk_size=chunk, progress=False)
     two = counter.summary()
     return {
         "chunk": first.chunk_size,
@@ -118,7 +118,7 @@ def montecarlo_compile(counter: CompileCounter, smoke: bool) -> dict:
 
 def tune_compile(counter: CompileCounter, smoke: bool) -> dict:
     system, controller, _, _ = fatjax.paper.unicycle()
-    objective = fatjax.loss.Objective(system, t1=5.0, max_steps=4096)
+    objective = fatjax.loss.Objective(system, t1=5.0, options=fatjax.SolveOptions(max_steps=4096))
     low, high = fatjax.default_box(system)
     x0s = jnp.asarray(np.random.default_rng(0).uniform(low, high, (4 if smoke else 16, 3)))
 

@@ -185,8 +185,9 @@ def breakdown(system, controller, x0s, repeats) -> dict:
 
 
 def achieved(system, controller, x0s, flops_per_step, repeats) -> dict:
+    options = fatjax.SolveOptions(max_steps=20_000)
     run = jax.jit(
-        jax.vmap(lambda x: fatjax.simulate(system, controller, x, 10.0, n_points=2, max_steps=20_000).num_steps)
+        jax.vmap(lambda x: fatjax.simulate(system, controller, x, 10.0, n_points=2, options=options).num_steps)
     )
     steps = np.asarray(run(x0s))
     times = [_common.timed(lambda: run(x0s))[1] for _ in range(repeats)]

@@ -32,7 +32,7 @@ from jax.flatten_util import ravel_pytree  # noqa: E402
 import fatjax  # noqa: E402
 from fatjax import tune as tuning  # noqa: E402
 from fatjax.cli.tune import DEFAULT_T1, default_names  # noqa: E402
-from fatjax.loss import Cost, Objective  # noqa: E402
+from fatjax.loss import OBJECTIVE_OPTIONS, Cost, Objective  # noqa: E402
 from fatjax.samplers import default_box  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -73,7 +73,8 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
     cost = Cost(1.0, 0.01, 10.0)
 
     def objective(adjoint=None):
-        return Objective(setup.system, cost, DEFAULT_T1, adjoint=adjoint)
+        options = OBJECTIVE_OPTIONS if adjoint is None else OBJECTIVE_OPTIONS.replace(adjoint=adjoint)
+        return Objective(setup.system, cost, DEFAULT_T1, options=options)
 
     def parameterise(theta):
         return tuning.with_values(controller, tuning.constrain(theta, start, controller))

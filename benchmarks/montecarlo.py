@@ -78,6 +78,7 @@ def run(quick: bool = False) -> dict:
     from scipy.integrate import solve_ivp
 
     import fatjax
+    from fatjax.montecarlo import MONTECARLO_OPTIONS
 
     _configure(None)
 
@@ -101,11 +102,10 @@ def run(quick: bool = False) -> dict:
             t1=t1,
             chunk_size=chunk,
             n_points=n_points,
-            rtol=rtol,
-            atol=atol,
+            options=MONTECARLO_OPTIONS.replace(rtol=rtol, atol=atol),
             devices=devices,
             lockstep=lockstep,
-            quiet=True,
+            progress=False,
         )
 
     device_sets = {"1 device": jax.local_devices()[:1]}

@@ -115,10 +115,13 @@ def _montecarlo(quick: bool, smoke: bool) -> dict:
 
     results = baselines.run(quick, smoke)
     if "skipped" in results:
-        return {"speedup_vs_scipy": None, "speedup_vs_plain_diffrax": None, **results}
+        return {"speedup_vs_scipy": None, "speedup_vs_plain_diffrax": None, "speedup_vs_numba": None, **results}
     out = {
         "speedup_vs_scipy": results["speedup_vs_scipy"],
         "speedup_vs_plain_diffrax": results["speedup_vs_plain_diffrax"],
+        # fatjax's best throughput over the hand-written numba baseline (same members, same
+        # process; None without numba). Not a goal in GOALS: a ratio to read, >= 1 is parity.
+        "speedup_vs_numba": results.get("speedup_vs_numba"),
         "by_system": {
             name: {key: results[name][key] for key in results[name] if key.startswith("speedup")}
             for name in baselines.SETUPS
@@ -178,7 +181,7 @@ def print_table(results: dict, out=sys.stdout) -> None:
         )
         for title, section, printer in (
             (
-                "1. Monte-Carlo throughput against scipy, python-control and plain diffrax",
+                "1. Monte-Carlo throughput against scipy, python-control, plain diffrax and numba",
                 "montecarlo",
                 lambda r: baselines.print_table(r["raw"]),
             ),

@@ -48,7 +48,14 @@ def _montecarlo(name: str, n: int, chunk: int, repeats: int, devices) -> dict:
 
     def study():
         return fatjax.montecarlo(
-            system, controller, n=n, key=jax.random.key(0), t1=t1, chunk_size=min(n, chunk), quiet=True, devices=devices
+            system,
+            controller,
+            n=n,
+            key=jax.random.key(0),
+            t1=t1,
+            chunk_size=min(n, chunk),
+            progress=False,
+            devices=devices,
         )
 
     # Studies of more than 2048 members run once: every chunk after the first is steady
@@ -102,10 +109,11 @@ def basis_order(quick: bool, smoke: bool) -> list[dict]:
     names = ("unicycle",) if smoke or quick else ("unicycle", "rolling-ball")
     repeats = 1 if smoke else 3
     rows = []
+    options = fatjax.SolveOptions(max_steps=100_000)
     for name in names:
         for order in orders:
             system, controller, x0, t1 = SETUPS[name](order=order)
-            call = lambda: fatjax.simulate(system, controller, x0, t1, max_steps=100_000, n_points=101)  # noqa: E731
+            call = lambda: fatjax.simulate(system, controller, x0, t1, n_points=101, options=options)  # noqa: E731
             rollout, first = _common.timed(call)
             timing = _common.measure(call, repeats, warmup=False)
             timing["compile_s"] = max(first - timing["median_s"], 0.0)
@@ -169,8 +177,9 @@ def float_width(quick: bool, smoke: bool) -> list[dict]:
         system, controller, _, t1 = SETUPS[name]()
         low, high = fatjax.default_box(system)
         x0s = np.random.default_rng(0).uniform(low, high, (batch, len(low)))
+        options = fatjax.SolveOptions(max_steps=20_000)
         run = eqx.filter_jit(
-            jax.vmap(lambda x: fatjax.simulate(system, controller, x, t1, n_points=2, max_steps=20_000))
+            jax.vmap(lambda x: fatjax.simulate(system, controller, x, t1, n_points=2, options=options))
         )
         finals = {}
         for dtype in (jnp.float64, jnp.float32):
@@ -179,7 +188,7 @@ def float_width(quick: bool, smoke: bool) -> list[dict]:
             timing = _common.measure(lambda: run(x), repeats, warmup=False)
             timing["compile_s"] = max(first - timing["median_s"], 0.0)
             finals[dtype] = np.asarray(rollout.final_state, np.float64)
-            ok = np.asarray(rollout.result) == 0
+            ok = np.asarray(rollout.successful)
             rows.append(
                 {
                     "system": name,

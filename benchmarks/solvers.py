@@ -42,11 +42,12 @@ def run(quick: bool = False) -> dict:
     for name, make in (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball)):
         setup = make()
         reference = fatjax.simulate(
-            *setup, solver=diffrax.Dopri8(), rtol=1e-12, atol=1e-12, max_steps=10**6
+            *setup, options=fatjax.SolveOptions(diffrax.Dopri8(), rtol=1e-12, atol=1e-12, max_steps=10**6)
         ).final_state
         for solver_name, solver in SOLVERS.items():
-            rollout, compile_and_run = _common.timed(lambda: fatjax.simulate(*setup, solver=solver()))
-            times = [_common.timed(lambda: fatjax.simulate(*setup, solver=solver()))[1] for _ in range(repeats)]
+            options = fatjax.SolveOptions(solver())
+            rollout, compile_and_run = _common.timed(lambda: fatjax.simulate(*setup, options=options))
+            times = [_common.timed(lambda: fatjax.simulate(*setup, options=options))[1] for _ in range(repeats)]
             results[f"{name}/{solver_name}"] = {
                 "system": name,
                 "solver": solver_name,

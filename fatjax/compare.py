@@ -15,6 +15,7 @@ counted in `failed`, and is kept out of every other statistic.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Mapping
 from typing import NamedTuple
@@ -23,13 +24,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import statistics
 from ._checks import check_finite
+from ._options import SolveOptions
 from .controller import AbstractController
 from .montecarlo import MonteCarloResult, montecarlo
 from .samplers import InitialStates
 from .systems import AbstractSystem
 
-__all__ = ["QUANTILES", "Summary", "compare", "summarize"]
+__all__ = ["COMPARE_OPTIONS", "QUANTILES", "Summary", "compare", "summarize"]
 
 QUANTILES = (0.5, 0.9, 1.0)  # of the final error, over the members that did not fail
 
@@ -39,7 +42,8 @@ class Summary(NamedTuple):
 
     count: int  # members run
     failed: int  # solver failures or non-finite states
-    converged: float  # fraction of all members with final error < tol
+    converged: float  # fraction of ALL members with final error < tol (a failure counts as not converged)
+    converged_ci95: tuple[float, float]  # its 95 % Wilson interval
     final_error: tuple[float, ...]  # quantiles QUANTILES of the final error
     settling_time: float  # median over converged members of the time after which error < tol
     peak_input: float  # median over non-failed members of max_t |u(t)|_inf (at the saved times)
@@ -58,14 +62,18 @@ def summarize(result: MonteCarloResult) -> Summary:
     return Summary(
         count=result.n,
         failed=result.n_failed,
-        converged=float(np.mean(converged)),
-        final_error=tuple(
-            float(np.quantile(final, q, method="inverted_cdf")) if final.size else float("nan") for q in QUANTILES
-        ),
+        converged=statistics.fraction_of_all(converged),
+        converged_ci95=statistics.wilson_interval(int(np.sum(converged)), result.n),
+        final_error=tuple(statistics.quantiles(final, QUANTILES).values()),
         settling_time=median(result.settling_time, converged),
         peak_input=median(result.peak_input, ok),
         steps=float(np.mean(result.num_steps)),
     )
+
+
+# A comparison saves more points than a study (settling time and peaks are read from
+# them) and allows a slow controller its steps: each controller gets simulate's budget.
+COMPARE_OPTIONS = SolveOptions()
 
 
 def compare(
@@ -76,21 +84,19 @@ def compare(
     *,
     tol: float = 1e-2,
     n_points: int = 201,
-    rtol: float = 1e-6,
-    atol: float = 1e-8,
-    max_steps: int = 100_000,
+    options: SolveOptions | None = None,
+    lockstep: bool = True,
     chunk_size: int = 512,
-    lockstep: bool = False,
     out: str | os.PathLike | None = None,
-    quiet: bool = True,
+    progress: bool = False,
 ) -> dict[str, Summary]:
     """Simulate each of `controllers` on `system` from every row of `x0s` over `[0, t1]`.
 
-    Returns `{name: Summary}` in the order given. Saves `n_points` times per rollout (the
-    settling time and peak input are read from them); `rtol`, `atol`, `max_steps`,
-    `chunk_size`, `lockstep` and `quiet` go to `fatjax.montecarlo`, and with `out=DIR`
-    controller `name`'s study is kept in (and resumed from) `DIR/name`. Every controller
-    is checked against `system` before anything runs.
+    Returns `{name: Summary}` in the order given: one `fatjax.montecarlo` study per
+    controller over the rows of `x0s` (`options`, default `COMPARE_OPTIONS`; `n_points`,
+    `lockstep`, `chunk_size`, `progress` go to it), and with `out=DIR` controller
+    `name`'s study is kept in (and resumed from) `DIR/name`. Every controller is checked
+    against `system` before anything runs.
     """
     if not isinstance(system, AbstractSystem):
         raise TypeError(f"system must be a fatjax system (e.g. fatjax.Unicycle()), got {system!r}")
@@ -106,27 +112,21 @@ def compare(
             f"x0s must have shape (count, {system.state_dim}) for {type(system).__name__}, got {x0s.shape}"
         )
     check_finite("x0s", x0s)
-    sampler = InitialStates(x0s)
-    # The initial states are given, so the key draws nothing; it is the study's identity.
-    key = jax.random.key(0)
+    study = functools.partial(
+        montecarlo,
+        system,
+        sampler=InitialStates(x0s),
+        # The initial states are given, so the key draws nothing; it is the study's identity.
+        key=jax.random.key(0),
+        t1=t1,
+        tol=tol,
+        n_points=n_points,
+        options=COMPARE_OPTIONS if options is None else options,
+        lockstep=lockstep,
+        chunk_size=chunk_size,
+        progress=progress,
+    )
     return {
-        name: summarize(
-            montecarlo(
-                system,
-                controller,
-                sampler,
-                key=key,
-                t1=t1,
-                tol=tol,
-                n_points=n_points,
-                rtol=rtol,
-                atol=atol,
-                max_steps=max_steps,
-                chunk_size=chunk_size,
-                lockstep=lockstep,
-                quiet=quiet,
-                out=None if out is None else os.path.join(out, str(name)),
-            )
-        )
+        name: summarize(study(controller, out=None if out is None else os.path.join(out, str(name))))
         for name, controller in controllers.items()
     }

@@ -1,9 +1,26 @@
 """Closed-loop cost of a controller over a batch of initial conditions: what `tune` minimises.
 
-Per member, over `[0, t1]`:
+Per member, over `[0, t1]`, one of three objectives (`Cost(kind=...)`, CLI `--objective`):
 
-    J = integral of (x^T Q x + u^T R u) dt + x(t1)^T Q_f x(t1)
-        + w_peak max_t |u(t)|_inf + w_dhat |dhat(t1)|^2
+- `"running"` (the default):
+
+      J = integral of (x^T Q x + u^T R u) dt + x(t1)^T Q_f x(t1)
+          + w_peak max_t |u(t)|_inf + w_dhat |dhat(t1)|^2
+
+- `"terminal"`: `J = log e + w_peak ... + w_dhat ...`, with `e` the final error (below):
+  each decade counts the same, so `1e-1 -> 1e-2` is worth what `1 -> 1e-1` is, where the
+  quadratic cost rewards getting close fast and barely notices the last decades.
+- `"converged"`: `J = sigmoid((log e - log tol) / scale) + ...`, one minus a smooth count
+  of the member being within `tol`: the mean over a batch is a smooth surrogate of the
+  fraction *not* converged, what a Monte-Carlo study measures. The sigmoid is in natural
+  log units of the error: at `scale = 1` an error `e` times `tol` weighs `1 / (1 + e^-1)`.
+  The scale is fixed, not annealed: a sharper sigmoid is closer to the count but gives
+  the members far from `tol` (the ones that most need moving) a vanishing gradient.
+
+`e` is a smooth version of `max_j |x_j(t1)|` (the error the studies test against `tol`):
+`log e = (1/p) log sum_j (x_j^2 + floor^2)^(p/2)`, the log of a `p`-norm (`p = sharpness`,
+default 8: at most `m^(1/p)`, 15 % for 3 states, above the max) with a `floor` that keeps
+the log finite and stops members far below `tol` from pulling on the gradient.
 
 The running integral is an extra state of the ODE (`_Costed` wraps the controller and
 adds `c' = x^T Q x + u^T R u` to its state), not a quadrature over saved points: `u` is
@@ -15,7 +32,9 @@ tightens as `n_points` grows. `x` in the costs is `system.error(x)`: angles (sta
 0 does.
 
 A member whose solve fails (result code != 0) or whose values are not finite costs
-`failure_penalty` instead, and is counted in `MemberCost.failed`; the values it produced
+`failure_penalty` instead (default per objective: `1e4` running, `log 1e3` terminal, an
+error of a kilometre; `1` converged, not converged), and is counted in
+`MemberCost.failed`; the values it produced
 are replaced by zeros *before* they enter the cost (the double-`where`), so that neither
 the loss nor its gradient becomes NaN.
 """
@@ -24,7 +43,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -32,11 +50,22 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._checks import check_finite, check_int, check_nonnegative, check_positive, concrete
+from ._options import SolveOptions
 from .controller import AbstractController, Feedback
 from .simulate import simulate
 from .systems import AbstractSystem
 
-__all__ = ["Cost", "MemberCost", "Objective"]
+__all__ = ["OBJECTIVES", "OBJECTIVE_OPTIONS", "Cost", "MemberCost", "Objective", "log_error"]
+
+OBJECTIVES = ("running", "terminal", "converged")
+# What a failed member costs unless `failure_penalty` is given: more than any member that
+# finished (running), an error of 1 km (terminal), not converged (converged).
+_FAILURE_PENALTY = {"running": 1e4, "terminal": float(np.log(1e3)), "converged": 1.0}
+
+
+# A batch's gradient waits for its slowest member: a modest step budget makes a stuck
+# member fail (and be penalised) instead of stalling every step of the tuning.
+OBJECTIVE_OPTIONS = SolveOptions(max_steps=4096)
 
 
 def _as_float(value) -> Array:
@@ -72,7 +101,15 @@ class Cost(eqx.Module):
       diagonal (shape `(m,)` or `(n,)`) or a full positive semi-definite matrix.
     - `peak_weight`: weight of the peak input `max_t |u(t)|_inf` (default 0, off).
     - `dhat_weight`: weight of `|dhat(t1)|^2`, the final parameter estimate (default 0).
-    - `failure_penalty`: what a failed member costs (finite, > 0).
+    - `kind`: the objective, `"running"` (default), `"terminal"` or `"converged"` (see the
+      module docstring). `Q`, `R`, `Q_f` enter only the running objective; the peak and
+      `dhat` weights enter all three. The parts are reported whatever the objective.
+    - `tol`: the converged objective's tolerance on `max_j |x_j(t1)|` (default 1e-2).
+    - `scale`: the converged objective's sigmoid width, natural log units (default 1).
+    - `floor`: the final error's floor in the log objectives (default `tol / 10`).
+    - `sharpness`: `p` of the smooth max over states (default 8).
+    - `failure_penalty`: what a failed member costs (finite, > 0; default per `kind`:
+      1e4 running, `log 1e3` terminal, 1 converged).
     """
 
     state_weight: Float[Array, "*m"]
@@ -81,6 +118,11 @@ class Cost(eqx.Module):
     peak_weight: Float[Array, ""]
     dhat_weight: Float[Array, ""]
     failure_penalty: Float[Array, ""]
+    tol: Float[Array, ""]
+    scale: Float[Array, ""]
+    floor: Float[Array, ""]
+    sharpness: Float[Array, ""]
+    kind: str = eqx.field(static=True)
 
     def __init__(
         self,
@@ -90,8 +132,21 @@ class Cost(eqx.Module):
         *,
         peak_weight=0.0,
         dhat_weight=0.0,
-        failure_penalty=1e4,
+        failure_penalty=None,
+        kind: str = "running",
+        tol=1e-2,
+        scale=1.0,
+        floor=None,
+        sharpness=8.0,
     ):
+        if kind not in OBJECTIVES:
+            raise ValueError(f"kind must be one of {', '.join(OBJECTIVES)}; got {kind!r}")
+        failure_penalty = _FAILURE_PENALTY[kind] if failure_penalty is None else failure_penalty
+        check_positive("tol", tol)
+        check_positive("scale", scale)
+        floor = jnp.asarray(tol) / 10 if floor is None else floor
+        check_positive("floor", floor)
+        check_positive("sharpness", sharpness)
         for name, value in (
             ("state_weight", state_weight),
             ("input_weight", input_weight),
@@ -111,6 +166,8 @@ class Cost(eqx.Module):
         self.peak_weight, self.dhat_weight, self.failure_penalty = map(
             _as_float, (peak_weight, dhat_weight, failure_penalty)
         )
+        self.tol, self.scale, self.floor, self.sharpness = map(_as_float, (tol, scale, floor, sharpness))
+        self.kind = kind
 
     def check(self, system: AbstractSystem) -> None:
         """Raise `ValueError` if the weights' shapes do not fit `system`."""
@@ -162,6 +219,7 @@ class MemberCost(eqx.Module):
     terminal: Float[Array, "*batch"]
     peak_input: Float[Array, "*batch"]
     final_dhat: Float[Array, "*batch"]  # |dhat(t1)|
+    log_error: Float[Array, "*batch"]  # log of the smooth final error (module docstring)
     final_state: Float[Array, "*batch m"]
     failed: Bool[Array, "*batch"]
     result: Int[Array, "*batch"]
@@ -173,25 +231,31 @@ def _safe(ok, value):
     return jnp.where(ok, value, jnp.zeros_like(value))
 
 
-class Objective(eqx.Module):
-    """The batch loss `mean_b J_b` of a controller on `system` over `[0, t1]`.
+def log_error(error: Float[Array, " m"], floor, sharpness) -> Float[Array, ""]:
+    """`log (sum_j (e_j^2 + floor^2)^(p/2))^(1/p)`, `p = sharpness`: the log of a smooth
+    `max_j |e_j|` (a `p`-norm, within `m^(1/p)` above the max) that never goes below
+    `log floor`. Computed in log space, so neither tiny nor huge errors overflow."""
+    floor, sharpness = floor.astype(error.dtype), sharpness.astype(error.dtype)
+    logs = 0.5 * jnp.log(error**2 + floor**2)
+    return jax.nn.logsumexp(sharpness * logs) / sharpness
 
-    `n_points` saved points (for the peak input); `rtol`, `atol`, `max_steps`, `solver`
-    (default `default_solver()`, Tsit5), `adjoint` (default `RecursiveCheckpointAdjoint`, whose memory is
-    bounded through `max_steps`) go to `simulate`. Keep `max_steps` modest: under `vmap`
+
+class Objective(eqx.Module):
+    """The batch loss `mean_b J_b` of a controller on `system` over `[0, t1]`; `cost`
+    (a `Cost`, default `Cost()`) says which objective `J` is (`cost.kind`).
+
+    `n_points` saved points (for the peak input); `options` (a `fatjax.SolveOptions`,
+    default `OBJECTIVE_OPTIONS`) go to `simulate`. Its `max_steps` is modest: under `vmap`
     every member runs as long as the slowest, and a member that needs more fails and is
-    penalised rather than stalling the batch.
+    penalised rather than stalling the batch; the default adjoint's memory
+    (`RecursiveCheckpointAdjoint`) is bounded through it too.
     """
 
     system: AbstractSystem
     cost: Cost
     t1: Float[Array, ""]
     n_points: int = eqx.field(static=True)
-    rtol: float = eqx.field(static=True)
-    atol: float = eqx.field(static=True)
-    max_steps: int = eqx.field(static=True)
-    solver: diffrax.AbstractSolver | None
-    adjoint: diffrax.AbstractAdjoint | None
+    options: SolveOptions
 
     def __init__(
         self,
@@ -200,11 +264,7 @@ class Objective(eqx.Module):
         t1=5.0,
         *,
         n_points: int = 51,
-        rtol: float = 1e-6,
-        atol: float = 1e-8,
-        max_steps: int = 4096,
-        solver: diffrax.AbstractSolver | None = None,
-        adjoint: diffrax.AbstractAdjoint | None = None,
+        options: SolveOptions | None = None,
     ):
         if not isinstance(system, AbstractSystem):
             raise TypeError(f"system must be a fatjax system (e.g. fatjax.Unicycle()), got {system!r}")
@@ -214,12 +274,11 @@ class Objective(eqx.Module):
         cost.check(system)
         check_positive("t1", t1)
         check_int("n_points", n_points, minimum=2)
-        check_int("max_steps", max_steps, minimum=1)
-        check_positive("rtol", rtol)
-        check_positive("atol", atol)
+        options = OBJECTIVE_OPTIONS if options is None else options
+        if not isinstance(options, SolveOptions):
+            raise TypeError(f"options must be a fatjax.SolveOptions, got {options!r}")
         self.system, self.cost, self.t1 = system, cost, _as_float(t1)
-        self.n_points, self.rtol, self.atol, self.max_steps = n_points, float(rtol), float(atol), max_steps
-        self.solver, self.adjoint = solver, adjoint
+        self.n_points, self.options = n_points, options
 
     def member(self, controller: AbstractController, x0, bias=None) -> MemberCost:
         """The cost of one rollout from `x0`, under a constant disturbance `bias` if given."""
@@ -232,11 +291,7 @@ class Objective(eqx.Module):
             x0,
             self.t1.astype(x0.dtype),
             n_points=self.n_points,
-            rtol=self.rtol,
-            atol=self.atol,
-            max_steps=self.max_steps,
-            solver=self.solver,
-            adjoint=self.adjoint,
+            options=self.options,
         )
         dhat, running = rollout.dhat
         ok = (
@@ -252,15 +307,18 @@ class Objective(eqx.Module):
         us = jax.vmap(lambda t, x, z: controller(t, x, z, system).u)(ts, xs, dhat)
         peak = jnp.max(jnp.abs(us))
         final_state, final_dhat = xs[-1], dhat[-1]
-        terminal = _quadratic(system.error(final_state), self.cost.terminal_weight)
+        cost, error = self.cost, system.error(final_state)
+        terminal = _quadratic(error, cost.terminal_weight)
         dhat_square = jnp.sum(final_dhat**2)
         dtype = x0.dtype
-        total = (
-            running
-            + terminal
-            + self.cost.peak_weight.astype(dtype) * peak
-            + self.cost.dhat_weight.astype(dtype) * dhat_square
-        )
+        log_e = log_error(error, cost.floor, cost.sharpness)
+        if cost.kind == "running":
+            main = running + terminal
+        elif cost.kind == "terminal":
+            main = log_e
+        else:  # converged: one minus a smooth count of `e < tol`
+            main = jax.nn.sigmoid((log_e - jnp.log(cost.tol.astype(dtype))) / cost.scale.astype(dtype))
+        total = main + cost.peak_weight.astype(dtype) * peak + cost.dhat_weight.astype(dtype) * dhat_square
         # The outer `where`: a failed member costs the (constant) penalty, so its gradient
         # is exactly zero, and the safe values above keep that zero from being 0 * NaN.
         total = jnp.where(ok, total, self.cost.failure_penalty.astype(dtype))
@@ -270,6 +328,7 @@ class Objective(eqx.Module):
             terminal=terminal,
             peak_input=peak,
             final_dhat=jnp.sqrt(dhat_square),
+            log_error=log_e,
             final_state=final_state,
             failed=~ok,
             result=rollout.result,

@@ -10,17 +10,20 @@ reuse, and hands diffrax the same dense output (`diffrax.Tsit5.interpolation_cls
 PID controller takes the same steps and the solutions agree to rounding; the tests check
 both against `diffrax.Tsit5`.
 
-Use it like any diffrax solver: `fatjax.simulate(..., solver=fatjax.Tsit5Unrolled())`. It is
-`fatjax.default_solver()`: 2-3x faster under `vmap` (Monte-Carlo, tuning, batches). One
-unbatched rollout with a dense save grid is the exception (501 saved points: 7.1 against
-3.6 ms on the unicycle; the README's solver section), where `diffrax.Tsit5()` is quicker.
-ODEs only (a term with a control other than `t1 - t0`, e.g. an SDE's Brownian motion, is
-outside what it was checked for).
+Use it like any diffrax solver: `fatjax.SolveOptions(fatjax.Tsit5Unrolled())`. It is
+`SolveOptions`'s default solver: 2-3x faster under `vmap` (Monte-Carlo, tuning, batches).
+One unbatched rollout with a dense save grid is the exception (501 saved points: 7.1
+against 3.6 ms on the unicycle; the README's solver section), where `diffrax.Tsit5()` is
+quicker. It takes every term `diffrax.Tsit5` takes (`ODETerm`, `MultiTerm`, a CDE's or an
+SDE's `ControlTerm`) and, like it, reuses the last stage on each (the field does not
+depend on the control), unless the term flags its field as expensive (a backsolve adjoint
+of an SDE or CDE); tests/test_solver_contract.py holds it to `diffrax.Tsit5` on each.
 """
 
 from __future__ import annotations
 
 import diffrax
+import equinox as eqx
 import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
@@ -50,28 +53,43 @@ class Tsit5Unrolled(diffrax.AbstractAdaptiveSolver):
         return 5
 
     def init(self, terms, t0, t1, y0, args):
-        # (no valid first stage yet, the vector field at the start of the next step)
-        return jnp.array(True), jax.tree.map(jnp.zeros_like, y0)
+        if terms.is_vf_expensive(t0, t1, y0, args):
+            return None  # no FSAL: see `step`
+        # The stored first stage has the field's structure, not y0's (a tuple for a
+        # MultiTerm, a matrix for a ControlTerm): read it off a trace, which costs no run time.
+        f0 = jax.tree.map(lambda f: jnp.zeros(f.shape, f.dtype), eqx.filter_eval_shape(terms.vf, t0, y0, args))
+        return jnp.array(True), f0  # (no valid first stage yet)
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        stale, f0 = solver_state
         control = terms.contr(t0, t1)
         dt = t1 - t0
-        # The last stage of a step is the field at its end (FSAL): the next step starts
-        # from it, except on the first step and after a jump. Under vmap, every member
-        # evaluates it if any one must (as diffrax does), so the `cond` stays a branch.
-        f = jax.lax.cond(eqxi.unvmap_any(stale | made_jump), lambda: terms.vf(t0, y0, args), lambda: f0)
-        ks = [terms.prod(f, control)]
+        # A term flags its field as expensive when it is cheaper to contract it with the
+        # control than to build it (diffrax's backsolve adjoint of an SDE or a CDE): then,
+        # as diffrax does, every stage is a `vf_prod` and there is no stored stage to reuse.
+        fsal = solver_state is not None
+        if fsal:
+            stale, f0 = solver_state
+            # The last stage of a step is the field at its end (FSAL): the next step starts
+            # from it, except on the first step and after a jump. Under vmap, every member
+            # evaluates it if any one must (as diffrax does), so the `cond` stays a branch.
+            f = jax.lax.cond(eqxi.unvmap_any(stale | made_jump), lambda: terms.vf(t0, y0, args), lambda: f0)
+            ks = [terms.prod(f, control)]
+        else:
+            ks = [terms.vf_prod(t0, y0, args, control)]
         for c, a in zip(_C, _A):
             y = jax.tree.map(jnp.add, y0, _weighted_sum(a, ks))
-            f = terms.vf(t0 + c * dt, y, args)
-            ks.append(terms.prod(f, control))
+            if fsal:
+                f = terms.vf(t0 + c * dt, y, args)
+                ks.append(terms.prod(f, control))
+            else:
+                ks.append(terms.vf_prod(t0 + c * dt, y, args, control))
         # Tsit5's last row of `a` is its solution weights (`b_sol`, whose seventh is 0):
         # the last stage, f, was taken at the solution, which is what makes it FSAL.
         y1 = y
         y_error = _weighted_sum(_B_ERROR, ks)
         dense_info = dict(y0=y0, y1=y1, k=jax.tree.map(lambda *k: jnp.stack(k), *ks))
-        return y1, y_error, dense_info, (jnp.array(False), f), diffrax.RESULTS.successful
+        new_state = (jnp.array(False), f) if fsal else None
+        return y1, y_error, dense_info, new_state, diffrax.RESULTS.successful

@@ -62,6 +62,7 @@ __all__ = [
     "tunable",
     "tune",
     "unconstrain",
+    "wilson_interval",
     "with_robust",
     "with_values",
 ]
@@ -471,10 +472,28 @@ def _host(values: Mapping[str, Any]) -> dict[str, np.ndarray]:
     return {name: np.asarray(value) for name, value in values.items()}
 
 
+def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95 % at the default `z`):
+    unlike the normal approximation it stays inside `[0, 1]` and does not collapse to a
+    point at 0 or `trials` successes."""
+    check_int("trials", trials, minimum=1)
+    if not 0 <= successes <= trials:
+        raise ValueError(f"successes must be in [0, trials = {trials}], got {successes}")
+    p, z2 = successes / trials, z * z
+    centre = (p + z2 / (2 * trials)) / (1 + z2 / trials)
+    half = z * math.sqrt(p * (1 - p) / trials + z2 / (4 * trials * trials)) / (1 + z2 / trials)
+    # At 0 or `trials` successes the bound is exactly 0 or 1; rounding would leave 1e-17.
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == trials else min(1.0, centre + half)
+    return low, high
+
+
 def evaluate(objective: Objective, controller: AbstractController, batch, *, tol: float = 0.05) -> dict:
-    """Held-out facts of `controller`: loss, converged fraction (members with final error
-    `max_j |x_j(t1)| < tol`, angles wrapped by `system.error`; failed members count as not
-    converged), failures, quantiles of the final error, and the peak input `max_t |u(t)|_inf`."""
+    """Held-out facts of `controller`: loss (of `objective`, whichever kind), converged
+    fraction (members with final error `max_j |x_j(t1)| < tol`, angles wrapped by
+    `system.error`; failed members count as not converged) with its 95 % Wilson interval
+    `converged_fraction_ci95`, failures, quantiles of the final error, and the peak input
+    `max_t |u(t)|_inf`."""
     check_positive("tol", tol)
     x0s, biases = _split_batch(batch)
     loss, members = _batch_cost(objective, controller, x0s, biases)
@@ -483,9 +502,11 @@ def evaluate(objective: Objective, controller: AbstractController, batch, *, tol
     errors = np.where(failed, np.inf, errors)
     peak = np.asarray(members.peak_input)[~failed]
     quantiles = (0.5, 0.9, 0.99)
+    converged = int(np.sum(errors < tol))
     return {
         "loss": float(loss),
-        "converged_fraction": float(np.mean(errors < tol)),
+        "converged_fraction": converged / errors.size,
+        "converged_fraction_ci95": list(wilson_interval(converged, errors.size)),
         "tol": float(tol),
         "members": int(failed.size),
         "failed": int(failed.sum()),

@@ -75,7 +75,14 @@ def test_samson_lyapunov_function_decreases_and_the_state_shrinks():
     # n = 3: V = c_1 x3^2 + x2^2 has V' = -2 c_2 |u1| x2^2 <= 0 (c = (rate^2, 2 rate)); from a pure
     # sideways offset, the parking manoeuvre Samson's paper shows.
     system, controller = fatjax.ChainedForm(3), fatjax.SamsonChained()
-    rollout = fatjax.simulate(system, controller, jnp.array([0.0, 0.0, 1.0]), 30.0, n_points=301, rtol=1e-9, atol=1e-11)
+    rollout = fatjax.simulate(
+        system,
+        controller,
+        jnp.array([0.0, 0.0, 1.0]),
+        30.0,
+        n_points=301,
+        options=fatjax.SolveOptions(rtol=1e-9, atol=1e-11),
+    )
     xs = np.asarray(rollout.xs)
     V = 4.0 * xs[:, 2] ** 2 + xs[:, 1] ** 2
     assert np.all(np.diff(V) <= 1e-8) and V[-1] < 0.1 * V[0]

@@ -74,3 +74,88 @@ def test_paper_writes_figures_and_claims(tmp_path):
         for path in info["figures"]:
             assert os.path.getsize(path) > 10_000
     assert len(list(out.glob("*.png"))) == 6
+
+
+def _python(code: str) -> str:
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    return done.stdout.strip()
+
+
+def test_import_and_help_do_not_load_jax():
+    """`import fatjax` and `fatjax --help` (and a light command's --help) stay fast."""
+    code = (
+        "import sys, contextlib, io\n"
+        "import fatjax\n"
+        "from fatjax.cli import main\n"
+        "for argv in (['--help'], ['simulate', '--help'], ['montecarlo', '--help'], ['compare', '--help'],"
+        " ['paper', '--help'], ['check', '--help']):\n"
+        "    with contextlib.redirect_stdout(io.StringIO()):\n"
+        "        try: main(argv)\n"
+        "        except SystemExit: pass\n"
+        "print(sorted(m for m in ('jax', 'numpy', 'matplotlib', 'optax', 'tqdm', 'diffrax') if m in sys.modules))"
+    )
+    assert _python(code) == "[]"
+
+
+def test_lazy_package_names():
+    import fatjax
+
+    for name in fatjax.__all__:
+        assert getattr(fatjax, name) is not None, name
+    import fatjax.compare
+    import fatjax.montecarlo
+    import fatjax.simulate  # noqa: F401
+
+    # The functions, not the submodules of the same names.
+    assert callable(fatjax.simulate) and callable(fatjax.montecarlo) and callable(fatjax.compare)
+    assert fatjax.simulate.__module__ == "fatjax.simulate"
+    assert {"Unicycle", "montecarlo", "paper", "use_cpu_cores"} <= set(dir(fatjax))
+    with pytest.raises(AttributeError, match="no attribute 'frobnicate'"):
+        fatjax.frobnicate  # noqa: B018
+
+
+def test_cli_names_mirror_the_library():
+    from fatjax import basis, paper, zoo
+    from fatjax.cli import _common
+
+    assert _common.CONTROLLER_NAMES == zoo.CONTROLLER_NAMES
+    assert _common.BASIS_NAMES == basis.BASIS_NAMES
+    assert (_common.DEFAULT_ORDER, _common.DEFAULT_T1, _common.DEFAULT_RADIUS) == (
+        paper.DEFAULT_ORDER,
+        paper.DEFAULT_T1,
+        paper.DEFAULT_RADIUS,
+    )
+    for name in _common.SYSTEM_NAMES:
+        assert callable(_common.system_setup(name))
+
+
+def test_use_cpu_cores_before_and_after_jax_starts():
+    import jax
+
+    import fatjax
+
+    assert _python("import fatjax, jax; print(fatjax.use_cpu_cores(3), len(jax.devices('cpu')))") == "3 3"
+    assert _python("import os, fatjax; print(fatjax.use_cpu_cores() == len(os.sched_getaffinity(0)))") == "True"
+    have = len(jax.devices("cpu"))  # JAX has started in this process
+    assert fatjax.use_cpu_cores(have) == have
+    with pytest.raises(RuntimeError, match="before any JAX computation"):
+        fatjax.use_cpu_cores(have + 1)
+    with pytest.raises(ValueError, match="positive integer"):
+        fatjax.use_cpu_cores(0)
+
+
+def test_cache_folder_follows_the_environment(monkeypatch, tmp_path):
+    from fatjax.cli._common import _cache_folder
+
+    monkeypatch.delenv("FATJAX_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert _cache_folder() == (str(tmp_path / "fatjax" / "jax"), False)
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert _cache_folder() == (str(tmp_path / ".cache" / "fatjax" / "jax"), False)
+    for off in ("off", "", "OFF"):
+        monkeypatch.setenv("FATJAX_CACHE_DIR", off)
+        assert _cache_folder() == (None, True)
+    monkeypatch.setenv("FATJAX_CACHE_DIR", str(tmp_path / "here"))
+    assert _cache_folder() == (str(tmp_path / "here"), True)

@@ -9,7 +9,7 @@ from fatjax.cli import main
 
 from . import reference
 
-TIGHT = dict(rtol=1e-10, atol=1e-12, max_steps=400_000)
+TIGHT = dict(options=fatjax.SolveOptions(rtol=1e-10, atol=1e-12, max_steps=400_000))
 
 
 def _compare(setup, G_of_x, gain, order, *, n_points=101, tol=1e-6, **options):

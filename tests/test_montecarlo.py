@@ -27,7 +27,9 @@ def setup():
 
 
 def study(setup, n=N, **options):
-    options = dict(key=jax.random.key(0), t1=T1, chunk_size=16, quiet=True) | options
+    # One by one unless a test says otherwise: the mode whose numbers are bitwise
+    # independent of the chunk size too.
+    options = dict(key=jax.random.key(0), t1=T1, chunk_size=16, progress=False, lockstep=False) | options
     sampler = options.pop("sampler", None)
     return fatjax.montecarlo(setup.system, setup.controller, sampler, n, **options)
 
@@ -83,7 +85,9 @@ def test_vmapped_study_matches_a_loop_of_simulate(setup):
     result = study(setup, n=3, sampler=fatjax.InitialStates(x0s))
     ts = np.linspace(0.0, T1, 101)
     for i, x0 in enumerate(x0s):
-        rollout = fatjax.simulate(setup.system, setup.controller, x0, T1, ts=ts, max_steps=20_000)
+        rollout = fatjax.simulate(
+            setup.system, setup.controller, x0, T1, ts=ts, options=fatjax.SolveOptions(max_steps=20_000)
+        )
         np.testing.assert_allclose(result.final_state[i], rollout.final_state, rtol=1e-10, atol=1e-12)
         assert result.num_steps[i] == rollout.num_steps
         np.testing.assert_allclose(result.peak_input[i], np.max(np.abs(rollout.us)), rtol=1e-10)
@@ -96,7 +100,7 @@ def test_vmapped_study_matches_a_loop_of_simulate(setup):
 
 def test_failed_members_are_counted_apart_and_retried(setup, reference):
     limit = int(np.median(reference.num_steps))
-    limited = study(setup, max_steps=limit)
+    limited = study(setup, options=fatjax.SolveOptions(max_steps=limit))
     expected_failed = np.flatnonzero(reference.num_steps > limit)
     assert 0 < limited.n_failed < N
     np.testing.assert_array_equal(limited.failed_indices, expected_failed)
@@ -108,7 +112,7 @@ def test_failed_members_are_counted_apart_and_retried(setup, reference):
         assert limited.final_abs_quantiles()[name]["p90"] == np.quantile(final[:, j], 0.9, method="inverted_cdf")
     assert limited.converged_fraction == np.mean(np.max(final, axis=1) < reference.tol)
     # Re-running only the failed members with more steps recovers the full study.
-    retried = study(setup, max_steps=limit, retry_max_steps=10_000)
+    retried = study(setup, options=fatjax.SolveOptions(max_steps=limit), retry=fatjax.SolveOptions(max_steps=10_000))
     assert retried.n_failed == 0
     np.testing.assert_array_equal(np.flatnonzero(retried.retried), expected_failed)
     for name in MEMBER_FIELDS:
@@ -124,11 +128,13 @@ def test_lockstep_study_agrees_within_tolerance_and_falls_back_on_failure(setup,
     assert abs(fast.converged_fraction - reference.converged_fraction) <= 1 / N
     # A lockstep chunk that fails is solved again member by member: the same members fail.
     limit = int(np.median(reference.num_steps))
-    limited = study(setup, max_steps=limit, lockstep=True)
+    limited = study(setup, options=fatjax.SolveOptions(max_steps=limit), lockstep=True)
     np.testing.assert_array_equal(limited.failed_indices, np.flatnonzero(reference.num_steps > limit))
     for name in MEMBER_FIELDS:
         np.testing.assert_array_equal(
-            getattr(limited, name), getattr(study(setup, max_steps=limit), name), err_msg=name
+            getattr(limited, name),
+            getattr(study(setup, options=fatjax.SolveOptions(max_steps=limit)), name),
+            err_msg=name,
         )
 
 
@@ -153,7 +159,8 @@ _CHILD = """
 import sys, time, jax
 jax.config.update("jax_enable_x64", True)
 import fatjax
-store = sys.modules["fatjax.montecarlo"]._Store
+import fatjax._engine
+store = fatjax._engine.Store
 save = store.save
 def slow_save(self, *args):
     save(self, *args)
@@ -161,7 +168,7 @@ def slow_save(self, *args):
 store.save = slow_save
 setup = fatjax.paper.unicycle(t1={t1})
 result = fatjax.montecarlo(setup.system, setup.controller, None, {n}, key=jax.random.key(0), t1={t1},
-                           chunk_size=8, quiet=True, out=sys.argv[1])
+                           chunk_size=8, progress=False, lockstep=False, out=sys.argv[1])
 """
 
 
@@ -197,16 +204,21 @@ jax.config.update("jax_enable_x64", True)
 import fatjax, numpy as np
 setup = fatjax.paper.unicycle(t1={t1})
 result = fatjax.montecarlo(setup.system, setup.controller, None, {n}, key=jax.random.key(0), t1={t1},
-                           chunk_size={chunk}, quiet=True)
+                           chunk_size={chunk}, progress=False, lockstep={lockstep})
 np.savez(sys.argv[1], final_state=result.final_state, within_tol_count=result.within_tol_count,
          num_steps=result.num_steps, settling_time=result.settling_time)
 print(json.dumps({{"devices": result.devices, "summary": result.summary()["final_abs_quantiles"]}}))
 """
 
 
-def test_four_devices_give_the_single_device_numbers(reference, tmp_path):
+@pytest.mark.parametrize("lockstep", [False, True])
+def test_four_devices_give_the_single_device_numbers(setup, reference, tmp_path, lockstep):
+    # One by one, even the chunk size differs; in lockstep a chunk size is a group size,
+    # part of the configuration, and only the device count differs.
+    if lockstep:
+        reference = study(setup, lockstep=True)
     script = tmp_path / "devices.py"
-    script.write_text(_DEVICES.format(t1=T1, n=N, chunk=32))
+    script.write_text(_DEVICES.format(t1=T1, n=N, chunk=16 if lockstep else 32, lockstep=lockstep))
     out = tmp_path / "four.npz"
     env = _child_env(XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     run = subprocess.run([sys.executable, str(script), str(out)], env=env, capture_output=True, text=True, timeout=300)
@@ -271,7 +283,7 @@ def test_perturbed_rolling_ball_study_runs(tmp_path):
     t1 = 0.5
     setup = fatjax.paper.rolling_ball(t1=t1)
     perturbations = (fatjax.RandomBias(0.05), fatjax.ScaleParameter("radius", 0.1))
-    options = dict(key=jax.random.key(2), t1=t1, chunk_size=8, perturbations=perturbations, quiet=True)
+    options = dict(key=jax.random.key(2), t1=t1, chunk_size=8, perturbations=perturbations, progress=False)
     result = fatjax.montecarlo(setup.system, setup.controller, None, 8, **options)
     assert result.n_failed == 0 and set(result.final_abs_quantiles()) == set(setup.system.state_names)
     low, high = fatjax.default_box(setup.system)
@@ -295,7 +307,7 @@ def test_perturbed_rolling_ball_study_runs(tmp_path):
         (dict(t1=-1.0), ValueError, "t1"),
         (dict(chunk_size=0), ValueError, "chunk_size"),
         (dict(perturbations=(fatjax.ScaleParameter("radius"),)), ValueError, "radius"),
-        (dict(retry_solver="Kvaerno5"), TypeError, "retry_solver"),
+        (dict(retry="Kvaerno5"), TypeError, "retry"),
     ],
 )
 def test_bad_arguments_are_refused_before_compiling(setup, options, error, match):

@@ -1,6 +1,7 @@
 """simulate's contract: compiles once per structure, vmaps, differentiates, fails loudly
 on bad input and quietly (by result code) on a failed solve."""
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -35,7 +36,7 @@ def test_vmap_over_x0_matches_loop():
     setup = fatjax.paper.unicycle(order=1, t1=3.0)
     x0s = jnp.array([[5.0, 5.0, jnp.pi], [1.0, -2.0, 0.3], [-3.0, 0.5, -1.0]])
     batched = jax.vmap(lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, n_points=21))(x0s)
-    assert batched.xs.shape == (3, 21, 3) and batched.result.shape == (3,)
+    assert batched.xs.shape == (3, 21, 3) and batched.successful.shape == (3,)
     for i, x0 in enumerate(x0s):
         single = fatjax.simulate(setup.system, setup.controller, x0, setup.t1, n_points=21)
         np.testing.assert_allclose(batched.xs[i], single.xs, atol=1e-7)
@@ -49,7 +50,9 @@ def test_grad_wrt_gain_matches_finite_differences():
         controller = fatjax.FATController(
             fatjax.Polynomial(1), fatjax.ConstantGain(k), delta=0.1, robust="tanh", width=0.2
         )
-        rollout = fatjax.simulate(system, controller, x0, 2.0, n_points=2, rtol=1e-11, atol=1e-12)
+        rollout = fatjax.simulate(
+            system, controller, x0, 2.0, n_points=2, options=fatjax.SolveOptions(rtol=1e-11, atol=1e-12)
+        )
         return jnp.sum(rollout.final_state**2)
 
     k = jnp.array([1.0, 1.5, 2.0])
@@ -62,22 +65,26 @@ def test_grad_wrt_gain_matches_finite_differences():
 
 def test_float32_runs_and_stays_close_to_float64():
     for setup in (fatjax.paper.unicycle(), fatjax.paper.rolling_ball()):
-        r64 = fatjax.simulate(*setup, rtol=1e-5, atol=1e-7)
+        r64 = fatjax.simulate(*setup, options=fatjax.SolveOptions(rtol=1e-5, atol=1e-7))
         r32 = fatjax.simulate(
-            setup.system, setup.controller, setup.x0.astype(jnp.float32), setup.t1, rtol=1e-5, atol=1e-7
+            setup.system,
+            setup.controller,
+            setup.x0.astype(jnp.float32),
+            setup.t1,
+            options=fatjax.SolveOptions(rtol=1e-5, atol=1e-7),
         )
         assert r32.xs.dtype == jnp.float32 and r32.us.dtype == jnp.float32
-        assert r32.result == 0
+        assert r32.successful
         np.testing.assert_allclose(np.asarray(r32.xs, float), np.asarray(r64.xs), atol=2e-3)
 
 
 def test_failed_solve_is_a_result_code_or_an_error_on_request():
     setup = fatjax.paper.unicycle(order=2)
-    rollout = fatjax.simulate(*setup, max_steps=5)
+    rollout = fatjax.simulate(*setup, options=fatjax.SolveOptions(max_steps=5))
     assert fatjax.result_name(rollout.result) == "max_steps_reached"
     assert not rollout.successful
     with pytest.raises(Exception, match="max_steps|maximum number"):
-        fatjax.simulate(*setup, max_steps=5, throw=True)
+        fatjax.simulate(*setup, options=fatjax.SolveOptions(max_steps=5), throw=True)
 
 
 def test_rollout_fields():
@@ -100,8 +107,7 @@ def test_rollout_fields():
         (dict(x0=jnp.array([1.0, jnp.nan, 0.0])), ValueError, "x0 must be finite"),
         (dict(t1=0.0), ValueError, "t1 must be > t0"),
         (dict(t1=jnp.inf), ValueError, "t1 must be finite"),
-        (dict(rtol=-1.0), ValueError, "rtol"),
-        (dict(max_steps=0), ValueError, "max_steps"),
+        (dict(options="fast"), TypeError, "options must be a fatjax.SolveOptions"),
         (dict(n_points=1), ValueError, "n_points"),
         (dict(ts=jnp.array([2.0, 1.0])), ValueError, "ts must be non-decreasing"),
         (dict(system="unicycle"), TypeError, "system must be a fatjax system"),
@@ -114,6 +120,42 @@ def test_bad_simulate_arguments(change, error, match):
     positional = [arguments.pop(name) for name in ("system", "controller", "x0", "t1")]
     with pytest.raises(error, match=match):
         fatjax.simulate(*positional, **arguments)
+
+
+@pytest.mark.parametrize(
+    ("change", "error", "match"),
+    [
+        (dict(rtol=-1.0), ValueError, "rtol"),
+        (dict(max_steps=0), ValueError, "max_steps"),
+        (dict(dt0=0.0), ValueError, "dt0"),
+        (dict(solver="tsit5"), TypeError, "solver must be a diffrax solver"),
+        (dict(adjoint=1), TypeError, "adjoint must be a diffrax adjoint"),
+        (dict(stepsize_controller=diffrax.ConstantStepSize(), rtol=1e-3), ValueError, "not both"),
+    ],
+)
+def test_bad_solve_options(change, error, match):
+    with pytest.raises(error, match=match):
+        fatjax.SolveOptions(**change)
+
+
+def test_solve_options_replace_keeps_the_rest():
+    options = fatjax.SolveOptions(diffrax.Dopri5(), max_steps=7).replace(rtol=1e-3)
+    assert isinstance(options.solver, diffrax.Dopri5) and options.max_steps == 7
+    assert options.tolerances == (1e-3, 1e-8)
+    with pytest.raises(ValueError, match="PIDController"):
+        fatjax.SolveOptions(stepsize_controller=diffrax.ConstantStepSize()).replace(atol=1.0)
+
+
+def test_non_finite_state_is_its_own_result():
+    """A solve that 'succeeds' through NaN states is `non_finite`, never successful."""
+    setup = fatjax.paper.unicycle(order=1, t1=1.0)
+    # A constant step size never rejects a step, so the NaN field is integrated through.
+    options = fatjax.SolveOptions(stepsize_controller=diffrax.ConstantStepSize(), dt0=0.01)
+    nan_plant = fatjax.ControlAffine(lambda x: jnp.full((3, 2), jnp.nan), state_dim=3, input_dim=2)
+    rollout = fatjax.simulate(nan_plant, setup.controller, setup.x0, 1.0, options=options)
+    assert fatjax.result_name(rollout.result) == "non_finite" and not rollout.successful
+    with pytest.raises(Exception, match="NaN or inf"):
+        fatjax.simulate(nan_plant, setup.controller, setup.x0, 1.0, options=options, throw=True)
 
 
 @pytest.mark.parametrize(
@@ -171,11 +213,11 @@ def test_lockstep_batch_is_as_accurate_as_one_by_one():
     setup = fatjax.paper.rolling_ball(order=2, t1=4.0)
     x0s = jax.random.uniform(jax.random.key(3), (16, 5), minval=-1.0, maxval=1.0) * jnp.array([1.0, 1.0, 3.0, 3.0, 3.0])
     one = lambda x0, **kw: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, n_points=41, **kw)
-    exact = jax.vmap(lambda x0: one(x0, rtol=1e-11, atol=1e-12, max_steps=400_000))(x0s)
+    exact = jax.vmap(lambda x0: one(x0, options=fatjax.SolveOptions(rtol=1e-11, atol=1e-12, max_steps=400_000)))(x0s)
     alone = jax.vmap(one)(x0s)
     batch = fatjax.simulate_batch(setup.system, setup.controller, x0s, setup.t1, n_points=41)
     assert batch.xs.shape == alone.xs.shape == (16, 41, 5) and batch.us.shape == (16, 41, 3)
-    assert batch.result.shape == (16,) and np.all(batch.result == 0)
+    assert batch.successful.shape == (16,) and np.all(batch.successful)
     error_alone = np.max(np.abs(alone.xs - exact.xs), axis=(1, 2))
     error_batch = np.max(np.abs(batch.xs - exact.xs), axis=(1, 2))
     assert np.all(error_batch <= 2 * error_alone + 1e-7), (error_batch, error_alone)

@@ -11,7 +11,7 @@ import fatjax
 
 
 def test_it_is_the_default_and_tsit5s_tableau_is_fsal():
-    assert isinstance(fatjax.default_solver(), fatjax.Tsit5Unrolled)
+    assert isinstance(fatjax.SolveOptions().solver, fatjax.Tsit5Unrolled)
     tableau = diffrax.Tsit5.tableau
     # What the unrolled step relies on: the last stage is taken at the solution.
     np.testing.assert_array_equal(tableau.a_lower[-1], tableau.b_sol[:-1])
@@ -45,7 +45,9 @@ def test_same_steps_and_solution_as_diffrax_tsit5(make):
 
     def batch(solver):
         return jax.vmap(
-            lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, solver=solver, n_points=41)
+            lambda x0: fatjax.simulate(
+                setup.system, setup.controller, x0, setup.t1, options=fatjax.SolveOptions(solver), n_points=41
+            )
         )(x0s)
 
     unrolled, reference = batch(fatjax.Tsit5Unrolled()), batch(diffrax.Tsit5())
@@ -55,7 +57,7 @@ def test_same_steps_and_solution_as_diffrax_tsit5(make):
     # The lockstep batch solve (one step size for all) takes it as well.
     lockstep = fatjax.simulate_batch(setup.system, setup.controller, x0s, setup.t1, n_points=41)
     lockstep_reference = fatjax.simulate_batch(
-        setup.system, setup.controller, x0s, setup.t1, n_points=41, solver=diffrax.Tsit5()
+        setup.system, setup.controller, x0s, setup.t1, n_points=41, options=fatjax.SolveOptions(diffrax.Tsit5())
     )
     np.testing.assert_array_equal(lockstep.num_steps, lockstep_reference.num_steps)
     np.testing.assert_allclose(lockstep.xs, lockstep_reference.xs, rtol=1e-9, atol=1e-10)
@@ -66,7 +68,12 @@ def test_same_gradient_as_diffrax_tsit5():
 
     def final_cost(gamma, solver):
         controller = fatjax.FATController(setup.controller.basis, setup.controller.gain, gamma=gamma)
-        return jnp.sum(fatjax.simulate(setup.system, controller, setup.x0, setup.t1, solver=solver).final_state ** 2)
+        return jnp.sum(
+            fatjax.simulate(
+                setup.system, controller, setup.x0, setup.t1, options=fatjax.SolveOptions(solver)
+            ).final_state
+            ** 2
+        )
 
     gamma = jnp.array([1.0, 0.8, 1.2])
     unrolled = jax.grad(final_cost)(gamma, fatjax.Tsit5Unrolled())
@@ -80,5 +87,5 @@ def test_float32_stays_float32():
     x0 = jnp.asarray(setup.x0, jnp.float32)
     rollout = fatjax.simulate(setup.system, setup.controller, x0, setup.t1)
     reference = fatjax.simulate(setup.system, setup.controller, setup.x0, setup.t1)
-    assert rollout.xs.dtype == jnp.float32 and rollout.result == 0
+    assert rollout.xs.dtype == jnp.float32 and rollout.successful
     np.testing.assert_allclose(rollout.final_state, reference.final_state, atol=2e-3)

@@ -33,16 +33,28 @@ PAIRS = [
 ]
 
 
+@pytest.mark.parametrize("lockstep", [True, False])
 @pytest.mark.parametrize(("plant", "name"), PAIRS)
-def test_montecarlo_runs_every_plant_and_controller(plant, name):
+def test_montecarlo_runs_every_plant_and_controller(plant, name, lockstep):
     setup = SETUPS[plant](t1=1.0)
     controller = zoo.controller(name, setup)
     result = fatjax.montecarlo(
-        setup.system, controller, None, 8, key=jax.random.key(0), t1=1.0, chunk_size=8, n_points=11, quiet=True
+        setup.system,
+        controller,
+        None,
+        8,
+        key=jax.random.key(0),
+        t1=1.0,
+        chunk_size=8,
+        n_points=11,
+        lockstep=lockstep,
+        progress=False,
     )
     single = fatjax.simulate(setup.system, controller, result.x0[3], 1.0, n_points=11)
     assert result.n == 8 and result.n_failed == 0
-    np.testing.assert_allclose(result.final_state[3], single.final_state, atol=1e-9)
+    # In lockstep the step sizes are the group's, so the numbers agree to the tolerance
+    # (Samson's law, non-smooth in |u1|, amplifies that difference most: 2e-5).
+    np.testing.assert_allclose(result.final_state[3], single.final_state, atol=1e-4 if lockstep else 1e-9)
     low, high = setup.system.default_box()
     assert np.all(result.x0 >= np.asarray(low)) and np.all(result.x0 <= np.asarray(high))
 
@@ -50,7 +62,8 @@ def test_montecarlo_runs_every_plant_and_controller(plant, name):
 @pytest.mark.parametrize("plant", ["brockett", "chained", "car", "trailer"])
 def test_tuning_lowers_the_cost_on_every_plant(plant):
     setup = SETUPS[plant](t1=1.0, robust="tanh")
-    objective = Objective(setup.system, Cost(1.0, 0.01, 10.0), 1.0, n_points=11, max_steps=2000)
+    options = fatjax.SolveOptions(max_steps=2000)
+    objective = Objective(setup.system, Cost(1.0, 0.01, 10.0), 1.0, n_points=11, options=options)
     low, high = setup.system.default_box()
     x0s = jax.random.uniform(
         jax.random.key(1), (4, setup.system.state_dim), minval=np.asarray(low), maxval=np.asarray(high)

@@ -111,7 +111,7 @@ def test_ball_singularity_is_finite():
     assert np.all(np.isfinite(ball.pseudoinverse(x))) and np.all(np.isfinite(ball.projector(x)))
     setup = fatjax.paper.rolling_ball(order=1, t1=2.0, x0=x)
     rollout = fatjax.simulate(*setup)
-    assert rollout.result == 0
+    assert rollout.successful
     assert np.all(np.isfinite(rollout.xs)) and np.all(np.isfinite(rollout.us))
 
 

@@ -1,8 +1,10 @@
-"""Tuning: the cost, its gradients (against finite differences, and batch against
-members), failed members, the optimiser loop with its checkpoint, the parameter files,
+"""Tuning: the cost and its objectives, their gradients (against finite differences, and
+batch against members), failed members, the optimiser loop with its checkpoint, the parameter files,
 the CLI and the figures."""
 
+import functools
 import json
+import math
 
 import equinox as eqx
 import jax
@@ -22,9 +24,11 @@ from .tracing import CountingBasis
 NAMES = ("a", "b", "rate", "gamma", "delta", "width", "weight", "dhat0")
 
 
-def _smooth_setup():
+def _smooth_setup(kind="running"):
     """A small, smooth case: every tunable parameter of an `ExponentialGain` controller
-    is positive and matters (delta > 0 with the tanh term, a W that is not I)."""
+    is positive and matters (delta > 0 with the tanh term, a W that is not I). `kind`
+    picks the objective; `tol = 0.3` puts the converged one's sigmoid where these
+    members end (final errors 0.1 to 1)."""
     gain = fatjax.ExponentialGain(a=jnp.array([1.0, 1.5, 0.5]), b=jnp.array([0.2, 0.1, 0.3]), rate=0.5, t0=0.5)
     controller = fatjax.FATController(
         fatjax.Polynomial(1),
@@ -37,8 +41,9 @@ def _smooth_setup():
         dhat0=jnp.array([[0.1, -0.1, 0.05], [0.0, 0.02, -0.03]]),
     )
     system = fatjax.Unicycle()
+    cost = Cost(1.0, 0.1, 2.0, dhat_weight=0.5, kind=kind, tol=0.3)
     objective = Objective(
-        system, Cost(1.0, 0.1, 2.0, dhat_weight=0.5), 1.0, n_points=3, rtol=1e-10, atol=1e-10, max_steps=2000
+        system, cost, 1.0, n_points=3, options=fatjax.SolveOptions(rtol=1e-10, atol=1e-10, max_steps=2000)
     )
     return system, controller, objective
 
@@ -46,9 +51,9 @@ def _smooth_setup():
 X0S = jnp.array([[1.0, 0.5, 0.4], [-0.5, 1.0, -0.8], [0.3, -0.7, 1.2]])
 
 
-@pytest.fixture(scope="module")
-def smooth():
-    system, controller, objective = _smooth_setup()
+@functools.cache  # `smooth` and `every_objective` share the running one's compiles
+def _differentiable(kind):
+    system, controller, objective = _smooth_setup(kind)
     start = tuning.tunable_values(controller, system, NAMES)
 
     def parameterise(theta):
@@ -65,6 +70,16 @@ def smooth():
         # What `tune` steps with: members' gradients apart, failed ones masked.
         "value_and_grad": eqx.filter_jit(lambda theta, x0s: objective.value_and_grad(parameterise, theta, x0s)),
     }
+
+
+@pytest.fixture(scope="module")
+def smooth():
+    return _differentiable("running")
+
+
+@pytest.fixture(scope="module", params=["running", "terminal", "converged"])
+def every_objective(request):
+    return _differentiable(request.param)
 
 
 def _flat(tree):
@@ -88,7 +103,8 @@ def test_constrain_inverts_unconstrain():
     assert np.all(np.linalg.eigvalsh(np.asarray(moved["weight"])) > 0)
 
 
-def test_gradient_matches_central_differences(smooth):
+def test_gradient_matches_central_differences(every_objective):
+    smooth = every_objective
     theta = smooth["theta"]
     flat, unflatten = ravel_pytree(theta)
     (loss, members), gradient = smooth["value_and_grad"](theta, X0S)
@@ -118,7 +134,8 @@ def test_grad_of_batch_mean_is_mean_of_member_grads(smooth):
     np.testing.assert_allclose(_flat(smooth["plain_grad"](theta, X0S)), _flat(members), rtol=1e-10, atol=1e-12)
 
 
-def test_failed_member_costs_the_penalty_and_keeps_the_gradient_finite(smooth):
+def test_failed_member_costs_the_penalty_and_keeps_the_gradient_finite(every_objective):
+    smooth = every_objective
     # A NaN initial state cannot be solved (simulate checks only concrete values, and
     # these are traced): that member fails inside the batch.
     theta, penalty = smooth["theta"], smooth["objective"].cost.failure_penalty
@@ -137,10 +154,50 @@ def test_failed_member_costs_the_penalty_and_keeps_the_gradient_finite(smooth):
     assert not np.all(np.isfinite(_flat(smooth["plain_grad"](theta, first_two))))
 
 
+def test_objectives_are_what_they_say():
+    # Each member's total is its objective's formula of that member's own parts; the
+    # log error is a smooth max: at most m^(1/p) above the largest |e_j|, never below it.
+    _, _, running = _smooth_setup("running")
+    setup = _smooth_setup()
+    controller = setup[1]
+    _, base = running(controller, X0S)
+    errors = np.max(np.abs(np.asarray(setup[0].error(base.final_state))), axis=-1)
+    assert np.all(base.log_error >= np.log(errors)) and np.all(base.log_error <= np.log(errors) + math.log(3) / 8)
+    np.testing.assert_allclose(base.total, base.running + base.terminal + 0.5 * base.final_dhat**2, rtol=1e-12)
+    _, terminal = _smooth_setup("terminal")[2](controller, X0S)
+    np.testing.assert_allclose(terminal.total, base.log_error + 0.5 * base.final_dhat**2, rtol=1e-12)
+    _, converged = _smooth_setup("converged")[2](controller, X0S)
+    count = 1 / (1 + np.exp(-(base.log_error - np.log(0.3))))
+    np.testing.assert_allclose(converged.total, count + 0.5 * base.final_dhat**2, rtol=1e-12)
+    assert 0.0 < np.min(count) and np.max(count) < 1.0  # every member where the sigmoid has a slope
+    # The floor: a member at the origin costs log(floor) (tol / 10 by default), finite.
+    near = fatjax.loss.log_error(jnp.zeros(3), jnp.asarray(1e-3), jnp.asarray(8.0))
+    assert near == pytest.approx(math.log(1e-3) + math.log(3) / 8)
+    # Failed members cost what not converging costs, by default, whatever the objective.
+    assert float(Cost(kind="running").failure_penalty) == 1e4
+    assert float(Cost(kind="terminal").failure_penalty) == pytest.approx(math.log(1e3))
+    assert float(Cost(kind="converged").failure_penalty) == 1.0
+    assert float(Cost(kind="converged", tol=0.02).floor) == pytest.approx(0.002)
+    with pytest.raises(ValueError, match="kind must be one of running, terminal, converged"):
+        Cost(kind="bogus")
+    with pytest.raises(ValueError, match="scale must be finite and > 0"):
+        Cost(kind="converged", scale=0.0)
+
+
+def test_wilson_interval():
+    # Against values computed by hand (Wilson 1927; e.g. Newcombe 1998, Table I).
+    assert tuning.wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert tuning.wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert tuning.wilson_interval(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
+    assert tuning.wilson_interval(38, 256) == pytest.approx((0.1100947, 0.1971752), abs=1e-6)
+    with pytest.raises(ValueError, match="successes must be in"):
+        tuning.wilson_interval(11, 10)
+
+
 def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
     system = fatjax.Unicycle()
     controller = fatjax.FATController(CountingBasis(fatjax.Polynomial(1)), fatjax.paper.unicycle_gain(), robust="sign")
-    objective = Objective(system, Cost(1.0, 0.01, 10.0), 1.5, n_points=5, max_steps=500)
+    objective = Objective(system, Cost(1.0, 0.01, 10.0), 1.5, n_points=5, options=fatjax.SolveOptions(max_steps=500))
     sampler = tuning.box_sampler([-2.0, -2.0, -1.0], [2.0, 2.0, 1.0], 4)
     optimizer = optax.adam(0.1)
     checkpoint = tmp_path / "best.json"
@@ -234,7 +291,13 @@ def test_baseline_gradient_matches_central_differences_and_tune_lowers_the_loss(
     # discrete solve differs from that of the exact flow by about the solver's error there
     # (up to 1e-4 relative, measured at this rtol, whatever the difference step), against
     # O(1) for a wrong gradient.
-    objective = Objective(system, Cost(1.0, 0.1, 2.0), 1.5, n_points=3, rtol=1e-12, atol=1e-12, max_steps=4000)
+    objective = Objective(
+        system,
+        Cost(1.0, 0.1, 2.0),
+        1.5,
+        n_points=3,
+        options=fatjax.SolveOptions(rtol=1e-12, atol=1e-12, max_steps=4000),
+    )
     start = tuning.tunable_values(controller, system, names)
     theta = tuning.unconstrain(start, controller)
 
@@ -327,12 +390,13 @@ def test_baseline_params_save_load_and_the_cli(tmp_path, capsys):
 
 def test_evaluate_counts_failures_as_not_converged():
     system = fatjax.Unicycle()
-    objective = Objective(system, Cost(), 1.0, n_points=3, max_steps=300)
+    objective = Objective(system, Cost(), 1.0, n_points=3, options=fatjax.SolveOptions(max_steps=300))
     controller = fatjax.FATController(fatjax.Polynomial(0), 3.0, robust="tanh")
     x0s = jnp.array([[0.0, 0.0, 0.0], [1e-3, 0.0, 0.0], [jnp.nan, 0.0, 0.0]])
     report = tuning.evaluate(objective, controller, x0s, tol=0.01)
     assert report["failed"] == 1 and report["members"] == 3
     assert report["converged_fraction"] == pytest.approx(2 / 3)
+    assert report["converged_fraction_ci95"] == pytest.approx(list(tuning.wilson_interval(2, 3)))
     assert report["final_errors"][2] == np.inf and report["final_errors"][0] == 0.0
     assert report["peak_input"]["max"] == pytest.approx(3e-3, rel=1e-6)
 
@@ -406,6 +470,20 @@ def test_cli_tune_json(tmp_path, capsys):
     values, meta = tuning.read_params(out)
     np.testing.assert_allclose(values["gamma"], info["params"]["gamma"])
     assert meta["system"] == "unicycle"
+    assert info["objective"] == "running"
+
+
+@pytest.mark.parametrize("objective", ["terminal", "converged"])
+def test_cli_tune_objectives(objective, tmp_path, capsys):
+    info = _cli_tune(tmp_path / "tuned.json", capsys, "--order", "1", "--objective", objective, "--tol", "0.5")
+    assert info["objective"] == objective and info["tol"] == 0.5
+    assert set(info["params"]) == {"a", "b", "gamma", "dhat0"}  # the final-error objectives' default
+    for name in ("start", "tuned", "tuned_sign"):
+        e = info["heldout"][name]
+        low, high = e["converged_fraction_ci95"]
+        assert 0 <= low <= e["converged_fraction"] <= high <= 1 and e["tol"] == 0.5
+    if objective == "converged":  # the loss is a smooth fraction not converged
+        assert all(0 <= loss <= 1 for loss in info["loss_history"])
 
 
 @pytest.mark.parametrize(

@@ -85,7 +85,7 @@ def test_accessible_only_with_brackets_of_the_expected_depth(system, full_depth)
 )
 def test_fat_closed_loop_matches_reference(build, G):
     setup = build(order=1, t1=1.0)
-    rollout = fatjax.simulate(*setup, n_points=11, rtol=1e-10, atol=1e-12)
+    rollout = fatjax.simulate(*setup, n_points=11, options=fatjax.SolveOptions(rtol=1e-10, atol=1e-12))
     assert fatjax.result_name(rollout.result) == "successful"
     m = setup.system.state_dim
     rhs = reference.fat_closed_loop(G, lambda t: np.ones(m), 1, m)

@@ -1,37 +1,109 @@
-"""The `fatjax` command. Each subcommand is a module here with `add_parser` and `run`."""
+"""The `fatjax` command. Each subcommand is a module here with `add_parser` and `run`; only
+the chosen one is imported, so `fatjax --help` answers without loading JAX."""
 
 from __future__ import annotations
 
 import importlib
+import signal
 import sys
+import warnings
 
-from ._common import ArgumentParser, UsageError
+from ._common import ArgumentParser, MachineError, UsageError, before_imports, check_machine_arguments, start_jax
 
-COMMANDS = ("paper", "simulate", "check", "compare", "montecarlo", "tune")
+# name -> one-line summary for `fatjax --help` (each module's parser has its own help).
+COMMANDS = {
+    "paper": "reproduce the paper's Figs. 2 and 4 and check its claims",
+    "simulate": "simulate one closed loop",
+    "check": "Lie-bracket accessibility rank of a plant at a state",
+    "compare": "FAT against the baselines on one batch of initial states",
+    "montecarlo": "a Monte-Carlo stability study over many initial conditions",
+    "tune": "tune a controller's gains by gradient descent on a closed-loop cost",
+    "worst-case": "search the default box for the initial state with the largest final error",
+}
+STUDIES = ("montecarlo", "compare")  # commands whose --out DIR keeps finished chunks and resumes
 
 
-def main(argv=None) -> int:
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C raises KeyboardInterrupt, so that both stop the same way
+    (what is finished stays on disk; `except Exception` does not swallow either)."""
+
+
+def _terminate(signum, frame):
+    raise Terminated()
+
+
+def _command(argv: list[str]) -> str | None:
+    """The subcommand named on the command line (the first word that is one)."""
+    return next((word for word in argv if word in COMMANDS), None)
+
+
+def _parser(command: str | None) -> tuple[ArgumentParser, object]:
     parser = ArgumentParser(
         prog="fatjax", description="Simulate, study and tune the FAT controller for nonholonomic robots."
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=ArgumentParser)
-    modules = {name: importlib.import_module(f".{name}", __name__) for name in COMMANDS}
-    for name, module in modules.items():
-        module.add_parser(subparsers)
-    try:
-        args = parser.parse_args(argv)
-        import jax
+    module = None
+    for name, summary in COMMANDS.items():
+        if name == command:
+            module = importlib.import_module(f".{name.replace('-', '_')}", __name__)  # worst-case: worst_case
+            module.add_parser(subparsers)
+        else:
+            subparsers.add_parser(name, help=summary, add_help=False)
+    return parser, module
 
-        # The CLI is an application, so it may choose float64 for the whole process.
-        jax.config.update("jax_enable_x64", True)
-        return modules[args.command].run(args) or 0
+
+def _what_was_kept(args) -> str:
+    out, checkpoint = getattr(args, "out", None), getattr(args, "checkpoint", None)
+    if args.command in STUDIES:
+        if out:
+            return f"finished chunks are in {out}: run the same command again to resume"
+        return "nothing was kept (with --out DIR a study keeps its finished chunks and resumes)"
+    if checkpoint:
+        again = "again" if getattr(args, "resume", False) else "with --resume"
+        return f"the best parameters so far are in {checkpoint}: run the same command {again} to go on from there"
+    return ""
+
+
+def main(argv=None) -> int:
+    """Run `fatjax ARGS`; returns the exit code. From the command line (`argv=None`) it owns
+    the process: one JAX CPU device per core and the persistent compilation cache. Called
+    with `argv` from Python, it leaves those as they are (it still turns on float64)."""
+    owns_process = argv is None
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if owns_process:
+        before_imports()
+        # A warning (e.g. a damaged chunk file computed again) is one line, like an error.
+        warnings.formatwarning = lambda message, category, *_, **__: f"fatjax: warning: {message}\n"
+    previous = None
+    args = None
+    try:
+        previous = signal.signal(signal.SIGTERM, _terminate)
+    except ValueError:  # not the main thread: no handler
+        pass
+    try:
+        parser, module = _parser(_command(argv))
+        args = parser.parse_args(argv)
+        try:
+            check_machine_arguments(args)
+        except UsageError as error:
+            raise UsageError(str(error), f"fatjax {args.command}") from None
+        start_jax(args, defaults=owns_process)
+        return module.run(args) or 0
     except (UsageError, ValueError, TypeError) as error:
         prog = getattr(error, "prog", "fatjax")
         print(f"{prog}: error: {error}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("fatjax: interrupted", file=sys.stderr)
-        return 130
+    except (MachineError, OSError) as error:  # the machine, not the input: disk full, no coordinator, ...
+        print(f"fatjax: error: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as stop:
+        terminated = isinstance(stop, Terminated)
+        kept = "" if args is None else _what_was_kept(args)
+        print(f"fatjax: {'terminated' if terminated else 'interrupted'}{'; ' + kept if kept else ''}", file=sys.stderr)
+        return 143 if terminated else 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
-import numpy as np
-
-from ..analysis import accessibility
-from ._common import SYSTEMS, UsageError, finite_float, positive_float, positive_int, print_json
+from ._common import (
+    SYSTEM_NAMES,
+    UsageError,
+    finite_float,
+    positive_float,
+    positive_int,
+    print_json,
+    system_setup,
+)
 
 
 def add_parser(subparsers):
     parser = subparsers.add_parser("check", help="Lie-bracket accessibility rank of a plant at a state")
-    parser.add_argument("system", choices=sorted(SYSTEMS), help="which plant")
+    parser.add_argument("system", choices=sorted(SYSTEM_NAMES), help="which plant")
     parser.add_argument(
         "--at", type=finite_float, nargs="+", metavar="V", help="the state (default: the equilibrium, 0)"
     )
@@ -27,7 +32,11 @@ def add_parser(subparsers):
 
 
 def run(args):
-    system = SYSTEMS[args.system]().system
+    import numpy as np
+
+    from ..analysis import accessibility
+
+    system = system_setup(args.system)().system
     m = system.state_dim
     at = np.zeros(m) if args.at is None else np.asarray(args.at, dtype=float)
     if at.shape != (m,):

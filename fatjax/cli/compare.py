@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import numpy as np
-
-from .. import samplers, zoo
-from ..compare import QUANTILES, compare
 from ._common import (
+    CONTROLLER_NAMES,
     UsageError,
+    add_machine_arguments,
     add_setup_arguments,
     nonnegative_int,
+    output_dir,
     positive_float,
     positive_int,
     print_json,
@@ -23,9 +22,9 @@ def add_parser(subparsers):
     parser.add_argument(
         "--controllers",
         nargs="+",
-        choices=zoo.CONTROLLER_NAMES,
+        choices=CONTROLLER_NAMES,
         metavar="NAME",
-        help=f"which of {', '.join(zoo.CONTROLLER_NAMES)} (default: all that apply to the plant)",
+        help=f"which of {', '.join(CONTROLLER_NAMES)} (default: all that apply to the plant)",
     )
     parser.add_argument(
         "--n",
@@ -48,18 +47,28 @@ def add_parser(subparsers):
         help="solve each chunk as one ODE with one step size (faster; see fatjax montecarlo)",
     )
     parser.add_argument(
-        "--out", metavar="DIR", help="keep each controller's study in DIR/NAME; resume the studies found there"
+        "--out",
+        type=output_dir,
+        metavar="DIR",
+        help="keep each controller's study in DIR/NAME; resume the studies found there",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    add_machine_arguments(parser)
 
 
-def initial_states(system, n: int, seed: int) -> np.ndarray:
-    """`n` states uniform on the plant's default box."""
+def initial_states(system, n: int, seed: int):
+    """`n` states uniform on the plant's default box (a numpy array)."""
+    import numpy as np
+
+    from .. import samplers
+
     low, high = samplers.default_box(system)
     return np.random.default_rng(seed).uniform(low, high, size=(n, system.state_dim))
 
 
 def _applicable(setup, names):
+    from .. import zoo
+
     controllers = {}
     for name in names or zoo.CONTROLLER_NAMES:
         try:
@@ -71,6 +80,8 @@ def _applicable(setup, names):
 
 
 def run(args):
+    from ..compare import QUANTILES, compare
+
     setup = setup_from_args(args)
     controllers = _applicable(setup, args.controllers)
     x0s = initial_states(setup.system, args.n, args.seed)

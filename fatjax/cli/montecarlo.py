@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from ._common import (
     UsageError,
+    add_machine_arguments,
     add_setup_arguments,
     nonnegative_float,
     nonnegative_int,
+    output_dir,
+    output_file,
     positive_float,
     positive_int,
     print_json,
@@ -95,17 +96,21 @@ def add_parser(subparsers):
         help="rolling-ball: scale the radius by a factor uniform in [1-S, 1+S]",
     )
     parser.add_argument(
-        "--cpu-devices",
-        type=positive_int,
-        metavar="K",
-        help="split the host CPU into K devices (before JAX starts; e.g. one per core)",
+        "--out",
+        type=output_dir,
+        metavar="DIR",
+        help="write each finished chunk to DIR (made if missing); resume a study found there",
     )
-    parser.add_argument("--out", metavar="DIR", help="write each finished chunk to DIR; resume a study found there")
-    parser.add_argument("--plot", metavar="FILE", help="write an overview figure (PNG, PDF, ...)")
+    parser.add_argument(
+        "--plot", type=output_file(plot=True), metavar="FILE", help="write an overview figure (PNG, PDF, ...)"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object (and no progress bar)")
+    add_machine_arguments(parser)
 
 
 def _sampler(args, setup):
+    import numpy as np
+
     from ..samplers import Box, Gaussian, Grid, default_box
 
     m = setup.system.state_dim
@@ -168,11 +173,6 @@ def _table(info: dict) -> str:
 
 
 def run(args):
-    if args.cpu_devices is not None:
-        import jax
-
-        # Must happen before JAX creates its CPU backend, i.e. before any array exists.
-        jax.config.update("jax_num_cpu_devices", args.cpu_devices)
     setup = setup_from_args(args)
     sampler = _sampler(args, setup)
     perturbations = _perturbations(args)
@@ -180,7 +180,8 @@ def run(args):
     import diffrax
     import jax
 
-    from ..montecarlo import montecarlo
+    from .._options import SolveOptions
+    from ..montecarlo import MONTECARLO_OPTIONS, montecarlo
 
     result = montecarlo(
         setup.system,
@@ -194,11 +195,10 @@ def run(args):
         n_points=args.n_points,
         perturbations=perturbations,
         out=args.out,
-        max_steps=args.max_steps,
-        retry_solver=diffrax.Kvaerno5() if args.retry else None,
-        retry_max_steps=10 * args.max_steps if args.retry else None,
+        options=MONTECARLO_OPTIONS.replace(max_steps=args.max_steps),
+        retry=SolveOptions(diffrax.Kvaerno5(), max_steps=10 * args.max_steps) if args.retry else None,
         lockstep=args.lockstep,
-        quiet=args.json,
+        progress=not args.json,
     )
     info = {
         "system": args.system,

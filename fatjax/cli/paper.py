@@ -4,32 +4,29 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
-
-from .. import paper
-from ..simulate import simulate
-from ._common import nonnegative_int, positive_float, print_json
-from .simulate import summary
+from ._common import DEFAULT_ORDER, DEFAULT_RADIUS, DEFAULT_T1, nonnegative_int, output_dir, positive_float, print_json
 
 TOLERANCE = 1e-2  # |x_j(t1)| below this counts as "converged"
 
 
 def add_parser(subparsers):
     parser = subparsers.add_parser("paper", help="reproduce the paper's Figs. 2 and 4 and check its claims")
-    parser.add_argument("--out", default="fatjax-paper", help="folder for the figures (default %(default)s)")
     parser.add_argument(
-        "--order", type=nonnegative_int, default=paper.DEFAULT_ORDER, help="polynomial order N (default %(default)s)"
+        "--out", type=output_dir, default="fatjax-paper", help="folder for the figures (default %(default)s)"
     )
     parser.add_argument(
-        "--t1", type=positive_float, default=paper.DEFAULT_T1, help="final time in s (default %(default)s)"
+        "--order", type=nonnegative_int, default=DEFAULT_ORDER, help="polynomial order N (default %(default)s)"
     )
+    parser.add_argument("--t1", type=positive_float, default=DEFAULT_T1, help="final time in s (default %(default)s)")
     parser.add_argument(
-        "--radius", type=positive_float, default=paper.DEFAULT_RADIUS, help="ball radius R (default %(default)s)"
+        "--radius", type=positive_float, default=DEFAULT_RADIUS, help="ball radius R (default %(default)s)"
     )
     parser.add_argument("--json", action="store_true", help="print the claims as one JSON object")
 
 
 def _claims(info: dict) -> dict:
+    import numpy as np
+
     final = np.abs(np.asarray(info["final_state"], dtype=float))
     return {name: bool(value < TOLERANCE) for name, value in zip(info["state_names"], final)}
 
@@ -54,8 +51,11 @@ def _table(info: dict, figure: str) -> str:
 
 def run(args):
     import matplotlib.pyplot as plt
+    import numpy as np
 
-    from .. import plot
+    from .. import paper, plot
+    from ..simulate import simulate
+    from .simulate import summary
 
     os.makedirs(args.out, exist_ok=True)
     cases = [

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import numpy as np
-
-from ..simulate import result_name, simulate
-from ._common import add_setup_arguments, positive_float, print_json, setup_from_args
+from ._common import add_setup_arguments, output_file, positive_float, print_json, setup_from_args
 
 
 def add_parser(subparsers):
@@ -14,11 +11,17 @@ def add_parser(subparsers):
     parser.add_argument("--rtol", type=positive_float, default=1e-6, help="relative tolerance (default %(default)s)")
     parser.add_argument("--atol", type=positive_float, default=1e-8, help="absolute tolerance (default %(default)s)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--plot", metavar="FILE", help="write an overview figure (PNG, PDF, ...)")
+    parser.add_argument(
+        "--plot", type=output_file(plot=True), metavar="FILE", help="write an overview figure (PNG, PDF, ...)"
+    )
 
 
 def summary(name: str, setup, rollout) -> dict:
     """The facts of one rollout that the CLI reports."""
+    import numpy as np
+
+    from .._results import result_name
+
     final = np.asarray(rollout.final_state)
     us = np.asarray(rollout.us)
     return {
@@ -34,8 +37,11 @@ def summary(name: str, setup, rollout) -> dict:
 
 
 def run(args):
+    from .._options import SolveOptions
+    from ..simulate import simulate
+
     setup = setup_from_args(args)
-    rollout = simulate(*setup, rtol=args.rtol, atol=args.atol)
+    rollout = simulate(*setup, options=SolveOptions(rtol=args.rtol, atol=args.atol))
     info = summary(args.system, setup, rollout) | {"order": args.order, "basis": args.basis, "delta": args.delta}
     if args.plot:
         from .. import plot

@@ -15,6 +15,19 @@ Defaults, and why:
   `samson`: all of their (scalar) parameters.
 - The cost: `Q = I`, `R = 0.01 I`, `Q_f = 10 I`: a small input weight so that faster
   convergence is not bought with unbounded inputs.
+- `--objective running`: that quadratic cost. It rewards getting close fast, not ending
+  exact: at `--t1 10 --tol 0.01` tuning it lowers the cost while the held-out fraction
+  within `1e-2` falls. `terminal` (the log of the final error, each decade alike) and
+  `converged` (a smooth count of the members within `--tol`, `--scale 1`: a sigmoid in
+  the log error one factor `e` wide, fixed rather than annealed so that members far from
+  `--tol` keep a gradient) aim at what a study measures. The held-out report gives the
+  fraction within `--tol` at `--t1` with its 95 % Wilson interval whatever the objective.
+- With `terminal` or `converged`, FAT on the unicycle also tunes `dhat0`, the initial
+  estimates `dhat(0)` (the paper's are 0). With `dhat(0) = 0` the heading loop is closed
+  on itself, `theta(t) = theta0 f(t)` for every start, and starts heading along `x` can
+  never move sideways: no gain removes that band (notebook 06). A tuned `dhat(0)` gives the
+  heading one start-independent turn that does, and it is what takes the held-out
+  fraction within `1e-2` at `t1 = 10` to 100 % (README, "Gain tuning").
 - Initial states uniform in the Monte-Carlo studies' default box
   (`fatjax.samplers.default_box`): unicycle `x, y` in `[-5, 5]` m, `theta` in
   `[-pi, pi]`; ball `u_b, v_b` in `[-1, 1]` m, angles in `[-pi, pi]`.
@@ -29,12 +42,13 @@ import numpy as np
 
 from .. import tune as tuning
 from ..controller import FATController
-from ..loss import Cost, Objective
+from ..loss import OBJECTIVE_OPTIONS, OBJECTIVES, Cost, Objective
 from ..samplers import default_box
 from ._common import (
     UsageError,
     add_setup_arguments,
     nonnegative_float,
+    output_file,
     positive_float,
     positive_int,
     print_json,
@@ -44,14 +58,20 @@ from ._common import (
 DEFAULT_T1 = 5.0
 # What of the paper's exponential gains to tune; the other setups have a constant K.
 PAPER_GAINS = {"unicycle": "a,b", "rolling-ball": "b,rate"}
+# FAT with an objective that measures the final error: also the initial estimates dhat(0),
+# where that is what lets the objective be met (unicycle: see the module docstring).
+FINAL_ERROR_EXTRA = {"unicycle": ",dhat0"}
 
 
-def default_names(system: str, controller_name: str, controller) -> str:
+def default_names(system: str, controller_name: str, controller, objective: str = "running") -> str:
     """The parameters `fatjax tune` tunes when `--tune` is not given (see the module docstring)."""
     if controller_name not in ("fat", "plain"):
         return ",".join(tuning.tunable(controller))
     gains = PAPER_GAINS.get(system, "k")
-    return gains + ",gamma" if controller_name == "fat" else gains
+    if controller_name == "plain":
+        return gains
+    extra = FINAL_ERROR_EXTRA.get(system, "") if objective != "running" else ""
+    return gains + ",gamma" + extra
 
 
 def add_parser(subparsers):
@@ -63,8 +83,8 @@ def add_parser(subparsers):
         metavar="NAMES",
         help="comma-separated parameters to tune, of "
         + "; ".join(f"{cls}: {','.join(names)}" for cls, names in tuning.TUNABLE.items())
-        + ". Default: fat a,b,gamma (unicycle), b,rate,gamma (rolling-ball), k,gamma (others); "
-        "plain the same without gamma; polar, samson all of theirs",
+        + ". Default: fat a,b,gamma (unicycle; a,b,gamma,dhat0 with --objective terminal or converged), "
+        "b,rate,gamma (rolling-ball), k,gamma (others); plain the same without gamma; polar, samson all of theirs",
     )
     parser.add_argument("--steps", type=positive_int, default=100, help="optimiser steps (default %(default)s)")
     parser.add_argument("--batch", type=positive_int, default=32, help="initial states per step (default %(default)s)")
@@ -110,11 +130,34 @@ def add_parser(subparsers):
     parser.add_argument(
         "--tol", type=positive_float, default=0.05, help="converged: max_j |x_j(t1)| < TOL (default %(default)s)"
     )
-    parser.add_argument("--out", metavar="FILE", help="write the tuned parameters here (JSON; load with --params FILE)")
-    parser.add_argument("--checkpoint", metavar="FILE", help="keep the best parameters so far here (JSON)")
+    parser.add_argument(
+        "--objective",
+        choices=OBJECTIVES,
+        default="running",
+        help="what to minimise: running (the quadratic cost, default), terminal (log of the final error), "
+        "converged (a smooth count of the members not within --tol)",
+    )
+    parser.add_argument(
+        "--scale",
+        type=positive_float,
+        default=1.0,
+        help="converged objective: sigmoid width in log(error) (default %(default)s: a factor e)",
+    )
+    parser.add_argument(
+        "--out",
+        type=output_file(),
+        metavar="FILE",
+        help="write the tuned parameters here (JSON; load with --params FILE)",
+    )
+    parser.add_argument(
+        "--checkpoint", type=output_file(), metavar="FILE", help="keep the best parameters so far here (JSON)"
+    )
     parser.add_argument("--resume", action="store_true", help="start from --checkpoint's values")
     parser.add_argument(
-        "--plot", metavar="FILE", help="write the loss curve and the held-out final errors (PNG, PDF, ...)"
+        "--plot",
+        type=output_file(plot=True),
+        metavar="FILE",
+        help="write the loss curve and the held-out final errors (PNG, PDF, ...)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -124,9 +167,17 @@ def run(args):
     if args.resume and not args.checkpoint:
         raise UsageError("--resume needs --checkpoint FILE")
     setup = setup_from_args(args)
-    names = args.tune or default_names(args.system, args.controller, setup.controller)
-    cost = Cost(args.state_weight, args.input_weight, args.terminal_weight, peak_weight=args.peak_weight)
-    objective = Objective(setup.system, cost, args.t1, max_steps=args.max_steps)
+    names = args.tune or default_names(args.system, args.controller, setup.controller, args.objective)
+    cost = Cost(
+        args.state_weight,
+        args.input_weight,
+        args.terminal_weight,
+        peak_weight=args.peak_weight,
+        kind=args.objective,
+        tol=args.tol,
+        scale=args.scale,
+    )
+    objective = Objective(setup.system, cost, args.t1, options=OBJECTIVE_OPTIONS.replace(max_steps=args.max_steps))
     low, high = default_box(setup.system)
     sampler = tuning.box_sampler(low, high, args.batch, args.bias)
     # Held-out states come from their own key, never one that a training batch uses.
@@ -160,6 +211,8 @@ def run(args):
         "system": args.system,
         "controller": args.controller,
         "t1": args.t1,
+        "objective": args.objective,
+        "tol": args.tol,
         "tuned": list(result.values),
         "steps": result.steps,
         "best_step": result.best_step,
@@ -215,19 +268,22 @@ def _report(info) -> str:
         f"{info['system']}, {info['controller']}: tuned {', '.join(info['tuned'])} "
         f"over {info['steps']} steps in {info['tune_seconds']:.1f} s "
         f"(best at step {info['best_step']}{', stopped early' if info['stopped_early'] else ''})",
-        f"  training loss: {info['initial_loss']:.4g} -> {info['final_loss']:.4g}",
+        f"  training loss ({info['objective']}): {info['initial_loss']:.4g} -> {info['final_loss']:.4g}",
     ]
     for name, value in info["params"].items():
         lines.append(f"  {name:>6} = {np.array2string(np.asarray(value), precision=4, max_line_width=120)}")
     lines.append(f"  held-out ({info['heldout']['start']['members']} initial states, t1 = {info['t1']:g} s):")
+    tol = info["heldout"]["start"]["tol"]
     lines.append(
-        f"    {'':<11} {'loss':>10} {'converged':>10} {'failed':>7} {'err q50':>10} {'err q90':>10} {'peak |u|':>10}"
+        f"    {'':<11} {'loss':>10} {f'< {tol:g}':>10} {'95 % CI':>15} {'failed':>7} "
+        f"{'err q50':>10} {'err q90':>10} {'peak |u|':>10}"
     )
     for name, e in info["heldout"].items():
         q = e["final_error_quantiles"]
         peak = e["peak_input"]["max"] if e["peak_input"] else float("nan")
+        low, high = e["converged_fraction_ci95"]
         lines.append(
-            f"    {name:<11} {e['loss']:>10.4g} {e['converged_fraction']:>10.3f} "
+            f"    {name:<11} {e['loss']:>10.4g} {e['converged_fraction']:>10.3f} {f'[{low:.3f}, {high:.3f}]':>15} "
             f"{e['failed']:>7d} {q['0.5']:>10.3g} {q['0.9']:>10.3g} {peak:>10.3g}"
         )
     return "\n".join(lines)

@@ -1,0 +1,250 @@
+"""Whole-process times: what a user waits for, from typing the command to its answer.
+
+    python benchmarks/whole_process.py [--quick | --smoke] [--out DIR]
+
+Each row is one fresh interpreter, timed by wall clock from here (imports, JAX start-up or
+numba's JIT, compile, the run, printing), one after another on the same machine:
+
+- (a) `fatjax montecarlo unicycle --n 20000 --json`, twice: the second run finds the OS's
+  file caches warm, but compiles again (fatjax keeps compiled programs in memory only; no
+  persistent XLA cache). One device, the CLI's default; and once more with
+  `--cpu-devices K` (K = the cores), which uses every core as numba does.
+- (b) benchmarks/numba_baseline.py on the same 20,000 members (drawn with JAX through
+  montecarlo's own `_draw`, imports included), twice: once with an empty numba cache
+  (`NUMBA_CACHE_DIR` a fresh folder: numba compiles), once with that cache filled
+  (`cache=True`: it loads the compiled code instead).
+- (c) `fatjax montecarlo unicycle --n 4000 --json` against a plain
+  `jax.vmap(diffrax.diffeqsolve)` script of the same loop on the same 4,000 members:
+  benchmarks/baselines.py's `_plain_diffrax` (diffrax's Tsit5, PID, the 101-point save grid,
+  one call over all members on one device), run by this file as a child
+  (`--child-plain N`).
+
+The statistics each child reports (converged fraction, final-error quantiles) are checked
+against fatjax's for the same members. `--quick`: 4,000 and 1,000 members; `--smoke`: 64 and 32.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+
+def _fatjax_command() -> list[str]:
+    """The `fatjax` console script of this interpreter's environment, else `python -m fatjax`."""
+    script = os.path.join(os.path.dirname(sys.executable), "fatjax")
+    if os.path.exists(script):
+        return [script]
+    found = shutil.which("fatjax")
+    return [found] if found else [sys.executable, "-m", "fatjax"]
+
+
+def _timed_process(label: str, command: list[str], env: dict | None = None, timeout: float = 1800) -> dict:
+    """Run `command` in a fresh process; its wall time and the JSON object it prints last."""
+    environment = dict(os.environ, **(env or {}))
+    print(f"[whole_process] {label}: {' '.join(command)}", file=sys.stderr, flush=True)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    start = time.perf_counter()
+    done = subprocess.run(command, capture_output=True, text=True, env=environment, timeout=timeout, cwd=HERE)
+    wall = time.perf_counter() - start
+    shown = ["python" if c == sys.executable else os.path.basename(c) if os.path.isabs(c) else c for c in command]
+    row = {"command": " ".join(shown), "wall_s": wall, "load_average_before": load}
+    if done.returncode != 0:
+        lines = done.stderr.strip().splitlines()
+        row["error"] = lines[-1] if lines else f"exit {done.returncode}"
+        return row
+    text = done.stdout.strip()
+    try:
+        row["child"] = json.loads(text)  # the fatjax CLI prints one indented object
+    except json.JSONDecodeError:
+        row["child"] = json.loads(text.splitlines()[-1])
+    print(f"[whole_process] {label}: {wall:.1f} s", file=sys.stderr, flush=True)
+    return row
+
+
+def _fatjax_row(label, n, *extra) -> dict:
+    row = _timed_process(label, [*_fatjax_command(), "montecarlo", "unicycle", "--n", str(n), "--json", *extra])
+    child = row.get("child")
+    if child:
+        row["members"] = n
+        row["in_study_s"] = child.get("seconds", float("nan"))  # the montecarlo call: compile + run
+        row["compile_s"] = child.get("compile_seconds", float("nan"))
+        row["outside_study_s"] = row["wall_s"] - row["in_study_s"]  # imports, JAX start-up, printing
+        row["traj_per_s_whole"] = n / row["wall_s"]
+    return row
+
+
+def _numba_row(label, n, cache_dir) -> dict:
+    script = os.path.join(HERE, "numba_baseline.py")
+    row = _timed_process(label, [sys.executable, script, "--n", str(n), "--json"], env={"NUMBA_CACHE_DIR": cache_dir})
+    child = row.get("child")
+    if child:
+        row["members"] = n
+        row["compile_s"] = child["seconds"]["compile_or_cache_load"]
+        row["in_study_s"] = child["seconds"]["compile_or_cache_load"] + child["seconds"]["run"]
+        row["outside_study_s"] = row["wall_s"] - row["in_study_s"]
+        row["traj_per_s_whole"] = n / row["wall_s"]
+    return row
+
+
+def _plain_row(label, n) -> dict:
+    row = _timed_process(label, [sys.executable, os.path.abspath(__file__), "--child-plain", str(n)])
+    child = row.get("child")
+    if child:
+        row["members"] = n
+        row["compile_s"] = child["seconds"]["compile"]
+        row["in_study_s"] = child["seconds"]["draw_x0"] + child["seconds"]["compile"] + child["seconds"]["run"]
+        row["outside_study_s"] = row["wall_s"] - row["in_study_s"]
+        row["traj_per_s_whole"] = n / row["wall_s"]
+    return row
+
+
+def child_plain(n: int, seed: int = 0) -> dict:
+    """The plain-diffrax script: benchmarks/baselines.py's `_plain_diffrax` of the unicycle
+    loop, one call over all `n` members (its compile timed apart: lowered and compiled first)."""
+    start = time.perf_counter()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import _common
+    import baselines  # sets one CPU device per core; the plain call runs on the first
+    import jax.numpy as jnp
+    import numpy as np
+
+    imported = time.perf_counter()
+    x0s = _common.draw_unicycle_x0s(n, seed)
+    drawn = time.perf_counter()
+    jax_field, _ = baselines._unicycle_fields()
+    plain = baselines._plain_diffrax(jax_field, 3)
+    x0s = jnp.asarray(x0s)
+    compiled, compile_s = _common.timed(lambda: plain.lower(x0s).compile())  # what the first call would compile
+    (final, steps), run = _common.timed(lambda: compiled(x0s))
+    final, steps = np.asarray(final), np.asarray(steps)
+    successful = np.all(np.isfinite(final), axis=1) & (steps < 20_000)
+    return {
+        **_common.unicycle_statistics(final, successful, steps),
+        "seconds": {
+            "import": imported - start,
+            "draw_x0": drawn - imported,
+            "compile": compile_s,
+            "run": run,
+            "in_process_total": time.perf_counter() - start,
+        },
+    }
+
+
+def _agreement(mine: dict, theirs: dict) -> dict:
+    """One child's statistics against fatjax's on the same members."""
+    rel = 0.0
+    for state, qs in theirs["final_abs_quantiles"].items():
+        for q, value in qs.items():
+            rel = max(rel, abs(mine["final_abs_quantiles"][state][q] - value) / max(abs(value), 1e-6))
+    n = theirs["n"]
+    converged_diff = abs(mine["n_converged"] - theirs["n_converged"])
+    return {
+        "converged_fraction": {"fatjax": theirs["converged_fraction"], "other": mine["converged_fraction"]},
+        "n_converged_diff": converged_diff,
+        "failed": {"fatjax": theirs["n_failed"], "other": mine["n_failed"]},
+        "final_abs_quantiles_max_rel_diff": rel,
+        # The same members: only the solvers' rounding separates them.
+        "agree": bool(converged_diff <= max(1, n // 1000) and rel <= 1e-3 and mine["n_failed"] == theirs["n_failed"]),
+    }
+
+
+def run(quick: bool = False, smoke: bool = False) -> dict:
+    import _common
+
+    big, small = (64, 32) if smoke else (4000, 1000) if quick else (20_000, 4000)
+    cores = os.cpu_count() or 1
+    rows = {}
+    rows["fatjax CLI, run 1"] = _fatjax_row("fatjax run 1", big)
+    rows["fatjax CLI, run 2 (warm file caches)"] = _fatjax_row("fatjax run 2", big)
+    if cores > 1:
+        rows[f"fatjax CLI --cpu-devices {cores}"] = _fatjax_row(
+            f"fatjax --cpu-devices {cores}", big, "--cpu-devices", str(cores)
+        )
+    if _common.have("numba"):
+        with tempfile.TemporaryDirectory(prefix="numba-cache-") as cache:
+            rows["numba script, empty cache (compiles)"] = _numba_row("numba cold", big, cache)
+            rows["numba script, cache filled (cache=True)"] = _numba_row("numba warm", big, cache)
+    else:
+        rows["numba script"] = _common.skipped("numba")
+    rows[f"fatjax CLI, n = {small}"] = _fatjax_row(f"fatjax n={small}", small)
+    rows[f"plain vmap(diffeqsolve) script, n = {small}"] = _plain_row(f"plain n={small}", small)
+
+    out = {"members": big, "members_small": small, "machine": _common.machine(), "rows": rows}
+    fat1, fat2 = rows["fatjax CLI, run 1"], rows["fatjax CLI, run 2 (warm file caches)"]
+    warm = rows.get("numba script, cache filled (cache=True)", {})
+    cold = rows.get("numba script, empty cache (compiles)", {})
+    ratios = {}
+    if "child" in fat2 and "child" in warm:
+        ratios["wall of fatjax run 2 / numba, cache filled"] = fat2["wall_s"] / warm["wall_s"]
+        ratios["wall of fatjax run 2 / numba, empty cache"] = fat2["wall_s"] / cold["wall_s"]
+        key = f"fatjax CLI --cpu-devices {cores}"
+        if "child" in rows.get(key, {}):
+            ratios[f"wall of fatjax --cpu-devices {cores} / numba, cache filled"] = rows[key]["wall_s"] / warm["wall_s"]
+        out["numba_vs_fatjax"] = _agreement(warm["child"], fat2["child"])
+    small_fat, plain = rows[f"fatjax CLI, n = {small}"], rows[f"plain vmap(diffeqsolve) script, n = {small}"]
+    if "child" in small_fat and "child" in plain:
+        ratios[f"wall of plain diffrax script / fatjax, n = {small}"] = plain["wall_s"] / small_fat["wall_s"]
+        out["plain_vs_fatjax"] = _agreement(plain["child"], small_fat["child"])
+    if "child" in fat1 and "child" in fat2:
+        out["fatjax_run_1_vs_2_same_statistics"] = (
+            fat1["child"]["final_abs_quantiles"] == fat2["child"]["final_abs_quantiles"]
+            and fat1["child"]["n_converged"] == fat2["child"]["n_converged"]
+        )
+    out["ratios"] = ratios
+    return out
+
+
+def print_table(results: dict) -> None:
+    m = results["machine"]
+    print(
+        f"whole process, wall clock, fresh interpreters one after another ({m['cores']} cores, load average "
+        f"{m.get('load_average', float('nan')):.1f} at the start)"
+    )
+    print(
+        f"  {'what':<46} {'members':>7} {'wall s':>7} {'in study s':>10} {'compile s':>9} {'traj/s whole':>12} "
+        f"{'load':>5}"
+    )
+    for label, row in results["rows"].items():
+        if "skipped" in row or "error" in row:
+            print(f"  {label:<46} {row.get('skipped') or row.get('error')}")
+            continue
+        print(
+            f"  {label:<46} {row['members']:>7} {row['wall_s']:>7.1f} {row['in_study_s']:>10.1f} "
+            f"{row['compile_s']:>9.2f} {row['traj_per_s_whole']:>12.0f} {row['load_average_before'] or 0:>5.1f}"
+        )
+    for label, ratio in results["ratios"].items():
+        print(f"  {label}: {ratio:.2f} (above 1: the second is faster)")
+    for name in ("numba_vs_fatjax", "plain_vs_fatjax"):
+        if name in results:
+            check = results[name]
+            fractions = check["converged_fraction"]
+            print(
+                f"  statistics, {name.replace('_', ' ')}: converged {fractions['other']:.4f} against "
+                f"{fractions['fatjax']:.4f} ({check['n_converged_diff']} members apart), final-error quantiles "
+                f"within {check['final_abs_quantiles_max_rel_diff']:.1e} relative: "
+                f"{'agree' if check['agree'] else 'DISAGREE'}"
+            )
+
+
+def main():
+    if len(sys.argv) == 3 and sys.argv[1] == "--child-plain":
+        json.dump(child_plain(int(sys.argv[2])), sys.stdout)
+        sys.stdout.write("\n")
+        return
+    import _common
+
+    _common.script_main(__doc__, run, print_table, "whole_process.json")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,433 @@
+"""The engine under every chunked study (`montecarlo`, `compare`, sequential studies).
+
+A study is a *member function* `members(problem, key, indices) -> records`: from the
+study's key and the members' global indices, a dict of per-member arrays (leading axis
+the members), already reduced on device to what the study keeps. Member `i` draws
+everything random from `fold_in(key, i)`, so what it computes depends on `i` alone.
+Every statistic is computed on host from the per-member records, so that any prefix
+of members (a sequential study) or any subset has its exact statistics. The engine
+owns everything else, once:
+
+- fixed-shape chunks (the last padded with copies of its own first member, masked out),
+  one compiled program per study whatever `n`, kept for a second study of the same shape;
+- a `Mesh` of the local devices (`shard_map`: each device runs its own share), and with
+  `jax.distributed`, chunk `k` on process `k % process_count`;
+- the study folder (`Store`): `config.json` and one `.npz` per finished chunk, written
+  atomically; resume; a chunk from another configuration refused; a damaged chunk
+  reported and computed again (chunks are derived data);
+- the dispatch pipeline (the next chunk launched before the last is fetched), the
+  progress bar, and a stopping rule checked at fixed looks (sequential studies).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import hashlib
+import json
+import os
+import sys
+import time
+import warnings
+import zipfile
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+__all__ = ["Engine", "Records", "StudyFolderWarning", "fingerprint"]
+
+_AXIS = "batch"
+# Lanes per device come in multiples of this. With whole SIMD vectors, no member lands in
+# a vector loop's scalar remainder, whose rounding can differ in the last bit: then each
+# member's numbers are bitwise the same whatever the chunk size or device count (checked
+# by the tests on CPU), not merely close.
+LANE_MULTIPLE = 8
+
+
+class StudyFolderWarning(UserWarning):
+    """A file in a study folder could not be used and is being computed again."""
+
+
+def fingerprint(tree) -> str:
+    """A stable hash of a pytree's structure and values (arrays by their bytes, functions
+    by name), so that a configuration is compared as data, never by object identity."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    digest = hashlib.sha256(str(treedef).encode())
+    for leaf in leaves:
+        if isinstance(leaf, jax.Array) and jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            leaf = jax.random.key_data(leaf)
+        if isinstance(leaf, (jax.Array, np.ndarray, np.generic, float, int, bool)):
+            array = np.asarray(leaf)
+            digest.update(f"{array.dtype}{array.shape}".encode())
+            digest.update(np.ascontiguousarray(array).tobytes())
+        elif callable(leaf):
+            digest.update(f"{getattr(leaf, '__module__', '')}.{getattr(leaf, '__qualname__', repr(leaf))}".encode())
+        else:
+            digest.update(repr(leaf).encode())
+    return digest.hexdigest()
+
+
+def chunk_length(size: int, devices: int, lanes: int = LANE_MULTIPLE) -> int:
+    """`size` rounded up to whole multiples of `lanes` on each of `devices`."""
+    per_device = -(-size // devices)
+    return devices * -(-per_device // lanes) * lanes
+
+
+def _write_atomically(path: str, writer) -> None:
+    temporary = f"{path}.{os.getpid()}.tmp"
+    try:
+        with open(temporary, "wb") as file:
+            writer(file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        # Interrupted (Ctrl-C, SIGTERM) or failed (a full disk): leave no half file.
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+        raise
+
+
+class Store:
+    """A study's folder: `config.json` and one `.npz` file per finished chunk, each written
+    to a temporary name and renamed, so that a killed run leaves only whole files."""
+
+    def __init__(self, folder: str, config: dict, config_hash: str, *, label: str = "out"):
+        self.folder, self.config_hash = folder, config_hash
+        if os.path.exists(folder) and not os.path.isdir(folder):
+            raise ValueError(f"{label}={folder!r} is a file, not a folder: name a folder for the study")
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as error:
+            raise ValueError(f"{label}={folder!r} cannot be created: {error.strerror or error}") from None
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise ValueError(f"{label}={folder!r} is not writable")
+        path = os.path.join(folder, "config.json")
+        if os.path.exists(path):
+            try:
+                with open(path, "rb") as file:
+                    stored = json.loads(file.read().decode())
+                stored_hash = stored["config_hash"]
+            except (OSError, ValueError, KeyError, TypeError) as error:
+                raise ValueError(
+                    f"{path} is damaged ({type(error).__name__}): if you know the study's settings, delete "
+                    "config.json and run them again to resume (chunk files of other settings are refused), "
+                    f"or use a new folder; the chunk files in {folder!r} are kept"
+                ) from None
+            if stored_hash != config_hash:
+                raise ValueError(
+                    f"{label}={folder!r} holds a study with a different configuration "
+                    f"(hash {str(stored_hash)[:12]}, this one {config_hash[:12]}); "
+                    "use a new folder to start a new study, or the same settings to resume that one"
+                )
+        else:
+            document = json.dumps({"config_hash": config_hash, "config": config}, indent=2).encode()
+            _write_atomically(path, lambda file: file.write(document))
+
+    def save(self, stage: str, first: int, arrays: dict) -> None:
+        path = os.path.join(self.folder, f"{stage}-{first:010d}.npz")
+        _write_atomically(path, lambda file: np.savez(file, config_hash=np.asarray(self.config_hash), **arrays))
+
+    def load(self, stage: str, expected: dict[str, tuple[tuple, np.dtype]], n: int) -> list[dict]:
+        """The chunks of `stage` that are whole and belong to this study. `expected` gives
+        each array's per-member shape and dtype; a file that cannot be read or does not
+        fit is reported (`StudyFolderWarning`) and left to be computed again."""
+        chunks = []
+        for path in sorted(glob.glob(os.path.join(self.folder, f"{stage}-*.npz"))):
+            try:
+                with np.load(path, allow_pickle=False) as data:
+                    stored_hash = str(data["config_hash"])
+                    if stored_hash == self.config_hash:
+                        chunk = {name: data[name] for name in data.files if name != "config_hash"}
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
+                # ValueError: numpy refusing an object array (pickle) or a bad header.
+                warnings.warn(f"{path} is unreadable ({_reason(error)}); computing it again", StudyFolderWarning)
+                continue
+            if stored_hash != self.config_hash:
+                raise ValueError(
+                    f"{path} belongs to a different study (configuration hash mismatch): "
+                    "move it out of the folder, or use a new folder"
+                )
+            problem = _misfit(chunk, expected, n)
+            if problem:
+                warnings.warn(f"{path} is damaged ({problem}); computing it again", StudyFolderWarning)
+                continue
+            chunks.append(chunk)
+        return chunks
+
+
+def _reason(error: BaseException) -> str:
+    text = str(error).splitlines()[0] if str(error) else ""
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
+
+
+def _misfit(chunk: dict, expected: dict, n: int) -> str:
+    """What is wrong with a loaded chunk ('' if nothing)."""
+    indices = chunk.get("indices")
+    if indices is None or indices.ndim != 1 or not np.issubdtype(indices.dtype, np.integer):
+        return "no member indices"
+    if indices.size and (indices.min() < 0 or indices.max() >= n):
+        return "member indices outside the study"
+    for name, (shape, dtype) in expected.items():
+        array = chunk.get(name)
+        if array is None:
+            return f"no {name!r}"
+        if array.shape != (indices.size, *shape) or array.dtype != dtype:
+            return f"{name!r} has shape {array.shape} {array.dtype}, expected {(indices.size, *shape)} {dtype}"
+    return ""
+
+
+@dataclasses.dataclass
+class Records:
+    """A study's per-member arrays (row `i` is member `i`) and which members are done."""
+
+    members: dict[str, np.ndarray]
+    done: np.ndarray
+
+    def put(self, chunk: dict) -> None:
+        indices = chunk["indices"]
+        for name, values in self.members.items():
+            values[indices] = chunk[name]
+        self.done[indices] = True
+
+    def copy(self) -> Records:
+        return Records(members={name: value.copy() for name, value in self.members.items()}, done=self.done.copy())
+
+    def prefix(self) -> int:
+        """How many leading members are done."""
+        undone = np.flatnonzero(~self.done)
+        return int(undone[0]) if undone.size else int(self.done.size)
+
+
+def _chunks(todo: np.ndarray, chunk: int, lanes: int):
+    """`(indices, valid)` of fixed length `chunk`. The padding of the last repeats, in
+    each block of `lanes`, that block's first member (or the chunk's, for a block of
+    padding only): a copy never changes what its block computes, even when a block's
+    members are solved together (lockstep groups)."""
+    for start in range(0, todo.size, chunk):
+        part = todo[start : start + chunk]
+        indices = np.full(chunk, part[0], dtype=np.int64)
+        indices[: part.size] = part
+        for first in range(part.size - part.size % lanes, part.size, lanes):
+            indices[part.size : first + lanes] = part[first]
+        valid = np.zeros(chunk, dtype=bool)
+        valid[: part.size] = True
+        yield indices, valid
+
+
+# Compiled chunk programs, so that a second study of the same structure (a benchmark
+# repeat, a retry) does not compile again. Keyed by everything that shapes the program.
+_COMPILED: dict = {}
+
+
+class Engine:
+    """Runs a study's member function over `n` members in chunks (see the module
+    docstring). `config` is the study's configuration as plain data: its hash names
+    the study in `out` and in every chunk file."""
+
+    def __init__(
+        self,
+        n: int,
+        *,
+        config: dict,
+        chunk_size: int,
+        devices=None,
+        out: str | os.PathLike | None = None,
+        progress: bool = True,
+        label: str = "study",
+        lanes: int = LANE_MULTIPLE,
+    ):
+        devices = list(jax.local_devices() if devices is None else devices)
+        if not devices:
+            raise ValueError("devices must name at least one device")
+        if jax.process_count() > 1 and out is None:
+            raise ValueError("a multi-process (jax.distributed) study needs out=DIR on a folder every process shares")
+        self.n, self.devices, self.progress, self.label = n, devices, progress, label
+        # A study smaller than a chunk runs in one chunk of its own size, not padded to chunk_size.
+        self.lanes = lanes
+        self.chunk = chunk_length(min(chunk_size, n), len(devices), lanes)
+        self.mesh = Mesh(np.asarray(devices), (_AXIS,))
+        self.config = config
+        self.config_hash = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+        self.store = None if out is None else Store(os.fspath(out), config, self.config_hash)
+
+    def records(self, members: Callable, problem, key) -> Records:
+        """Empty records of the shapes `members` produces (nan, -1 for integers)."""
+        fill = lambda dtype: False if dtype.kind == "b" else -1 if dtype.kind in "iu" else np.nan
+        return Records(
+            members={
+                name: np.full((self.n, *shape), fill(dtype), dtype)
+                for name, (shape, dtype) in self._shapes(members, problem, key).items()
+            },
+            done=np.zeros(self.n, dtype=bool),
+        )
+
+    def _shapes(self, members, problem, key) -> dict[str, tuple[tuple, np.dtype]]:
+        """Per-member shape and dtype of each array `members` returns."""
+        index = jax.ShapeDtypeStruct((self.lanes,), jnp.result_type(int))
+        shapes = eqx.filter_eval_shape(members, problem, key, index)
+        return {name: (s.shape[1:], np.dtype(s.dtype)) for name, s in shapes.items()}
+
+    def load(self, stage: str, members: Callable, problem, key, records: Records) -> None:
+        """Put the chunks of `stage` found in `out` into `records`."""
+        if self.store is None:
+            return
+        for chunk in self.store.load(stage, self._shapes(members, problem, key), self.n):
+            # With several processes a process reads back its own chunks too.
+            if not records.done[chunk["indices"]].all():
+                records.put(chunk)
+
+    def _compiled(self, members: Callable, problem, key, chunk: int):
+        """`(run, compile_seconds)`, `run(dynamic, key, indices)` running one chunk."""
+        mesh = self.mesh
+        dynamic, static = eqx.partition(problem, eqx.is_array)
+        leaves, treedef = jax.tree_util.tree_flatten(dynamic)
+        signature = (members, static, treedef, tuple((x.shape, x.dtype) for x in leaves), key.dtype, chunk, mesh)
+        if signature in _COMPILED:
+            return _COMPILED[signature], 0.0
+
+        def run(dynamic, key, indices):
+            sharded = jax.shard_map(
+                lambda d, k, i: members(eqx.combine(d, static), k, i),
+                mesh=mesh,
+                in_specs=(PartitionSpec(), PartitionSpec(), PartitionSpec(_AXIS)),
+                out_specs=PartitionSpec(_AXIS),
+                # diffrax's while loops mix per-lane and shared values; the program is
+                # correct as written, the replication checker just cannot see it.
+                check_vma=False,
+            )
+            return sharded(dynamic, key, indices)
+
+        replicated, batched = NamedSharding(mesh, PartitionSpec()), NamedSharding(mesh, PartitionSpec(_AXIS))
+        start = time.perf_counter()
+        index = jax.ShapeDtypeStruct((chunk,), jnp.result_type(int))
+        compiled = jax.jit(run, in_shardings=(replicated, replicated, batched)).lower(dynamic, key, index).compile()
+        _COMPILED[signature] = compiled
+        return compiled, time.perf_counter() - start
+
+    def run(
+        self,
+        stage: str,
+        members: Callable,
+        problem,
+        key,
+        records: Records,
+        *,
+        fallback: tuple[Callable, object] | None = None,
+        stop: Callable[[Records, int], bool] | None = None,
+        looks: int | None = None,
+        shrink: bool = False,
+    ) -> tuple[float, int, int | None]:
+        """Run every member of `records` not yet done, chunk by chunk, saving each chunk as
+        it finishes. Returns `(compile_seconds, computed, stopped_at)`.
+
+        - `fallback=(needs, problem2)`: a finished chunk whose arrays satisfy `needs`
+          (e.g. a lockstep chunk that failed as a whole) is run again with `problem2`
+          (compiled only when first needed).
+        - `stop(records, m)`: checked on the first `m` members at every `m` multiple of
+          `looks` (and at `n`), in order; the first `m` it accepts ends the stage, and
+          is returned as `stopped_at`. Members past it may have run; they are not used.
+        - `shrink=True`: fewer members left than a chunk run in a chunk of their size (a
+          program of its own: worth it for a few retried members, not for a resume).
+        """
+        todo = np.flatnonzero(~records.done)
+        stopped = self._stopped(records, stop, looks, 0)
+        if todo.size == 0 or stopped is not None:
+            return 0.0, 0, stopped
+        processes, me = jax.process_count(), jax.process_index()
+        if stop is not None and processes > 1:
+            raise ValueError("a sequential study (a stopping rule) runs in one process")
+        chunk = min(self.chunk, chunk_length(todo.size, len(self.devices), self.lanes)) if shrink else self.chunk
+        compiled, compile_seconds = self._compiled(members, problem, key, chunk)
+        replicated = NamedSharding(self.mesh, PartitionSpec())
+        batched = NamedSharding(self.mesh, PartitionSpec(_AXIS))
+        dynamic, key = jax.device_put((eqx.filter(problem, eqx.is_array), key), replicated)
+        if processes > 1:
+            from jax.experimental import multihost_utils
+
+            # Every process has read `out` before any writes to it, so all split the same `todo`.
+            multihost_utils.sync_global_devices(f"fatjax-{self.label}-{stage}-start")
+        mine = [part for number, part in enumerate(_chunks(todo, chunk, self.lanes)) if number % processes == me]
+        index_dtype = jnp.result_type(int)
+        computed, checked = 0, 0
+
+        def launch(program, arrays, indices):
+            return program(arrays, key, jax.device_put(indices.astype(index_dtype), batched))
+
+        def finish(pending):
+            nonlocal compile_seconds, computed
+            launched, indices, valid = pending
+            arrays = {name: np.asarray(value)[valid] for name, value in launched.items()}
+            if fallback is not None and fallback[0](arrays):
+                program, seconds = self._compiled(members, fallback[1], key, chunk)
+                compile_seconds += seconds
+                again = launch(program, jax.device_put(eqx.filter(fallback[1], eqx.is_array), replicated), indices)
+                arrays = {name: np.asarray(value)[valid] for name, value in again.items()}
+            arrays["indices"] = indices[valid]
+            records.put(arrays)
+            if self.store is not None:
+                self.store.save(stage, int(indices[0]), arrays)
+            computed += int(valid.sum())
+            bar.update(int(valid.sum()))
+
+        bar = _progress(total=int(sum(v.sum() for _, v in mine)), desc=f"{self.label} {stage}", enabled=self.progress)
+        try:
+            pending = None
+            for indices, valid in mine:
+                # Dispatch the next chunk before fetching the last, so the host's work
+                # (copies, file writes) overlaps the device's.
+                launched = launch(compiled, dynamic, indices)
+                if pending is not None:
+                    finish(pending)
+                    stopped = self._stopped(records, stop, looks, checked)
+                    checked = records.prefix()
+                    if stopped is not None:
+                        break
+                pending = (launched, indices, valid)
+            else:
+                if pending is not None:
+                    finish(pending)
+                    stopped = self._stopped(records, stop, looks, checked)
+        finally:
+            bar.close()
+        if processes > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices(f"fatjax-{self.label}-{stage}-end")
+            self.load(stage, members, problem, key, records)
+        return compile_seconds, computed, stopped
+
+    def _stopped(self, records: Records, stop, looks, checked: int) -> int | None:
+        """The first look `m` in `(checked, prefix]` that `stop` accepts, or None."""
+        if stop is None:
+            return None
+        prefix = records.prefix()
+        looks = looks or self.chunk
+        points = list(range(looks * (checked // looks + 1), prefix + 1, looks))
+        if prefix == self.n and (not points or points[-1] != self.n) and self.n > checked:
+            points.append(self.n)
+        for m in points:
+            if stop(records, m):
+                return m
+        return None
+
+
+class _NoProgress:
+    def update(self, count):
+        pass
+
+    def close(self):
+        pass
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    """A tqdm bar on stderr (imported only when shown)."""
+    if not enabled:
+        return _NoProgress()
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="member", file=sys.stderr, dynamic_ncols=True)

@@ -1,0 +1,113 @@
+"""`SolveOptions`: how a closed loop is integrated, as one object.
+
+Every entry point (`simulate`, `simulate_batch`, `montecarlo`, `compare`, `Objective`,
+`worst_case`) takes `options=SolveOptions(...)`. The object holds diffrax's own pieces (a
+solver, a step-size controller, an adjoint) rather than loose tolerances, as
+`diffrax.diffeqsolve` takes them, so anything diffrax offers can be passed through; the
+defaults live here, once. A study that needs another default (a lower `max_steps` where
+a whole batch waits for its slowest member) says so with `replace(max_steps=...)`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import diffrax
+import equinox as eqx
+
+from ._checks import check_int, check_positive
+from .solvers import Tsit5Unrolled
+
+__all__ = ["SolveOptions"]
+
+
+class SolveOptions(eqx.Module):
+    """Solver, step-size controller, adjoint, first step and step budget of one solve.
+
+    - `solver`: default `fatjax.Tsit5Unrolled()` (diffrax's Tsit5, its stages unrolled;
+      the same steps, 2-3x faster on these small closed loops).
+    - `stepsize_controller`: default `diffrax.PIDController(rtol=1e-6, atol=1e-8)`.
+      `rtol=`/`atol=` are a shortcut for a PID controller with those tolerances.
+    - `adjoint`: default `diffrax.RecursiveCheckpointAdjoint()` (memory bounded through
+      `max_steps`); `diffrax.ForwardMode()` for `jax.jacfwd` with few parameters.
+    - `dt0`: the first step (default: diffrax's heuristic).
+    - `max_steps`: steps before a solve stops with `RESULTS.max_steps_reached`. Static:
+      a new value compiles a new program.
+    """
+
+    solver: diffrax.AbstractSolver
+    stepsize_controller: diffrax.AbstractStepSizeController
+    adjoint: diffrax.AbstractAdjoint
+    dt0: float | None
+    max_steps: int = eqx.field(static=True)
+
+    def __init__(
+        self,
+        solver: diffrax.AbstractSolver | None = None,
+        stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+        adjoint: diffrax.AbstractAdjoint | None = None,
+        *,
+        rtol: float | None = None,
+        atol: float | None = None,
+        dt0: float | None = None,
+        max_steps: int = 100_000,
+    ):
+        if solver is not None and not isinstance(solver, diffrax.AbstractSolver):
+            raise TypeError(f"solver must be a diffrax solver (e.g. diffrax.Tsit5()), got {solver!r}")
+        if stepsize_controller is not None and not isinstance(stepsize_controller, diffrax.AbstractStepSizeController):
+            raise TypeError(
+                "stepsize_controller must be a diffrax step-size controller "
+                f"(e.g. diffrax.PIDController(rtol=1e-6, atol=1e-8)), got {stepsize_controller!r}"
+            )
+        if adjoint is not None and not isinstance(adjoint, diffrax.AbstractAdjoint):
+            raise TypeError(f"adjoint must be a diffrax adjoint (e.g. diffrax.ForwardMode()), got {adjoint!r}")
+        if stepsize_controller is not None and (rtol is not None or atol is not None):
+            raise ValueError("give either stepsize_controller or rtol/atol (a PID controller's), not both")
+        if stepsize_controller is None:
+            rtol, atol = 1e-6 if rtol is None else rtol, 1e-8 if atol is None else atol
+            check_positive("rtol", rtol)
+            check_positive("atol", atol)
+            stepsize_controller = diffrax.PIDController(rtol=float(rtol), atol=float(atol))
+        if dt0 is not None:
+            check_positive("dt0", dt0)
+        check_int("max_steps", max_steps, minimum=1)
+        self.solver = Tsit5Unrolled() if solver is None else solver
+        self.stepsize_controller = stepsize_controller
+        self.adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+        self.dt0 = dt0
+        self.max_steps = max_steps
+
+    def replace(self, **changes) -> SolveOptions:
+        """A copy with some fields changed (`rtol=`/`atol=` change the PID controller's)."""
+        fields = {field.name: getattr(self, field.name) for field in dataclasses.fields(self)}
+        tolerances = {name: changes.pop(name) for name in ("rtol", "atol") if name in changes}
+        if tolerances and "stepsize_controller" not in changes:
+            controller = fields["stepsize_controller"]
+            if not isinstance(controller, diffrax.PIDController):
+                raise ValueError(f"rtol/atol apply to a PIDController, this options' is {type(controller).__name__}")
+            for name, value in tolerances.items():
+                check_positive(name, value)
+                controller = eqx.tree_at(lambda c: getattr(c, name), controller, float(value))
+            changes["stepsize_controller"] = controller
+        fields |= changes
+        return SolveOptions(**fields)
+
+    @property
+    def tolerances(self) -> tuple[float, float] | None:
+        """`(rtol, atol)` of a PID controller, else None (what a study records)."""
+        controller = self.stepsize_controller
+        if isinstance(controller, diffrax.PIDController):
+            return float(controller.rtol), float(controller.atol)
+        return None
+
+    def describe(self) -> dict:
+        """Plain data naming these options (part of a study's configuration)."""
+        tolerances = self.tolerances
+        return {
+            "solver": type(self.solver).__name__,
+            "stepsize_controller": type(self.stepsize_controller).__name__,
+            "rtol": None if tolerances is None else tolerances[0],
+            "atol": None if tolerances is None else tolerances[1],
+            "adjoint": type(self.adjoint).__name__,
+            "max_steps": self.max_steps,
+        }
