@@ -41,8 +41,10 @@ import _common  # noqa: E402
 ADJOINTS = {
     "recursive_checkpoint": diffrax.RecursiveCheckpointAdjoint,
     "recursive_checkpoint_16": lambda: diffrax.RecursiveCheckpointAdjoint(checkpoints=16),
+    "recursive_checkpoint_1024": lambda: diffrax.RecursiveCheckpointAdjoint(checkpoints=1024),
     "backsolve": diffrax.BacksolveAdjoint,
     "direct": diffrax.DirectAdjoint,
+    "forward": diffrax.ForwardMode,  # jacfwd: one tangent per tuned parameter
 }
 
 
@@ -112,7 +114,7 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
 def run(quick: bool = False) -> dict:
     repeats = 2 if quick else 5
     batch = 8 if quick else 32
-    adjoints = ("recursive_checkpoint", "backsolve") if quick else tuple(ADJOINTS)
+    adjoints = ("recursive_checkpoint", "forward") if quick else tuple(ADJOINTS)
     cases = (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball))
     return {name: _case(name, make, batch, repeats, adjoints) for name, make in cases}
 

@@ -5,15 +5,16 @@
 Each row is one fresh interpreter, timed by wall clock from here (imports, JAX start-up or
 numba's JIT, compile, the run, printing), one after another on the same machine:
 
-- (a) `fatjax montecarlo unicycle --n 20000 --json`, twice: the second run finds the OS's
-  file caches warm, but compiles again (fatjax keeps compiled programs in memory only; no
-  persistent XLA cache). One device, the CLI's default; and once more with
-  `--cpu-devices K` (K = the cores), which uses every core as numba does.
+- (a) `fatjax montecarlo unicycle --n 20000 --json` with its defaults (one CPU device per
+  core, lockstep, JAX's persistent compilation cache), twice on a fresh cache folder
+  (`FATJAX_CACHE_DIR`): the first run compiles and fills it, the second loads from it; and
+  once with `--cpu-devices 1 --no-lockstep`, the defaults before they changed.
 - (b) benchmarks/numba_baseline.py on the same 20,000 members (drawn with JAX through
   montecarlo's own `_draw`, imports included), twice: once with an empty numba cache
   (`NUMBA_CACHE_DIR` a fresh folder: numba compiles), once with that cache filled
   (`cache=True`: it loads the compiled code instead).
-- (c) `fatjax montecarlo unicycle --n 4000 --json` against a plain
+- (c) `fatjax montecarlo unicycle --n 4000 --json` (with the cache (a) left, and without a
+  cache) against a plain
   `jax.vmap(diffrax.diffeqsolve)` script of the same loop on the same 4,000 members:
   benchmarks/baselines.py's `_plain_diffrax` (diffrax's Tsit5, PID, the 101-point save grid,
   one call over all members on one device), run by this file as a child
@@ -69,8 +70,10 @@ def _timed_process(label: str, command: list[str], env: dict | None = None, time
     return row
 
 
-def _fatjax_row(label, n, *extra) -> dict:
-    row = _timed_process(label, [*_fatjax_command(), "montecarlo", "unicycle", "--n", str(n), "--json", *extra])
+def _fatjax_row(label, n, *extra, cache: str = "off") -> dict:
+    command = [*_fatjax_command(), "montecarlo", "unicycle", "--n", str(n), "--json", *extra]
+    row = _timed_process(label, command, env={"FATJAX_CACHE_DIR": cache})
+    row["compilation_cache"] = cache != "off"
     child = row.get("child")
     if child:
         row["members"] = n
@@ -142,10 +145,14 @@ def child_plain(n: int, seed: int = 0) -> dict:
 
 def _agreement(mine: dict, theirs: dict) -> dict:
     """One child's statistics against fatjax's on the same members."""
-    rel = 0.0
+    rel, outside = 0.0, 0
     for state, qs in theirs["final_abs_quantiles"].items():
         for q, value in qs.items():
-            rel = max(rel, abs(mine["final_abs_quantiles"][state][q] - value) / max(abs(value), 1e-6))
+            difference = abs(mine["final_abs_quantiles"][state][q] - value)
+            rel = max(rel, difference / max(abs(value), 1e-6))
+            # fatjax's default (lockstep) moves each member within the solver's tolerance,
+            # which the closed loop amplifies to about 1e-5 in the final state.
+            outside += difference > 1e-3 * abs(value) + 1e-4
     n = theirs["n"]
     converged_diff = abs(mine["n_converged"] - theirs["n_converged"])
     return {
@@ -154,7 +161,7 @@ def _agreement(mine: dict, theirs: dict) -> dict:
         "failed": {"fatjax": theirs["n_failed"], "other": mine["n_failed"]},
         "final_abs_quantiles_max_rel_diff": rel,
         # The same members: only the solvers' rounding separates them.
-        "agree": bool(converged_diff <= max(1, n // 1000) and rel <= 1e-3 and mine["n_failed"] == theirs["n_failed"]),
+        "agree": bool(converged_diff <= max(1, n // 1000) and not outside and mine["n_failed"] == theirs["n_failed"]),
     }
 
 
@@ -162,38 +169,45 @@ def run(quick: bool = False, smoke: bool = False) -> dict:
     import _common
 
     big, small = (64, 32) if smoke else (4000, 1000) if quick else (20_000, 4000)
-    cores = os.cpu_count() or 1
     rows = {}
-    rows["fatjax CLI, run 1"] = _fatjax_row("fatjax run 1", big)
-    rows["fatjax CLI, run 2 (warm file caches)"] = _fatjax_row("fatjax run 2", big)
-    if cores > 1:
-        rows[f"fatjax CLI --cpu-devices {cores}"] = _fatjax_row(
-            f"fatjax --cpu-devices {cores}", big, "--cpu-devices", str(cores)
-        )
+    with tempfile.TemporaryDirectory(prefix="fatjax-cache-") as cache:
+        rows["fatjax CLI, run 1"] = _fatjax_row("fatjax run 1", big, cache=cache)
+        rows["fatjax CLI, run 2 (warm caches)"] = _fatjax_row("fatjax run 2", big, cache=cache)
+        # The same compiled chunk program: what a user's second study of another size costs.
+        rows[f"fatjax CLI, n = {small}"] = _fatjax_row(f"fatjax n={small}", small, cache=cache)
+    rows["fatjax CLI --cpu-devices 1 --no-lockstep"] = _fatjax_row(
+        "fatjax old defaults", big, "--cpu-devices", "1", "--no-lockstep"
+    )
     if _common.have("numba"):
         with tempfile.TemporaryDirectory(prefix="numba-cache-") as cache:
             rows["numba script, empty cache (compiles)"] = _numba_row("numba cold", big, cache)
             rows["numba script, cache filled (cache=True)"] = _numba_row("numba warm", big, cache)
     else:
         rows["numba script"] = _common.skipped("numba")
-    rows[f"fatjax CLI, n = {small}"] = _fatjax_row(f"fatjax n={small}", small)
+    rows[f"fatjax CLI, n = {small}, no cache"] = _fatjax_row(f"fatjax n={small}, no cache", small)
     rows[f"plain vmap(diffeqsolve) script, n = {small}"] = _plain_row(f"plain n={small}", small)
 
     out = {"members": big, "members_small": small, "machine": _common.machine(), "rows": rows}
-    fat1, fat2 = rows["fatjax CLI, run 1"], rows["fatjax CLI, run 2 (warm file caches)"]
+    fat1, fat2 = rows["fatjax CLI, run 1"], rows["fatjax CLI, run 2 (warm caches)"]
     warm = rows.get("numba script, cache filled (cache=True)", {})
     cold = rows.get("numba script, empty cache (compiles)", {})
     ratios = {}
     if "child" in fat2 and "child" in warm:
         ratios["wall of fatjax run 2 / numba, cache filled"] = fat2["wall_s"] / warm["wall_s"]
         ratios["wall of fatjax run 2 / numba, empty cache"] = fat2["wall_s"] / cold["wall_s"]
-        key = f"fatjax CLI --cpu-devices {cores}"
-        if "child" in rows.get(key, {}):
-            ratios[f"wall of fatjax --cpu-devices {cores} / numba, cache filled"] = rows[key]["wall_s"] / warm["wall_s"]
+        ratios["wall of fatjax run 1 / numba, empty cache"] = fat1["wall_s"] / cold["wall_s"]
+        old = rows["fatjax CLI --cpu-devices 1 --no-lockstep"]
+        if "child" in old:
+            ratios["wall of fatjax old defaults / numba, cache filled"] = old["wall_s"] / warm["wall_s"]
         out["numba_vs_fatjax"] = _agreement(warm["child"], fat2["child"])
     small_fat, plain = rows[f"fatjax CLI, n = {small}"], rows[f"plain vmap(diffeqsolve) script, n = {small}"]
     if "child" in small_fat and "child" in plain:
         ratios[f"wall of plain diffrax script / fatjax, n = {small}"] = plain["wall_s"] / small_fat["wall_s"]
+        cold_small = rows[f"fatjax CLI, n = {small}, no cache"]
+        if "child" in cold_small:
+            ratios[f"wall of plain diffrax script / fatjax without cache, n = {small}"] = (
+                plain["wall_s"] / cold_small["wall_s"]
+            )
         out["plain_vs_fatjax"] = _agreement(plain["child"], small_fat["child"])
     if "child" in fat1 and "child" in fat2:
         out["fatjax_run_1_vs_2_same_statistics"] = (

@@ -48,6 +48,7 @@ _NAMES = {
     ),
     "_options": ("SolveOptions",),
     "_results": ("RESULTS", "result_name"),
+    "robust": ("ROBUST_NAMES", "AbstractRobust", "Saturation", "Sign", "Tanh", "make_robust"),
     "simulate": ("Rollout", "closed_loop", "simulate", "simulate_batch"),
     "solvers": ("Tsit5Unrolled",),
     "systems": (
@@ -123,6 +124,7 @@ if TYPE_CHECKING:  # what static tools see: the eager imports the table above st
     from .gains import AbstractGain, ConstantGain, ExponentialGain
     from .loss import Cost, Objective
     from .montecarlo import MonteCarloResult, montecarlo
+    from .robust import ROBUST_NAMES, AbstractRobust, Saturation, Sign, Tanh, make_robust
     from .samplers import (
         AbstractPerturbation,
         AbstractSampler,

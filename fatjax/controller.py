@@ -19,11 +19,10 @@ from jaxtyping import Array, Float
 from ._checks import check_nonnegative, check_positive, check_vector, concrete
 from .basis import AbstractBasis, Polynomial
 from .gains import AbstractGain, ConstantGain
+from .robust import AbstractRobust, Sign
 from .systems import AbstractSystem
 
-__all__ = ["AbstractController", "FATController", "Feedback", "ROBUST_TERMS"]
-
-ROBUST_TERMS = ("sign", "saturation", "tanh")
+__all__ = ["AbstractController", "FATController", "Feedback"]
 
 
 class Feedback(NamedTuple):
@@ -44,17 +43,9 @@ class AbstractController(eqx.Module):
     def __call__(self, t, x, z, system: AbstractSystem) -> Feedback:
         """Inputs and derivatives at `(t, x, z)`."""
 
+    @abc.abstractmethod
     def check(self, system: AbstractSystem) -> None:
         """Raise `ValueError` if this controller's shapes do not fit `system`."""
-
-
-def robust_term(x, delta, shape: str, width):
-    """`-delta sgn(x)` (eq. 15), or its boundary-layer versions `saturation` and `tanh`."""
-    if shape == "sign":
-        return -delta * jnp.sign(x)
-    if shape == "saturation":
-        return -delta * jnp.clip(x / width, -1, 1)
-    return -delta * jnp.tanh(x / width)
 
 
 def _as_float(value) -> Array:
@@ -73,7 +64,8 @@ class FATController(AbstractController):
     - `gain`: an `AbstractGain` giving `diag K(t)`; a number or array means `ConstantGain`.
     - `delta`: robust-term bound, scalar or per state, `>= 0` (default 0, as in the paper).
     - `gamma`: adaptation gain, scalar or per state, `> 0` (default 1).
-    - `robust`: `"sign"` (eq. 15), `"saturation"` or `"tanh"` (boundary layer `width`).
+    - `robust`: the robust term's shape, a `fatjax.AbstractRobust`: `Sign()` (eq. 15, the
+      default), `Saturation(width)` or `Tanh(width)` (boundary layers).
     - `weight`: the SPD matrix `W` of eq. (3); `None` means `I` and lets plants use their
       closed forms.
     - `dhat0`: initial `dhat`, shape `(basis.size, m)`; `None` means zeros.
@@ -83,10 +75,9 @@ class FATController(AbstractController):
     gain: AbstractGain
     delta: Float[Array, "*m"]
     gamma: Float[Array, "*m"]
-    width: Float[Array, "*m"]
+    robust: AbstractRobust
     weight: Float[Array, "m m"] | None
     dhat0: Float[Array, "size m"] | None
-    robust: str = eqx.field(static=True)
 
     def __init__(
         self,
@@ -95,8 +86,7 @@ class FATController(AbstractController):
         *,
         delta=0.0,
         gamma=1.0,
-        robust: str = "sign",
-        width=0.05,
+        robust: AbstractRobust | None = None,
         weight=None,
         dhat0=None,
     ):
@@ -105,11 +95,14 @@ class FATController(AbstractController):
             raise TypeError(f"basis must be a fatjax basis (e.g. Polynomial(order=2)), got {basis!r}")
         if not isinstance(gain, AbstractGain):
             gain = ConstantGain(gain)
-        if robust not in ROBUST_TERMS:
-            raise ValueError(f"robust must be one of {ROBUST_TERMS}, got {robust!r}")
+        robust = Sign() if robust is None else robust
+        if not isinstance(robust, AbstractRobust):
+            raise TypeError(
+                "robust must be a fatjax robust term (fatjax.Sign(), fatjax.Saturation(width), "
+                f"fatjax.Tanh(width)), got {robust!r}"
+            )
         check_nonnegative("delta", delta)
         check_positive("gamma", gamma)
-        check_positive("width", width)
         if weight is not None:
             array = concrete(weight)
             if array is not None and (
@@ -122,10 +115,10 @@ class FATController(AbstractController):
             weight = _as_float(weight)
         self.basis = basis
         self.gain = gain
-        self.delta, self.gamma, self.width = map(_as_float, (delta, gamma, width))
+        self.delta, self.gamma = map(_as_float, (delta, gamma))
+        self.robust = robust
         self.weight = weight
         self.dhat0 = None if dhat0 is None else _as_float(dhat0)
-        self.robust = robust
 
     def check(self, system):
         m = system.state_dim
@@ -134,8 +127,8 @@ class FATController(AbstractController):
             raise ValueError(
                 f"gain gives diag K(t) of shape {gain_shape}, expected () or ({m},) for {type(system).__name__}"
             )
-        for name in ("delta", "gamma", "width"):
-            check_vector(name, getattr(self, name), m)
+        for name, value in (("delta", self.delta), ("gamma", self.gamma), ("width", self.robust.width)):
+            check_vector(name, value, m)
         if self.weight is not None and self.weight.shape != (m, m):
             raise ValueError(f"weight (W) must have shape ({m}, {m}), got {self.weight.shape}")
         if self.dhat0 is not None and self.dhat0.shape != (self.basis.size, m):
@@ -147,7 +140,7 @@ class FATController(AbstractController):
 
     def __call__(self, t, x, dhat, system):
         psi = self.basis(t, x)
-        ustar = -self.gain(t) * x - psi @ dhat + robust_term(x, self.delta, self.robust, self.width)
+        ustar = -self.gain(t) * x - psi @ dhat - self.delta * self.robust(x)
         u = system.pseudoinverse(x, self.weight) @ ustar
         xdot = system.projector(x, self.weight) @ ustar
         dhat_dot = self.gamma * psi[:, None] * x[None, :]

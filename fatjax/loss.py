@@ -43,6 +43,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -363,6 +364,9 @@ class Objective(eqx.Module):
         but not out of the solve's own backward pass: a state that went NaN inside a
         failed solve meets a zero cotangent as 0 * NaN. Masking the gradient itself
         keeps that NaN in its member, whatever made the solve fail.
+
+        With `options.adjoint = diffrax.ForwardMode()` the gradient is taken in forward
+        mode (`jax.jacfwd`), else in reverse mode through the adjoint given.
         """
         x0s, biases, bias_axis = self._batch(x0s, biases)
 
@@ -370,8 +374,18 @@ class Objective(eqx.Module):
             cost = self.member(parameterise(theta), x0, bias)
             return cost.total, cost
 
-        grad = jax.vmap(jax.value_and_grad(member, has_aux=True), in_axes=(None, 0, bias_axis))
-        (totals, members), grads = grad(theta, x0s, biases)
+        if isinstance(self.options.adjoint, diffrax.ForwardMode):
+            # Forward mode: one tangent per parameter, carried through the one solve
+            # (`jacfwd`); cheaper than a reverse pass when the parameters are few.
+            def forward(theta, x0, bias):
+                total, cost = member(theta, x0, bias)
+                return total, (total, cost)
+
+            gradient = jax.jacfwd(forward, has_aux=True)
+            grads, (totals, members) = jax.vmap(gradient, in_axes=(None, 0, bias_axis))(theta, x0s, biases)
+        else:
+            gradient = jax.value_and_grad(member, has_aux=True)
+            (totals, members), grads = jax.vmap(gradient, in_axes=(None, 0, bias_axis))(theta, x0s, biases)
 
         def average(g):
             ok = jnp.reshape(~members.failed, (-1,) + (1,) * (g.ndim - 1))

@@ -60,7 +60,7 @@ def unicycle(
     """Fig. 2: the unicycle from `x0 = (5 m, 5 m, pi rad)` under Fig. 2's gains.
 
     `basis` overrides `Polynomial(order)`; `options` go to `FATController` (`delta`,
-    `gamma`, `robust`, `width`, `weight`).
+    `gamma`, `robust` (e.g. `fatjax.Tanh(0.05)`), `weight`).
     """
     check_positive("t1", t1)
     controller = _controller(basis, order, unicycle_gain(), **options)

@@ -76,9 +76,9 @@ class AbstractSampler(eqx.Module):
         """Raise `ValueError` if the states drawn do not fit `system`."""
 
     @property
+    @abc.abstractmethod
     def size(self) -> int | None:
         """How many distinct members there are (`None`: as many as asked for)."""
-        return None
 
 
 class Box(AbstractSampler):
@@ -94,6 +94,10 @@ class Box(AbstractSampler):
     @classmethod
     def default(cls, system: AbstractSystem) -> Box:
         return cls(*default_box(system))
+
+    @property
+    def size(self):
+        return None
 
     def check(self, system):
         _check_state_dim("Box", self.low.shape[0], system)
@@ -117,6 +121,10 @@ class Gaussian(AbstractSampler):
         if np.shape(std) not in ((), np.shape(mean)):
             raise ValueError(f"std must be a scalar or of mean's shape {np.shape(mean)}, got shape {np.shape(std)}")
         self.mean, self.std = _as_float(mean), _as_float(std)
+
+    @property
+    def size(self):
+        return None
 
     def check(self, system):
         _check_state_dim("Gaussian", self.mean.shape[0], system)
@@ -221,6 +229,7 @@ class AbstractPerturbation(eqx.Module):
     def __call__(self, key, system: AbstractSystem) -> AbstractSystem:
         """`system`, perturbed with `key`."""
 
+    @abc.abstractmethod
     def check(self, system: AbstractSystem) -> None:
         """Raise `ValueError` if this perturbation does not fit `system`."""
 

@@ -3,8 +3,14 @@
 A system knows its input matrix `G(x)` (m x n, m > n), its names and units, and an
 optional bounded disturbance `xi(t, x)`. It also gives the weighted pseudoinverse
 `G* = (G^T W G)^-1 G^T W` (eq. 3) and the projection `P = G G*` that the restructured
-plant (eqs. 4-6) moves along; plants with closed forms (the unicycle, the rolling ball)
-override these because the generic ones are slower or, for the ball, singular.
+plant (eqs. 4-6) moves along. Plants with closed forms for `W = I` (the unicycle, the
+rolling ball) give them through `closed_form_pseudoinverse` / `closed_form_projector`,
+because the generic ones are slower or, for the ball, singular; the others return `None`.
+
+Each plant class is final (equinox's abstract/final pattern): `AbstractSystem`'s concrete
+methods are never overridden, and its abstract ones are implemented once per plant. Names
+and units are class variables where they are fixed (`Unicycle.state_units`), so a
+constructor cannot change them; `ControlAffine` and `ChainedForm(n)` set them per instance.
 
 Systems know nothing of controllers.
 """
@@ -13,6 +19,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -62,7 +69,12 @@ def weighted_pseudoinverse(G: Float[Array, "m n"], weight: Float[Array, "m m"] |
 
 
 class AbstractSystem(eqx.Module):
-    """A plant `xdot = G(x) u + xi(t, x)` with `x` in R^m and `u` in R^n, m > n."""
+    """A plant `xdot = G(x) u + xi(t, x)` with `x` in R^m and `u` in R^n, m > n.
+
+    Names and units are `AbstractVar`s, not `AbstractClassVar`s: a fixed plant gives them
+    as `ClassVar`s (not constructor arguments), while `ControlAffine` and `ChainedForm(n)`
+    give them as static fields set in `__init__`; `AbstractVar` admits both.
+    """
 
     state_names: eqx.AbstractVar[tuple[str, ...]]
     input_names: eqx.AbstractVar[tuple[str, ...]]
@@ -74,6 +86,20 @@ class AbstractSystem(eqx.Module):
     def input_matrix(self, x: Float[Array, " m"]) -> Float[Array, "m n"]:
         """`G(x)` of eq. (1)."""
 
+    @abc.abstractmethod
+    def closed_form_pseudoinverse(self, x: Float[Array, " m"]) -> Float[Array, "n m"] | None:
+        """`G*(x)` for `W = I` in closed form, or `None` where the plant has none (then
+        `pseudoinverse` solves the normal equations)."""
+
+    @abc.abstractmethod
+    def closed_form_projector(self, x: Float[Array, " m"]) -> Float[Array, "m m"] | None:
+        """`P(x) = G G*` for `W = I` in closed form, or `None` (then `projector` uses `G G*`)."""
+
+    @abc.abstractmethod
+    def default_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """`(low, high)`: where studies sample initial states unless told otherwise (a plant
+        without one raises `ValueError`, naming `fatjax.Box(low, high)` as the fix)."""
+
     @property
     def state_dim(self) -> int:
         return len(self.state_names)
@@ -83,11 +109,19 @@ class AbstractSystem(eqx.Module):
         return len(self.input_names)
 
     def pseudoinverse(self, x: Float[Array, " m"], weight: Float[Array, "m m"] | None = None) -> Float[Array, "n m"]:
-        """`G*(x)` of eq. (3)."""
+        """`G*(x)` of eq. (3): the closed form where `W = I` and the plant has one."""
+        if weight is None:
+            closed = self.closed_form_pseudoinverse(x)
+            if closed is not None:
+                return closed
         return weighted_pseudoinverse(self.input_matrix(x), weight)
 
     def projector(self, x: Float[Array, " m"], weight: Float[Array, "m m"] | None = None) -> Float[Array, "m m"]:
         """`P(x) = G G*`: the rank-n projection the restructured plant (4) moves along."""
+        if weight is None:
+            closed = self.closed_form_projector(x)
+            if closed is not None:
+                return closed
         return self.input_matrix(x) @ self.pseudoinverse(x, weight)
 
     def error(self, x: Float[Array, "... m"]) -> Float[Array, "... m"]:
@@ -95,10 +129,6 @@ class AbstractSystem(eqx.Module):
         `x` with every state whose unit is `rad` wrapped into `[-pi, pi)`, since a heading
         of `2 pi` is the goal's heading (the polar law reaches it only modulo `2 pi`)."""
         return wrap_angles(x, self.state_units)
-
-    def default_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        """`(low, high)`: where studies sample initial states unless told otherwise."""
-        raise ValueError(f"no default box for {type(self).__name__}: pass fatjax.Box(low, high) as the sampler")
 
     def xi(self, t, x: Float[Array, " m"]) -> Float[Array, " m"]:
         """The disturbance `xi(t, x)` of eq. (1); zero when none was given."""
@@ -173,6 +203,15 @@ class ControlAffine(AbstractSystem):
     def input_matrix(self, x):
         return jnp.asarray(self.fn(x), dtype=x.dtype)
 
+    def closed_form_pseudoinverse(self, x):
+        return None
+
+    def closed_form_projector(self, x):
+        return None
+
+    def default_box(self):
+        raise ValueError(f"no default box for {type(self).__name__}: pass fatjax.Box(low, high) as the sampler")
+
 
 class Unicycle(AbstractSystem):
     """The unicycle, eqs. (20)-(22): `x = (x, y, theta)`, `u = (v, omega)`.
@@ -182,10 +221,10 @@ class Unicycle(AbstractSystem):
     """
 
     disturbance: Callable | None = None
-    state_names: tuple[str, ...] = eqx.field(static=True, default=("x", "y", "theta"))
-    input_names: tuple[str, ...] = eqx.field(static=True, default=("v", "omega"))
-    state_units: tuple[str, ...] = eqx.field(static=True, default=("m", "m", "rad"))
-    input_units: tuple[str, ...] = eqx.field(static=True, default=("m/s", "rad/s"))
+    state_names: ClassVar[tuple[str, ...]] = ("x", "y", "theta")
+    input_names: ClassVar[tuple[str, ...]] = ("v", "omega")
+    state_units: ClassVar[tuple[str, ...]] = ("m", "m", "rad")
+    input_units: ClassVar[tuple[str, ...]] = ("m/s", "rad/s")
 
     def default_box(self):
         """`|x|, |y| <= 5 m`, `|theta| <= pi`: Fig. 2's start `(5, 5, pi)` is a corner."""
@@ -196,14 +235,10 @@ class Unicycle(AbstractSystem):
         zero, one = jnp.zeros_like(c), jnp.ones_like(c)
         return jnp.stack([jnp.stack([c, zero]), jnp.stack([s, zero]), jnp.stack([zero, one])])
 
-    def pseudoinverse(self, x, weight=None):
-        if weight is not None:
-            return super().pseudoinverse(x, weight)
+    def closed_form_pseudoinverse(self, x):
         return self.input_matrix(x).T
 
-    def projector(self, x, weight=None):
-        if weight is not None:
-            return super().projector(x, weight)
+    def closed_form_projector(self, x):
         G = self.input_matrix(x)
         return G @ G.T
 
@@ -220,10 +255,10 @@ class RollingBall(AbstractSystem):
 
     radius: Float[Array, ""]
     disturbance: Callable | None = None
-    state_names: tuple[str, ...] = eqx.field(static=True, default=("u_b", "v_b", "u_o", "v_o", "psi"))
-    input_names: tuple[str, ...] = eqx.field(static=True, default=("omega_x", "omega_y", "omega_z"))
-    state_units: tuple[str, ...] = eqx.field(static=True, default=("m", "m", "rad", "rad", "rad"))
-    input_units: tuple[str, ...] = eqx.field(static=True, default=("rad/s", "rad/s", "rad/s"))
+    state_names: ClassVar[tuple[str, ...]] = ("u_b", "v_b", "u_o", "v_o", "psi")
+    input_names: ClassVar[tuple[str, ...]] = ("omega_x", "omega_y", "omega_z")
+    state_units: ClassVar[tuple[str, ...]] = ("m", "m", "rad", "rad", "rad")
+    input_units: ClassVar[tuple[str, ...]] = ("rad/s", "rad/s", "rad/s")
 
     def __init__(self, radius=1.0, *, disturbance: Callable | None = None):
         check_positive("radius", radius)
@@ -257,9 +292,7 @@ class RollingBall(AbstractSystem):
         e = 1 + R**2 * c**2  # gamma2 / 2 in the paper's notation
         return R, sp, cp, s, c, gamma1, e
 
-    def pseudoinverse(self, x, weight=None):
-        if weight is not None:
-            return super().pseudoinverse(x, weight)
+    def closed_form_pseudoinverse(self, x):
         R, sp, cp, s, c, gamma1, e = self._trig(x)
         D = gamma1 * e
         zero = jnp.zeros_like(sp)
@@ -275,9 +308,7 @@ class RollingBall(AbstractSystem):
             ]
         )
 
-    def projector(self, x, weight=None):
-        if weight is not None:
-            return super().projector(x, weight)
+    def closed_form_projector(self, x):
         R, sp, cp, s, c, gamma1, e = self._trig(x)
         D = gamma1 * e
         zero, one = jnp.zeros_like(sp), jnp.ones_like(sp)
@@ -320,13 +351,19 @@ class BrockettIntegrator(AbstractSystem):
     """
 
     disturbance: Callable | None = None
-    state_names: tuple[str, ...] = eqx.field(static=True, default=("x1", "x2", "x3"))
-    input_names: tuple[str, ...] = eqx.field(static=True, default=("u1", "u2"))
-    state_units: tuple[str, ...] = eqx.field(static=True, default=("", "", ""))
-    input_units: tuple[str, ...] = eqx.field(static=True, default=("", ""))
+    state_names: ClassVar[tuple[str, ...]] = ("x1", "x2", "x3")
+    input_names: ClassVar[tuple[str, ...]] = ("u1", "u2")
+    state_units: ClassVar[tuple[str, ...]] = ("", "", "")
+    input_units: ClassVar[tuple[str, ...]] = ("", "")
 
     def input_matrix(self, x):
         return _stack_rows([[1.0, 0.0], [0.0, 1.0], [-x[1], x[0]]])
+
+    def closed_form_pseudoinverse(self, x):
+        return None
+
+    def closed_form_projector(self, x):
+        return None
 
     def default_box(self):
         """Where to sample initial states: `|x1|, |x2| <= 1`, `|x3| <= 1`."""
@@ -368,6 +405,12 @@ class ChainedForm(AbstractSystem):
         second = jnp.zeros_like(x).at[1].set(one)
         return jnp.stack([first, second], axis=1)
 
+    def closed_form_pseudoinverse(self, x):
+        return None
+
+    def closed_form_projector(self, x):
+        return None
+
     def default_box(self):
         """Where to sample initial states: every `|xk| <= 1`."""
         return (-1.0,) * self.n, (1.0,) * self.n
@@ -387,10 +430,10 @@ class KinematicCar(AbstractSystem):
 
     wheelbase: Float[Array, ""]
     disturbance: Callable | None
-    state_names: tuple[str, ...] = eqx.field(static=True, default=("x", "y", "theta", "phi"))
-    input_names: tuple[str, ...] = eqx.field(static=True, default=("v", "omega"))
-    state_units: tuple[str, ...] = eqx.field(static=True, default=("m", "m", "rad", "rad"))
-    input_units: tuple[str, ...] = eqx.field(static=True, default=("m/s", "rad/s"))
+    state_names: ClassVar[tuple[str, ...]] = ("x", "y", "theta", "phi")
+    input_names: ClassVar[tuple[str, ...]] = ("v", "omega")
+    state_units: ClassVar[tuple[str, ...]] = ("m", "m", "rad", "rad")
+    input_units: ClassVar[tuple[str, ...]] = ("m/s", "rad/s")
 
     def __init__(self, wheelbase=1.0, *, disturbance: Callable | None = None):
         check_positive("wheelbase", wheelbase)
@@ -402,6 +445,12 @@ class KinematicCar(AbstractSystem):
         return _stack_rows(
             [[jnp.cos(theta), 0.0], [jnp.sin(theta), 0.0], [jnp.tan(phi) / self.wheelbase, 0.0], [0.0, 1.0]]
         )
+
+    def closed_form_pseudoinverse(self, x):
+        return None
+
+    def closed_form_projector(self, x):
+        return None
 
     def default_box(self):
         """Where to sample initial states: `|x|, |y| <= 2 m`, `|theta| <= pi`, `|phi| <= 0.5 rad`."""
@@ -424,10 +473,10 @@ class UnicycleTrailer(AbstractSystem):
 
     length: Float[Array, ""]
     disturbance: Callable | None
-    state_names: tuple[str, ...] = eqx.field(static=True, default=("x", "y", "theta0", "theta1"))
-    input_names: tuple[str, ...] = eqx.field(static=True, default=("v", "omega"))
-    state_units: tuple[str, ...] = eqx.field(static=True, default=("m", "m", "rad", "rad"))
-    input_units: tuple[str, ...] = eqx.field(static=True, default=("m/s", "rad/s"))
+    state_names: ClassVar[tuple[str, ...]] = ("x", "y", "theta0", "theta1")
+    input_names: ClassVar[tuple[str, ...]] = ("v", "omega")
+    state_units: ClassVar[tuple[str, ...]] = ("m", "m", "rad", "rad")
+    input_units: ClassVar[tuple[str, ...]] = ("m/s", "rad/s")
 
     def __init__(self, length=1.0, *, disturbance: Callable | None = None):
         check_positive("length", length)
@@ -439,6 +488,12 @@ class UnicycleTrailer(AbstractSystem):
         return _stack_rows(
             [[jnp.cos(theta0), 0.0], [jnp.sin(theta0), 0.0], [0.0, 1.0], [jnp.sin(theta0 - theta1) / self.length, 0.0]]
         )
+
+    def closed_form_pseudoinverse(self, x):
+        return None
+
+    def closed_form_projector(self, x):
+        return None
 
     def default_box(self):
         """Where to sample initial states: `|x|, |y| <= 2 m`, `|theta0|, |theta1| <= pi/2`."""

@@ -41,11 +41,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from . import statistics
 from ._checks import check_int, check_nonnegative, check_positive
 from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
 from .controller import AbstractController, FATController
 from .gains import ConstantGain, ExponentialGain
 from .loss import Objective
+from .robust import AbstractRobust, make_robust
 from .systems import AbstractSystem
 
 __all__ = [
@@ -62,7 +64,6 @@ __all__ = [
     "tunable",
     "tune",
     "unconstrain",
-    "wilson_interval",
     "with_robust",
     "with_values",
 ]
@@ -96,7 +97,7 @@ _FIELDS: dict[type, dict[str, _Field]] = {
         **_GAIN_FIELDS,
         "gamma": _Field(lambda c: c.gamma, "positive"),
         "delta": _Field(lambda c: c.delta, "nonnegative"),
-        "width": _Field(lambda c: c.width, "positive"),
+        "width": _Field(lambda c: c.robust.width, "positive"),  # the robust term's boundary layer
         "weight": _Field(lambda c: c.weight, "spd", "matrix"),
         "dhat0": _Field(lambda c: c.dhat0, "real", "table"),
     },
@@ -221,10 +222,13 @@ def with_values(controller: AbstractController, values: Mapping[str, Any]) -> Ab
     return eqx.tree_at(lambda c: [get(c) for get in fields], controller, replace, is_leaf=lambda v: v is None)
 
 
-def with_robust(controller: FATController, robust: str) -> FATController:
-    """`controller` with the robust term's shape (`"sign"`, `"saturation"`, `"tanh"`) changed."""
+def with_robust(controller: FATController, robust: AbstractRobust | str) -> FATController:
+    """`controller` with the robust term replaced: by a `fatjax.AbstractRobust`, or by the
+    shape named (`"sign"`, `"saturation"`, `"tanh"`) with the current term's `width`."""
     if not isinstance(controller, FATController):
         raise TypeError(f"only a FATController has a robust term to reshape, got {type(controller).__name__}")
+    if isinstance(robust, str):
+        robust = make_robust(robust, controller.robust.width)
     return dataclasses.replace(controller, robust=robust)
 
 
@@ -232,8 +236,8 @@ def smooth(controller: AbstractController) -> AbstractController:
     """`controller` with the FAT sign robust term (eq. 15) replaced by `tanh` of the same
     width: a boundary-layer version whose gradient is informative. Other controllers,
     and FAT with `saturation` or `tanh`, are returned as they are."""
-    if isinstance(controller, FATController) and controller.robust == "sign":
-        return with_robust(controller, "tanh")
+    if isinstance(controller, FATController) and controller.robust.smooth() is not controller.robust:
+        return with_robust(controller, controller.robust.smooth())
     return controller
 
 
@@ -472,22 +476,6 @@ def _host(values: Mapping[str, Any]) -> dict[str, np.ndarray]:
     return {name: np.asarray(value) for name, value in values.items()}
 
 
-def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """The Wilson score interval of a binomial proportion (95 % at the default `z`):
-    unlike the normal approximation it stays inside `[0, 1]` and does not collapse to a
-    point at 0 or `trials` successes."""
-    check_int("trials", trials, minimum=1)
-    if not 0 <= successes <= trials:
-        raise ValueError(f"successes must be in [0, trials = {trials}], got {successes}")
-    p, z2 = successes / trials, z * z
-    centre = (p + z2 / (2 * trials)) / (1 + z2 / trials)
-    half = z * math.sqrt(p * (1 - p) / trials + z2 / (4 * trials * trials)) / (1 + z2 / trials)
-    # At 0 or `trials` successes the bound is exactly 0 or 1; rounding would leave 1e-17.
-    low = 0.0 if successes == 0 else max(0.0, centre - half)
-    high = 1.0 if successes == trials else min(1.0, centre + half)
-    return low, high
-
-
 def evaluate(objective: Objective, controller: AbstractController, batch, *, tol: float = 0.05) -> dict:
     """Held-out facts of `controller`: loss (of `objective`, whichever kind), converged
     fraction (members with final error `max_j |x_j(t1)| < tol`, angles wrapped by
@@ -501,17 +489,18 @@ def evaluate(objective: Objective, controller: AbstractController, batch, *, tol
     errors = np.max(np.abs(np.asarray(objective.system.error(members.final_state))), axis=-1)
     errors = np.where(failed, np.inf, errors)
     peak = np.asarray(members.peak_input)[~failed]
-    quantiles = (0.5, 0.9, 0.99)
-    converged = int(np.sum(errors < tol))
+    qs = (0.5, 0.9, 0.99)
+    converged = errors < tol
     return {
         "loss": float(loss),
-        "converged_fraction": converged / errors.size,
-        "converged_fraction_ci95": list(wilson_interval(converged, errors.size)),
+        "converged_fraction": statistics.fraction_of_all(converged),
+        "converged_fraction_ci95": list(statistics.wilson_interval(int(converged.sum()), errors.size)),
         "tol": float(tol),
         "members": int(failed.size),
         "failed": int(failed.sum()),
         # Sample quantiles, not interpolated ones: failed members are inf.
-        "final_error_quantiles": {str(q): float(np.quantile(errors, q, method="inverted_cdf")) for q in quantiles},
+        # (Keyed "0.5", ..., as this JSON always was.)
+        "final_error_quantiles": dict(zip(map(str, qs), statistics.quantiles(errors, qs).values(), strict=True)),
         "peak_input": {"median": float(np.median(peak)), "max": float(np.max(peak))} if peak.size else None,
         "final_errors": errors.tolist(),
     }

@@ -41,8 +41,10 @@ import numpy as np
 import optax
 
 from ._checks import check_finite, check_int, check_nonnegative, check_positive
+from ._options import SolveOptions
 from .controller import AbstractController
 from .disturbances import ConstantBias, Sum
+from .montecarlo import MONTECARLO_OPTIONS
 from .samplers import Box, default_box
 from .simulate import Rollout, simulate
 from .systems import AbstractSystem
@@ -53,12 +55,12 @@ __all__ = ["WorstCaseResult", "worst_case"]
 _TINY = 1e-30  # keeps log(e^2) finite where a final error is exactly 0
 
 
-def _rollout(system: AbstractSystem, controller: AbstractController, x0, bias, t1, n_points: int) -> Rollout:
-    """The one place this module calls `simulate` (default solver options throughout)."""
+def _rollout(system: AbstractSystem, controller: AbstractController, x0, bias, t1, n_points, options) -> Rollout:
+    """The one place this module calls `simulate`."""
     if bias is not None:
         xi = ConstantBias(bias) if system.disturbance is None else Sum(system.disturbance, ConstantBias(bias))
         system = eqx.tree_at(lambda s: s.disturbance, system, xi, is_leaf=lambda node: node is None)
-    return simulate(system, controller, x0, t1, n_points=n_points)
+    return simulate(system, controller, x0, t1, n_points=n_points, options=options)
 
 
 class _Problem(eqx.Module):
@@ -69,6 +71,7 @@ class _Problem(eqx.Module):
     high: Any
     bound: Any  # bias bound (m,), or None: no disturbance searched
     t1: Any
+    options: SolveOptions
 
     def decode(self, p):
         """`(x0, bias)` from search variables `p` in `[0, 1]^k`."""
@@ -81,7 +84,7 @@ class _Problem(eqx.Module):
         """`(e(t1), ok)` of the member at `p`: its final error vector and whether the solve
         succeeded with finite values (a failed member's error is zeros)."""
         x0, bias = self.decode(p)
-        rollout = _rollout(self.system, controller, x0, bias, self.t1, 2)
+        rollout = _rollout(self.system, controller, x0, bias, self.t1, 2, self.options)
         error = self.system.error(rollout.final_state)
         ok = rollout.successful & jnp.all(jnp.isfinite(error))
         return jnp.where(ok, error, jnp.zeros_like(error)), ok
@@ -169,6 +172,7 @@ class WorstCaseResult(NamedTuple):
     random_seconds: float
     system: AbstractSystem
     controller: AbstractController
+    options: SolveOptions
 
     @property
     def converged(self) -> bool:
@@ -181,7 +185,8 @@ class WorstCaseResult(NamedTuple):
         check_int("n_points", n_points, minimum=2)
         dtype = jnp.result_type(float)
         bias = None if self.bias is None else jnp.asarray(self.bias, dtype)
-        return _rollout(self.system, self.controller, jnp.asarray(self.x0, dtype), bias, self.t1, n_points)
+        x0 = jnp.asarray(self.x0, dtype)
+        return _rollout(self.system, self.controller, x0, bias, self.t1, n_points, self.options)
 
 
 def _check_box(box, system: AbstractSystem) -> tuple[np.ndarray, np.ndarray]:
@@ -231,6 +236,7 @@ def worst_case(
     learning_rate: float = 0.05,
     tol: float = 1e-2,
     compare_random: bool = True,
+    options: SolveOptions | None = None,
 ) -> WorstCaseResult:
     """The initial state in `box` (default `system.default_box()`; a `fatjax.Box` or
     `(low, high)`) with the largest final error `max_j |e_j(t1)|` under `controller`,
@@ -247,6 +253,8 @@ def worst_case(
     - `tol`: `result.converged` says whether the worst case found is within it.
     - `compare_random`: also evaluate `budget` uniform draws from the box with the exact
       controller (member `i` from `fold_in(key, i)`; the starts are the first `starts`).
+    - `options`: how each rollout is integrated (`fatjax.SolveOptions`, default
+      `MONTECARLO_OPTIONS`: a batch of starts waits for its slowest member).
     """
     if not isinstance(system, AbstractSystem):
         raise TypeError(f"system must be a fatjax system (e.g. fatjax.Unicycle()), got {system!r}")
@@ -288,10 +296,15 @@ def worst_case(
             raise ValueError(f"{name} must be a scalar, got shape {np.shape(value)}")
     if not isinstance(compare_random, bool):
         raise TypeError(f"compare_random must be True or False, got {compare_random!r}")
+    options = MONTECARLO_OPTIONS if options is None else options
+    if not isinstance(options, SolveOptions):
+        raise TypeError(f"options must be a fatjax.SolveOptions, got {options!r}")
 
     dtype = jnp.result_type(float)
     bound = None if disturbance_bound is None else jnp.broadcast_to(jnp.asarray(disturbance_bound, dtype), (m,))
-    problem = _Problem(system, jnp.asarray(low, dtype), jnp.asarray(high, dtype), bound, jnp.asarray(t1, dtype))
+    problem = _Problem(
+        system, jnp.asarray(low, dtype), jnp.asarray(high, dtype), bound, jnp.asarray(t1, dtype), options
+    )
     size = m if bound is None else 2 * m
     # Member i of the random stream; the search starts from members 0..starts-1.
     draws = budget if compare_random else starts
@@ -364,4 +377,5 @@ def worst_case(
         random_seconds=random_seconds,
         system=system,
         controller=controller,
+        options=options,
     )

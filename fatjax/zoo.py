@@ -1,8 +1,12 @@
 """Ready-made setups for the plants beyond the paper's two, and the baselines by name.
 
+`SETUPS` is the registry of named setups, the paper's two among them: the command line
+(`fatjax simulate NAME`), the tests' plant lists and the contract tests read it, so a new
+plant joins by one entry here (and the command line's copy of the names).
+
 Each setup builder returns a `fatjax.paper.Setup` `(system, controller, x0, t1)` with a
 FAT controller, and takes the same keyword options as `fatjax.paper.unicycle` (`order`,
-`basis`, `t1`, and `FATController`'s `delta`, `gamma`, `robust`, `width`, `weight`), plus
+`basis`, `t1`, and `FATController`'s `delta`, `gamma`, `robust`, `weight`), plus
 the plant's own parameter and `gain`. The paper gives no gains for these plants: the
 default is the constant `K = I`, a neutral starting point rather than a tuned one.
 
@@ -12,6 +16,7 @@ default is the constant `K = I`, a neutral starting point rather than a tuned on
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import jax.numpy as jnp
@@ -20,10 +25,10 @@ from ._checks import check_positive
 from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
 from .basis import AbstractBasis
 from .controller import AbstractController
-from .paper import DEFAULT_ORDER, DEFAULT_T1, Setup, _controller
+from .paper import DEFAULT_ORDER, DEFAULT_T1, Setup, _controller, rolling_ball, unicycle
 from .systems import AbstractSystem, BrockettIntegrator, ChainedForm, KinematicCar, UnicycleTrailer
 
-__all__ = ["CONTROLLER_NAMES", "brockett", "car", "chained", "controller", "trailer"]
+__all__ = ["CONTROLLER_NAMES", "SETUPS", "SYSTEM_NAMES", "brockett", "car", "chained", "controller", "trailer"]
 
 CONTROLLER_NAMES = ("fat", "plain", "polar", "samson")
 
@@ -79,6 +84,18 @@ def trailer(
 ) -> Setup:
     """The unicycle with a trailer (`fatjax.UnicycleTrailer`) from `x0 = (2 m, 2 m, 0, 0)`."""
     return _setup(UnicycleTrailer(length), x0, order=order, basis=basis, t1=t1, gain=gain, **options)
+
+
+# name -> setup builder: every named plant, each with its default setup.
+SETUPS: dict[str, Callable[..., Setup]] = {
+    "unicycle": unicycle,
+    "rolling-ball": rolling_ball,
+    "brockett": brockett,
+    "chained": chained,
+    "car": car,
+    "trailer": trailer,
+}
+SYSTEM_NAMES = tuple(sorted(SETUPS))
 
 
 def controller(name: str, setup: Setup) -> AbstractController:

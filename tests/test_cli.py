@@ -116,18 +116,21 @@ def test_lazy_package_names():
 
 
 def test_cli_names_mirror_the_library():
-    from fatjax import basis, paper, zoo
+    from fatjax import basis, paper, robust, zoo
     from fatjax.cli import _common
 
+    assert _common.SYSTEM_NAMES == zoo.SYSTEM_NAMES  # the registry, zoo.SETUPS
     assert _common.CONTROLLER_NAMES == zoo.CONTROLLER_NAMES
     assert _common.BASIS_NAMES == basis.BASIS_NAMES
-    assert (_common.DEFAULT_ORDER, _common.DEFAULT_T1, _common.DEFAULT_RADIUS) == (
+    assert _common.ROBUST_NAMES == robust.ROBUST_NAMES
+    assert (_common.DEFAULT_ORDER, _common.DEFAULT_T1, _common.DEFAULT_RADIUS, _common.DEFAULT_WIDTH) == (
         paper.DEFAULT_ORDER,
         paper.DEFAULT_T1,
         paper.DEFAULT_RADIUS,
+        robust.DEFAULT_WIDTH,
     )
     for name in _common.SYSTEM_NAMES:
-        assert callable(_common.system_setup(name))
+        assert _common.system_setup(name) is zoo.SETUPS[name]
 
 
 def test_use_cpu_cores_before_and_after_jax_starts():

@@ -69,6 +69,7 @@ def test_summary_of_a_known_batch():
     np.testing.assert_allclose(summary.final_error, np.quantile([0.0005, 0.001, 2.0], QUANTILES, method="inverted_cdf"))
     assert summary.peak_input == 3.0  # median of 3, 5, 1 (the failed member's 100 left out)
     assert summary.steps == 25.0
+    assert summary.converged_ci95 == fatjax.statistics.wilson_interval(2, 4)  # over all members, as `converged`
 
 
 def test_compare_runs_each_controller_on_the_same_states(tmp_path):
@@ -133,6 +134,11 @@ def test_cli_compare_json(capsys, tmp_path):
     for summary in info["controllers"].values():
         assert {"converged", "final_error", "settling_time", "peak_input", "steps", "failed", "count"} <= set(summary)
         assert summary["count"] == 3 and len(summary["final_error"]) == len(info["quantiles"])
+        low, high = summary["converged_ci95"]  # a JSON list of two numbers
+        assert isinstance(summary["converged_ci95"], list) and 0 <= low <= summary["converged"] <= high <= 1
+    assert main([*argv[:-3], "--out", str(tmp_path)]) == 0  # the table, read back from the same folder
+    out = capsys.readouterr().out
+    assert "95 % interval" in out and "polar" in out
 
 
 @pytest.mark.parametrize(

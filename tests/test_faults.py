@@ -263,11 +263,6 @@ def test_compilation_cache_is_written_and_read(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    reason="at the last commit fatjax.montecarlo's store raises zipfile.BadZipFile on a damaged chunk file; "
-    "the study engine (fatjax/_engine.py) computes it again: drop this mark when it lands",
-    strict=False,
-)
 def test_damaged_chunk_file_is_one_line_or_recomputed(tmp_path, cache):
     line = ("montecarlo", "unicycle", "--n", 32, "--chunk", 16, "--json")
     out = tmp_path / "study"
@@ -276,6 +271,8 @@ def test_damaged_chunk_file_is_one_line_or_recomputed(tmp_path, cache):
     chunk = out / "chunk-0000000000.npz"
     chunk.write_bytes(chunk.read_bytes()[:100])  # a torn write, a disk that filled up, a bad copy
     again = subprocess.run(_fatjax(*line, "--out", out), capture_output=True, text=True, timeout=300, env=_env(cache))
-    assert "Traceback" not in again.stderr and str(chunk) in again.stderr, again.stderr  # a warning or an error
-    if again.returncode == 0:
-        assert _statistics(again.stdout) == _statistics(first.stdout)
+    # One warning line naming the file; the chunk computed again; the same statistics.
+    assert again.returncode == 0 and "Traceback" not in again.stderr, again.stderr
+    warning = [line for line in again.stderr.splitlines() if str(chunk) in line]
+    assert len(warning) == 1 and warning[0].startswith("fatjax: warning:") and "computing it again" in warning[0]
+    assert _statistics(again.stdout) == _statistics(first.stdout)

@@ -1,6 +1,8 @@
 """Monte-Carlo studies: the same numbers whatever the chunk size, device count or
 interruption; failed members counted apart; agreement with a loop of `simulate`."""
 
+import csv
+import importlib.util
 import json
 import os
 import signal
@@ -362,6 +364,9 @@ def test_cli_json(capsys, tmp_path):
     ):
         assert name in info
     assert info["n"] == 16 and set(info["final_abs_quantiles"]["y"]) == {"p50", "p90", "p99"}
+    assert info["lockstep"] is True and info["until_ci"] is None and info["cap"] == 16  # lockstep: the default
+    low, high = info["converged_fraction_ci95"]
+    assert 0 <= low <= info["converged_fraction"] <= high <= 1 and len(info["failed_fraction_ci95"]) == 2
     assert (tmp_path / "mc.png").stat().st_size > 0
 
 
@@ -369,6 +374,67 @@ def test_cli_grid_table_and_progress(capsys):
     assert main(["montecarlo", "unicycle", "--n", "16", "--t1", str(T1), "--chunk", "16", "--sampler", "grid"]) == 0
     captured = capsys.readouterr()
     assert "every state within tol at t1" in captured.out and "member/s" in captured.err
+    assert captured.out.count("95 % interval") == 2  # the converged fraction's and the failed fraction's
+
+
+def test_cli_table_csv_round_trip(capsys, tmp_path):
+    path = tmp_path / "members.csv"
+    argv = ["montecarlo", "unicycle", "--n", "16", "--t1", str(T1), "--chunk", "16", "--tol", "1", "--no-lockstep"]
+    assert main([*argv, "--json", "--table", str(path)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["lockstep"] is False and info["n_failed"] == 0
+    with open(path, newline="") as file:
+        rows = list(csv.DictReader(file))
+    assert len(rows) == info["n"] == 16
+    assert list(rows[0]) == [
+        "index",
+        *(f"{part}_{name}" for part in ("x0", "final") for name in ("x", "y", "theta")),
+        "final_error",
+        "converged",
+        "settling_time",
+        "peak_input",
+        "peak_dhat",
+        "num_steps",
+        "result",
+        "retried",
+    ]
+    assert [int(row["index"]) for row in rows] == list(range(16))
+    converged = np.array([int(row["converged"]) for row in rows])
+    assert 0 < converged.mean() < 1  # tol = 1: some members in, some out
+    assert converged.mean() == pytest.approx(info["converged_fraction"])
+    final_error = np.array([float(row["final_error"]) for row in rows])
+    np.testing.assert_array_equal(converged == 1, final_error < 1.0)
+    assert {row["result"] for row in rows} == {"successful"}
+
+
+def test_cli_table_parquet_or_a_one_line_error(capsys, tmp_path):
+    argv = ["montecarlo", "unicycle", "--n", "16", "--t1", str(T1), "--chunk", "16", "--json"]
+    path = tmp_path / "members.parquet"
+    if importlib.util.find_spec("pyarrow") is None or importlib.util.find_spec("pandas") is None:
+        assert main([*argv, "--table", str(path)]) == 2
+        captured = capsys.readouterr()
+        lines = captured.err.strip().splitlines()
+        assert len(lines) == 1 and "--table" in lines[0] and "pyarrow" in lines[0] and captured.out == ""
+        assert not path.exists()
+        return
+    import pandas as pd
+
+    assert main([*argv, "--table", str(path)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    frame = pd.read_parquet(path)
+    assert len(frame) == info["n"] and frame["converged"].mean() == pytest.approx(info["converged_fraction"])
+
+
+def test_cli_until_ci_stops_below_the_cap(capsys):
+    argv = ["montecarlo", "unicycle", "--n", "512", "--t1", str(T1), "--chunk", "16", "--until-ci", "0.2"]
+    assert main([*argv, "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    low, high = info["converged_fraction_ci95"]
+    assert info["until_ci"] == 0.2 and info["cap"] == 512
+    assert 16 <= info["n"] < 512 and info["n"] % 16 == 0  # a look after every 16 members
+    assert (high - low) / 2 <= 0.2
+    assert main(argv) == 0
+    assert "sequential:" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(
@@ -381,12 +447,21 @@ def test_cli_grid_table_and_progress(capsys):
         (["--n", "16", "--tol", "-1"], "--tol"),
         (["--n", "16", "--sampler", "gauss", "--std", "1", "2"], "--std"),
         (["--chunk", "8"], "--n"),
+        (["--n", "16", "--until-ci", "0.5"], "--until-ci"),
+        (["--n", "16", "--until-ci", "0"], "--until-ci"),
+        (["--n", "16", "--until-ci", "-0.1"], "--until-ci"),
+        (["--n", "16", "--until-ci", "0.1", "--sampler", "grid"], "--until-ci"),
+        (["--n", "16", "--table", "members.txt"], "--table"),
+        (["--n", "16", "--table", "members"], "--table"),
+        (["--n", "16", "--table", "no-such-folder/members.csv"], "--table"),
     ],
 )
-def test_cli_bad_input_is_one_line_and_exit_2(capsys, args, names):
+def test_cli_bad_input_is_one_line_and_exit_2(capsys, args, names, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     assert main(["montecarlo", "unicycle", *args]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and names in lines[0]
+    assert list(tmp_path.iterdir()) == []  # refused before any work: nothing written
 
 
 def test_plots_return_their_axes(reference):

@@ -140,6 +140,15 @@ def test_montecarlo_plots_render(study, draw, tmp_path):
     render(draw(study).figure, tmp_path / "study.png")
 
 
+def test_convergence_draws_its_wilson_band(study):
+    axis = plot.convergence(study)
+    (band,) = axis.collections  # fill_between: the 95 % interval around the curve
+    np.testing.assert_allclose(band.get_paths()[0].vertices[:, 0].min(), 0.0)
+    assert "95 % CI" in axis.get_title() and "95 % interval" in [t.get_text() for t in axis.get_legend().get_texts()]
+    assert "95 % CI" in plot.region_of_attraction(study, shape=(4, 4)).get_title()
+    plt.close("all")
+
+
 def test_study_overview_renders(study, tmp_path):
     render(plot.study_overview(study, shape=(4, 4)), tmp_path / "overview.png")
 

@@ -18,7 +18,7 @@ def test_new_values_do_not_retrace():
 
     def run(k, x0, delta, t1, gamma, window=3.0):
         basis = CountingBasis(fatjax.Legendre(2, window))
-        controller = fatjax.FATController(basis, jnp.asarray(k), delta=delta, gamma=gamma, robust="tanh")
+        controller = fatjax.FATController(basis, jnp.asarray(k), delta=delta, gamma=gamma, robust=fatjax.Tanh())
         return fatjax.simulate(system, controller, jnp.asarray(x0), t1, n_points=11)
 
     run([1.0, 2.0, 3.0], [1.0, 1.0, 0.5], 0.0, 2.0, 1.0)
@@ -48,7 +48,7 @@ def test_grad_wrt_gain_matches_finite_differences():
 
     def loss(k):
         controller = fatjax.FATController(
-            fatjax.Polynomial(1), fatjax.ConstantGain(k), delta=0.1, robust="tanh", width=0.2
+            fatjax.Polynomial(1), fatjax.ConstantGain(k), delta=0.1, robust=fatjax.Tanh(0.2)
         )
         rollout = fatjax.simulate(
             system, controller, x0, 2.0, n_points=2, options=fatjax.SolveOptions(rtol=1e-11, atol=1e-12)
@@ -163,7 +163,8 @@ def test_non_finite_state_is_its_own_result():
     [
         (lambda: fatjax.FATController(delta=-0.1), ValueError, "delta must be"),
         (lambda: fatjax.FATController(gamma=0.0), ValueError, "gamma must be"),
-        (lambda: fatjax.FATController(robust="sigmoid"), ValueError, "robust must be one of"),
+        (lambda: fatjax.FATController(robust="tanh"), TypeError, "robust must be a fatjax robust term"),
+        (lambda: fatjax.Tanh(0.0), ValueError, "width must be"),
         (lambda: fatjax.FATController(basis="poly"), TypeError, "basis must be"),
         (lambda: fatjax.FATController(weight=-jnp.eye(3)), ValueError, "symmetric positive definite"),
         (lambda: fatjax.Polynomial(order=-1), ValueError, "order must be >= 0"),

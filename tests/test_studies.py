@@ -12,25 +12,21 @@ from fatjax import tune as tuning
 from fatjax import zoo
 from fatjax.loss import Cost, Objective
 
-SETUPS = {
-    "brockett": zoo.brockett,
-    "chained": zoo.chained,
-    "car": zoo.car,
-    "trailer": zoo.trailer,
-    "unicycle": fatjax.paper.unicycle,
-}
-PAIRS = [
-    ("brockett", "fat"),
-    ("brockett", "plain"),
-    ("chained", "fat"),
-    ("chained", "plain"),
-    ("chained", "samson"),
-    ("car", "fat"),
-    ("car", "plain"),
-    ("trailer", "fat"),
-    ("trailer", "plain"),
-    ("unicycle", "polar"),
-]
+SETUPS = zoo.SETUPS  # every named plant: a new one joins these tests by its registry entry
+# The paper's two plants under FAT are studied at length in their own tests; here, the rest.
+BEYOND_PAPER = [plant for plant in SETUPS if plant not in ("unicycle", "rolling-ball")]
+
+
+def _applies(plant: str, name: str) -> bool:
+    try:
+        zoo.controller(name, SETUPS[plant]())
+    except ValueError:
+        return False
+    return True
+
+
+PAIRS = [(plant, name) for plant in BEYOND_PAPER for name in zoo.CONTROLLER_NAMES if _applies(plant, name)]
+PAIRS.append(("unicycle", "polar"))
 
 
 @pytest.mark.parametrize("lockstep", [True, False])
@@ -59,9 +55,9 @@ def test_montecarlo_runs_every_plant_and_controller(plant, name, lockstep):
     assert np.all(result.x0 >= np.asarray(low)) and np.all(result.x0 <= np.asarray(high))
 
 
-@pytest.mark.parametrize("plant", ["brockett", "chained", "car", "trailer"])
+@pytest.mark.parametrize("plant", BEYOND_PAPER)
 def test_tuning_lowers_the_cost_on_every_plant(plant):
-    setup = SETUPS[plant](t1=1.0, robust="tanh")
+    setup = SETUPS[plant](t1=1.0, robust=fatjax.Tanh())
     options = fatjax.SolveOptions(max_steps=2000)
     objective = Objective(setup.system, Cost(1.0, 0.01, 10.0), 1.0, n_points=11, options=options)
     low, high = setup.system.default_box()

@@ -6,6 +6,7 @@ import functools
 import json
 import math
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -15,6 +16,7 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 import fatjax
+from fatjax import statistics
 from fatjax import tune as tuning
 from fatjax.cli import main
 from fatjax.loss import Cost, Objective
@@ -35,8 +37,7 @@ def _smooth_setup(kind="running"):
         gain,
         delta=0.1,
         gamma=0.7,
-        robust="tanh",
-        width=0.3,
+        robust=fatjax.Tanh(0.3),
         weight=jnp.array([[1.2, 0.1, 0.0], [0.1, 0.9, 0.05], [0.0, 0.05, 1.1]]),
         dhat0=jnp.array([[0.1, -0.1, 0.05], [0.0, 0.02, -0.03]]),
     )
@@ -128,6 +129,23 @@ def test_gradient_matches_central_differences(every_objective):
         assert abs(exact - finite_difference) <= 1e-4 * abs(exact), (exact, finite_difference)
 
 
+def test_forward_mode_gives_the_reverse_gradient(smooth):
+    """`options.adjoint = diffrax.ForwardMode()` switches `value_and_grad` to `jacfwd`."""
+    theta = smooth["theta"]
+    objective = smooth["objective"]
+    forward = eqx.tree_at(lambda o: o.options, objective, objective.options.replace(adjoint=diffrax.ForwardMode()))
+    system, controller, _ = _smooth_setup("running")
+    start = tuning.tunable_values(controller, system, NAMES)
+
+    def parameterise(theta):
+        return tuning.with_values(controller, tuning.constrain(theta, start, controller))
+
+    (loss, _), gradient = eqx.filter_jit(lambda t, x: forward.value_and_grad(parameterise, t, x))(theta, X0S)
+    (reference_loss, _), reference = smooth["value_and_grad"](theta, X0S)
+    assert loss == pytest.approx(float(reference_loss), rel=1e-12)
+    np.testing.assert_allclose(_flat(gradient), _flat(reference), rtol=1e-8, atol=1e-12)
+
+
 def test_grad_of_batch_mean_is_mean_of_member_grads(smooth):
     theta = smooth["theta"]
     _, members = smooth["value_and_grad"](theta, X0S)
@@ -186,17 +204,19 @@ def test_objectives_are_what_they_say():
 
 def test_wilson_interval():
     # Against values computed by hand (Wilson 1927; e.g. Newcombe 1998, Table I).
-    assert tuning.wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
-    assert tuning.wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
-    assert tuning.wilson_interval(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
-    assert tuning.wilson_interval(38, 256) == pytest.approx((0.1100947, 0.1971752), abs=1e-6)
-    with pytest.raises(ValueError, match="successes must be in"):
-        tuning.wilson_interval(11, 10)
+    assert statistics.wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert statistics.wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert statistics.wilson_interval(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
+    assert statistics.wilson_interval(38, 256) == pytest.approx((0.1100947, 0.1971752), abs=1e-6)
+    with pytest.raises(ValueError, match="successes must"):
+        statistics.wilson_interval(11, 10)
 
 
 def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
     system = fatjax.Unicycle()
-    controller = fatjax.FATController(CountingBasis(fatjax.Polynomial(1)), fatjax.paper.unicycle_gain(), robust="sign")
+    controller = fatjax.FATController(
+        CountingBasis(fatjax.Polynomial(1)), fatjax.paper.unicycle_gain(), robust=fatjax.Sign()
+    )
     objective = Objective(system, Cost(1.0, 0.01, 10.0), 1.5, n_points=5, options=fatjax.SolveOptions(max_steps=500))
     sampler = tuning.box_sampler([-2.0, -2.0, -1.0], [2.0, 2.0, 1.0], 4)
     optimizer = optax.adam(0.1)
@@ -221,7 +241,7 @@ def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
         progress=False,
     )
     assert CountingBasis.traces[0] == traced
-    assert first.controller.robust == "tanh"  # tuned with the smooth term
+    assert isinstance(first.controller.robust, fatjax.Tanh)  # tuned with the smooth term
     assert len(first.loss_history) == first.steps == 8
     assert first.final_loss == min(first.loss_history) < first.initial_loss == first.loss_history[0]
     assert first.loss_history[1] != fresh.loss_history[1]
@@ -391,12 +411,12 @@ def test_baseline_params_save_load_and_the_cli(tmp_path, capsys):
 def test_evaluate_counts_failures_as_not_converged():
     system = fatjax.Unicycle()
     objective = Objective(system, Cost(), 1.0, n_points=3, options=fatjax.SolveOptions(max_steps=300))
-    controller = fatjax.FATController(fatjax.Polynomial(0), 3.0, robust="tanh")
+    controller = fatjax.FATController(fatjax.Polynomial(0), 3.0, robust=fatjax.Tanh())
     x0s = jnp.array([[0.0, 0.0, 0.0], [1e-3, 0.0, 0.0], [jnp.nan, 0.0, 0.0]])
     report = tuning.evaluate(objective, controller, x0s, tol=0.01)
     assert report["failed"] == 1 and report["members"] == 3
     assert report["converged_fraction"] == pytest.approx(2 / 3)
-    assert report["converged_fraction_ci95"] == pytest.approx(list(tuning.wilson_interval(2, 3)))
+    assert report["converged_fraction_ci95"] == pytest.approx(list(statistics.wilson_interval(2, 3)))
     assert report["final_errors"][2] == np.inf and report["final_errors"][0] == 0.0
     assert report["peak_input"]["max"] == pytest.approx(3e-3, rel=1e-6)
 

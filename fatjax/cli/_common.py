@@ -14,8 +14,11 @@ import os
 import sys
 import tempfile
 
-# Mirrors of fatjax.paper / fatjax.zoo / fatjax.basis constants, so the parser needs no JAX.
-SYSTEM_NAMES = ("brockett", "car", "chained", "rolling-ball", "trailer", "unicycle")
+# Mirrors of fatjax.paper / fatjax.zoo / fatjax.basis / fatjax.robust constants, so the
+# parser needs no JAX (tests/test_cli.py checks each against the library's).
+SYSTEM_NAMES = ("brockett", "car", "chained", "rolling-ball", "trailer", "unicycle")  # zoo.SETUPS
+ROBUST_NAMES = ("sign", "saturation", "tanh")
+DEFAULT_WIDTH = 0.05
 CONTROLLER_NAMES = ("fat", "plain", "polar", "samson")
 BASIS_NAMES = ("polynomial", "legendre", "chebyshev", "fourier", "bumps")
 DEFAULT_ORDER = 2
@@ -129,18 +132,40 @@ def plot_formats() -> dict[str, str]:
     return FigureCanvasBase.get_supported_filetypes()
 
 
+def missing_modules(names) -> list[str]:
+    """Those of the top-level modules `names` that are not installed (none is imported)."""
+    import importlib.util
+
+    return [name for name in names if importlib.util.find_spec(name) is None]
+
+
 class output_file:
     """argparse type: a file to write. Not a folder; its folder must exist (it is not made:
     a missing one is more often a typo than a wish) and take new files. `plot=True` also
-    checks that matplotlib can write the format its suffix names."""
+    checks that matplotlib can write the format its suffix names. `formats={"csv": (),
+    "parquet": ("pandas", "pyarrow")}` allows only those suffixes, each needing the
+    packages named (checked installed, not imported)."""
 
-    def __init__(self, plot: bool = False):
+    def __init__(self, plot: bool = False, formats: dict[str, tuple[str, ...]] | None = None):
         self.plot = plot
+        self.formats = formats
 
     def __call__(self, text: str) -> str:
         if not text:
             raise argparse.ArgumentTypeError("expected a file name, got ''")
         path = os.path.abspath(os.path.expanduser(text))
+        if self.formats is not None:
+            suffix = os.path.splitext(path)[1].lower().lstrip(".")
+            known = ", ".join(f".{name}" for name in self.formats)
+            if suffix not in self.formats:
+                what = f"suffix .{suffix}" if suffix else "no suffix"
+                raise argparse.ArgumentTypeError(f"{text!r} has {what}: use one of {known}")
+            missing = missing_modules(self.formats[suffix])
+            if missing:
+                raise argparse.ArgumentTypeError(
+                    f"writing .{suffix} files ({text!r}) needs {' and '.join(missing)}: "
+                    f'pip install {" ".join(missing)} (or pip install "fatjax[tables]")'
+                )
         if self.plot:
             suffix = os.path.splitext(path)[1].lower().lstrip(".")
             formats = plot_formats()
@@ -173,17 +198,10 @@ class output_file:
 
 
 def system_setup(name: str):
-    """The setup builder of the named system (fatjax.paper / fatjax.zoo)."""
-    from .. import paper, zoo
+    """The setup builder of the named system (fatjax.zoo.SETUPS)."""
+    from .. import zoo
 
-    return {
-        "unicycle": paper.unicycle,
-        "rolling-ball": paper.rolling_ball,
-        "brockett": zoo.brockett,
-        "chained": zoo.chained,
-        "car": zoo.car,
-        "trailer": zoo.trailer,
-    }[name]
+    return zoo.SETUPS[name]
 
 
 def add_setup_arguments(parser: argparse.ArgumentParser, *, x0: bool = True, controller: bool = True) -> None:
@@ -210,8 +228,10 @@ def add_setup_arguments(parser: argparse.ArgumentParser, *, x0: bool = True, con
     parser.add_argument(
         "--delta", type=nonnegative_float, default=0.0, help="robust-term bound delta (default 0, the paper's)"
     )
-    parser.add_argument("--robust", choices=("sign", "saturation", "tanh"), default="sign", help="robust term's shape")
-    parser.add_argument("--width", type=positive_float, default=0.05, help="boundary-layer width for saturation/tanh")
+    parser.add_argument("--robust", choices=ROBUST_NAMES, default="sign", help="robust term's shape")
+    parser.add_argument(
+        "--width", type=positive_float, default=DEFAULT_WIDTH, help="boundary-layer width for saturation/tanh"
+    )
     parser.add_argument(
         "--radius", type=positive_float, help=f"ball radius R in m (rolling-ball only; default {DEFAULT_RADIUS})"
     )
@@ -226,14 +246,14 @@ def setup_from_args(args):
 
     from .. import zoo
     from ..basis import make_basis
+    from ..robust import make_robust
 
     options = dict(
         order=args.order,
         basis=make_basis(args.basis, args.order, args.t1),
         t1=args.t1,
         delta=args.delta,
-        robust=args.robust,
-        width=args.width,
+        robust=make_robust(args.robust, args.width),
     )
     if args.radius is not None:
         if args.system != "rolling-ball":
@@ -274,6 +294,12 @@ def add_machine_arguments(parser: argparse.ArgumentParser, *, processes: bool = 
     from ..devices import cpu_cores
 
     group = parser.add_argument_group("devices and processes")
+    group.add_argument(
+        "--dtype",
+        choices=("float32", "float64"),
+        help="floating point of the whole run (default: float64 on a CPU, float32 on an accelerator, "
+        "where float64 is many times slower)",
+    )
     group.add_argument(
         "--cpu-devices",
         type=positive_int,
@@ -379,16 +405,15 @@ def _keep_stdout_for_us() -> None:
 
 
 def start_jax(args, *, defaults: bool = True) -> None:
-    """Configure JAX for the command, before anything touches it: float64, CPU devices,
-    the compilation cache, and `jax.distributed` when asked. With `defaults` (the command
-    owns the process), one CPU device per core unless --cpu-devices or XLA_FLAGS say
-    otherwise, and the persistent compilation cache."""
+    """Configure JAX for the command, before anything touches it: CPU devices, the
+    compilation cache, `jax.distributed` when asked, and the float type (--dtype; float64
+    on a CPU, float32 on an accelerator). With `defaults` (the command owns the process),
+    one CPU device per core unless --cpu-devices or XLA_FLAGS say otherwise, and the
+    persistent compilation cache."""
     import jax
 
     from ..devices import backend_started, cpu_cores, use_cpu_cores
 
-    # The CLI is an application, so it may choose float64 for the whole process.
-    jax.config.update("jax_enable_x64", True)
     k = getattr(args, "cpu_devices", None)
     if k is not None:
         try:
@@ -410,6 +435,10 @@ def start_jax(args, *, defaults: bool = True) -> None:
         except Exception as error:  # noqa: BLE001 - any failure to connect is one line, not a traceback
             text = " ".join(str(error).split())
             raise MachineError(f"jax.distributed.initialize failed: {text[:300]}") from None
+    # The CLI is an application, so it may choose the float type for the whole process
+    # (asking for the backend starts it: after the device count and distributed set-up).
+    dtype = getattr(args, "dtype", None)
+    jax.config.update("jax_enable_x64", dtype == "float64" or (dtype is None and jax.default_backend() == "cpu"))
 
 
 # -- Output.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 from ._common import (
     CONTROLLER_NAMES,
     UsageError,
@@ -43,8 +45,9 @@ def add_parser(subparsers):
     )
     parser.add_argument(
         "--lockstep",
-        action="store_true",
-        help="solve each chunk as one ODE with one step size (faster; see fatjax montecarlo)",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="--lockstep (the default) or --no-lockstep, as in fatjax montecarlo",
     )
     parser.add_argument(
         "--out",
@@ -103,12 +106,17 @@ def run(args):
         f"{args.system}: {args.n} initial states (seed {args.seed}), "
         f"t1 = {setup.t1:g} s, converged: |x(t1)|_inf < {args.tol:g}"
     )
+    print("  conv.: fraction of all members converged (a failure counts as not), with its 95 % Wilson interval")
     quantiles = " ".join(f"{'q' + format(q, 'g'):>9}" for q in QUANTILES)
-    print(f"  {'controller':<10} {'conv.':>6} {'failed':>6} {quantiles} {'settle s':>9} {'peak |u|':>9} {'steps':>8}")
+    print(
+        f"  {'controller':<10} {'conv.':>6} {'95 % interval':>14} {'failed':>6} {quantiles} "
+        f"{'settle s':>9} {'peak |u|':>9} {'steps':>8}"
+    )
     for name, s in summaries.items():
         finals = " ".join(f"{q:>9.2e}" for q in s.final_error)
+        low, high = s.converged_ci95
         print(
-            f"  {name:<10} {s.converged:>6.2f} {s.failed:>6d} {finals} "
+            f"  {name:<10} {s.converged:>6.2f} {f'[{low:.2f}, {high:.2f}]':>14} {s.failed:>6d} {finals} "
             f"{s.settling_time:>9.3g} {s.peak_input:>9.3g} {s.steps:>8.0f}"
         )
     return 0

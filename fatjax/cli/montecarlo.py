@@ -3,12 +3,14 @@ and a figure."""
 
 from __future__ import annotations
 
+import argparse
 import math
 
 from ._common import (
     UsageError,
     add_machine_arguments,
     add_setup_arguments,
+    finite_float,
     nonnegative_float,
     nonnegative_int,
     output_dir,
@@ -21,13 +23,32 @@ from ._common import (
 
 SAMPLERS = ("box", "gauss", "grid")
 GAUSS_SPREAD = 0.1  # default std of --sampler gauss, as a fraction of the default box's width
+TABLE_FORMATS = {"csv": (), "parquet": ("pandas", "pyarrow")}  # --table suffix -> packages it needs
+
+
+def half_width(text: str) -> float:
+    """argparse type of --until-ci: a 95 % interval's half-width, in (0, 0.5)."""
+    value = finite_float(text)
+    if not 0 < value < 0.5:
+        raise argparse.ArgumentTypeError(f"expected a half-width in (0, 0.5) (e.g. 0.01), got {text!r}")
+    return value
 
 
 def add_parser(subparsers):
     parser = subparsers.add_parser("montecarlo", help="a Monte-Carlo stability study over many initial conditions")
     add_setup_arguments(parser, x0=False)
     parser.add_argument(
-        "--n", type=positive_int, required=True, help="number of members (for --sampler grid, a square: 1681 = 41^2)"
+        "--n",
+        type=positive_int,
+        required=True,
+        help="number of members (for --sampler grid, a square: 1681 = 41^2); with --until-ci, the most to use",
+    )
+    parser.add_argument(
+        "--until-ci",
+        type=half_width,
+        metavar="H",
+        help="a sequential study: add members (a chunk at a time) until the converged fraction's 95 %% "
+        "interval has half-width <= H, --n at most; the result is the fixed-size study of the size it stopped at",
     )
     parser.add_argument("--seed", type=nonnegative_int, default=0, help="root random seed (default %(default)s)")
     parser.add_argument(
@@ -50,9 +71,12 @@ def add_parser(subparsers):
     )
     parser.add_argument(
         "--lockstep",
-        action="store_true",
-        help="solve each chunk as one ODE with one step size: ~2-3x faster, "
-        "numbers then depend on the chunk within the tolerance",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="--lockstep (the default): solve each group of --chunk members as one ODE with one step size, "
+        "~1.6x faster; a member's numbers then depend on --chunk within the solver's tolerance, "
+        "not on the device count. --no-lockstep: solve each member on its own, "
+        "bitwise independent of --chunk and of the devices",
     )
     parser.add_argument("--retry", action="store_true", help="re-run failed members with Kvaerno5 and 10x --max-steps")
     parser.add_argument(
@@ -104,6 +128,13 @@ def add_parser(subparsers):
     parser.add_argument(
         "--plot", type=output_file(plot=True), metavar="FILE", help="write an overview figure (PNG, PDF, ...)"
     )
+    parser.add_argument(
+        "--table",
+        type=output_file(formats=TABLE_FORMATS),
+        metavar="FILE",
+        help="write one row per member (x0, final state and error, converged, settling time, peaks, steps, "
+        'result) to FILE.csv, or FILE.parquet (needs pandas and pyarrow: pip install "fatjax[tables]")',
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object (and no progress bar)")
     add_machine_arguments(parser)
 
@@ -121,6 +152,8 @@ def _sampler(args, setup):
         if std.shape not in ((1,), (m,)):
             raise UsageError(f"--std takes 1 or {m} numbers for {args.system}, got {std.size}")
         return Gaussian(setup.x0, std)
+    if args.until_ci is not None:
+        raise UsageError("--until-ci needs a random --sampler (box or gauss): a grid's first members are not a sample")
     side = math.isqrt(args.n)
     if side * side != args.n:
         raise UsageError(
@@ -148,14 +181,33 @@ def _perturbations(args):
     return perturbations
 
 
+def _percent(fraction: float) -> str:
+    return "nan" if fraction is None or not math.isfinite(fraction) else f"{100 * fraction:.2f}"
+
+
+def _interval(ci) -> str:
+    return f"95 % interval {_percent(ci[0])} to {_percent(ci[1])} %"
+
+
 def _table(info: dict) -> str:
     lines = [
         f"{info['system']}: {info['n']} members, t1 = {info['t1']:g} "
         f"s, tol = {info['tol']:g}, sampler {info['sampler']}",
+    ]
+    if info["until_ci"] is not None:
+        ci = info["converged_fraction_ci95"]
+        half = (ci[1] - ci[0]) / 2 if all(c is not None and math.isfinite(c) for c in ci) else float("nan")
+        reached = "reached" if half <= info["until_ci"] else "not reached"
+        lines.append(
+            f"  sequential: {info['n']} of at most {info['cap']} members; "
+            f"interval half-width {_percent(half)} % (asked <= {_percent(info['until_ci'])} %: {reached})"
+        )
+    lines += [
         f"  failed: {info['n_failed']} "
-        f"({', '.join(f'{k} {v}' for k, v in info['failures'].items()) or 'none'}), retried: {info['n_retried']}",
+        f"({', '.join(f'{k} {v}' for k, v in info['failures'].items()) or 'none'}), retried: {info['n_retried']}; "
+        f"{_percent(info['n_failed'] / info['n'])} % of all members, {_interval(info['failed_fraction_ci95'])}",
         f"  every state within tol at t1: {info['n_converged']} of {info['n'] - info['n_failed']} successful members "
-        f"({100 * info['converged_fraction']:.2f} %)",
+        f"({_percent(info['converged_fraction'])} %, {_interval(info['converged_fraction_ci95'])})",
         f"  {'state':>8} {'p50 |x(t1)|':>12} {'p90':>12} {'p99':>12}",
     ]
     for name, q in info["final_abs_quantiles"].items():
@@ -198,6 +250,7 @@ def run(args):
         options=MONTECARLO_OPTIONS.replace(max_steps=args.max_steps),
         retry=SolveOptions(diffrax.Kvaerno5(), max_steps=10 * args.max_steps) if args.retry else None,
         lockstep=args.lockstep,
+        until_ci=args.until_ci,
         progress=not args.json,
     )
     info = {
@@ -209,6 +262,10 @@ def run(args):
         "delta": args.delta,
     }
     info |= result.summary()
+    info["cap"] = args.n  # with --until-ci, "n" is the members used
+    info["lockstep"] = args.lockstep
+    if args.table and jax.process_index() == 0:  # one writer when several processes share the study
+        write_table(result, args.table)
     if args.plot:
         from .. import plot
 
@@ -220,3 +277,35 @@ def run(args):
     else:
         print(_table(info))
     return 0
+
+
+def write_table(result, path: str) -> None:
+    """`result.table()` to `path`: `.csv` with the standard library (booleans as 1/0, a
+    missing number, such as a failed member's final error, as an empty field, `inf` as
+    inf), `.parquet` through pandas and pyarrow."""
+    import csv
+    import os
+
+    import numpy as np
+
+    columns = result.table()
+    if os.path.splitext(path)[1].lower() == ".parquet":
+        import pandas as pd
+
+        pd.DataFrame(columns).to_parquet(path, index=False)
+        return
+
+    def cell(value):
+        if isinstance(value, (bool, np.bool_)):
+            return int(value)
+        if isinstance(value, (float, np.floating)):
+            return "" if np.isnan(value) else repr(float(value))
+        if isinstance(value, np.integer):
+            return int(value)
+        return value
+
+    with open(path, "w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(columns)
+        for row in zip(*columns.values(), strict=True):
+            writer.writerow([cell(value) for value in row])

@@ -227,7 +227,7 @@ def run(args):
         "heldout": {name: {k: v for k, v in e.items() if k != "final_errors"} for name, e in evaluations.items()},
     }
     if args.out:
-        robust = getattr(result.controller, "robust", None)
+        robust = getattr(getattr(result.controller, "robust", None), "name", None)  # its name, e.g. "tanh"
         tuning.save_params(
             args.out,
             result.values,

@@ -12,6 +12,13 @@ from .rollout import _axes
 __all__ = ["convergence", "final_histogram", "region_of_attraction", "settling_times", "study_overview"]
 
 
+def _converged_label(result) -> str:
+    """ "12.8 % (95 % CI 11.4-14.3 %)": the converged fraction (over successful members)
+    with its Wilson interval."""
+    low, high = result.converged_fraction_ci95
+    return f"{100 * result.converged_fraction:.1f} % (95 % CI {100 * low:.1f}-{100 * high:.1f} %)"
+
+
 def _final_error(result) -> np.ndarray:
     """`max_j |x_j(t1)|` per member, angles wrapped (nan for failed members)."""
     error = np.max(result.final_error, axis=1)
@@ -69,7 +76,7 @@ def region_of_attraction(result, states=(0, 1), *, color: str = "final", shape=N
     axis.figure.colorbar(image, ax=axis, label=label)
     axis.set_xlabel(f"{result.state_names[i]}(0)")
     axis.set_ylabel(f"{result.state_names[j]}(0)")
-    axis.set_title(f"region of attraction: {100 * result.converged_fraction:.1f} % within {result.tol:g} at t1")
+    axis.set_title(f"region of attraction\n{_converged_label(result)} within {result.tol:g} at t1", fontsize="medium")
     return axis
 
 
@@ -92,19 +99,25 @@ def final_histogram(result, ax=None):
 
 
 def convergence(result, ax=None):
-    """Fraction of successful members within `tol` at each time, and the fraction that has
-    settled (stays within `tol` to `t1`) by each time."""
+    """Fraction of successful members within `tol` at each time, with its 95 % Wilson band
+    (`result.convergence_fraction_ci95`), and the fraction that has settled (stays within
+    `tol` to `t1`) by each time. The title gives the converged fraction at `t1` with its
+    interval."""
     (axis,) = _axes(ax, 1)
     settling = result.settling_time[result.successful]
     settled = (
         np.mean(settling[None, :] <= result.ts[:, None], axis=1) if settling.size else np.full(result.ts.shape, np.nan)
     )
-    axis.plot(result.ts, result.convergence_fraction, label="within tol at t")
+    band = result.convergence_fraction_ci95
+    (line,) = axis.plot(result.ts, result.convergence_fraction, label="within tol at t")
+    axis.fill_between(
+        result.ts, band[:, 0], band[:, 1], color=line.get_color(), alpha=0.25, lw=0, label="95 % interval"
+    )
     axis.plot(result.ts, settled, ls="--", label="settled by t")
     axis.set_ylim(-0.02, 1.02)
     axis.set_xlabel("t [s]")
     axis.set_ylabel("fraction of members")
-    axis.set_title(f"convergence (max_j |x_j| < {result.tol:g})")
+    axis.set_title(f"max_j |x_j| < {result.tol:g}: {_converged_label(result)} at t1", fontsize="medium")
     axis.legend(loc="best", fontsize="small")
     return axis
 
