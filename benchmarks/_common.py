@@ -154,7 +154,7 @@ def draw_unicycle_x0s(n: int, seed: int = 0) -> np.ndarray:
 
     import fatjax
 
-    montecarlo_module = importlib.import_module("fatjax.montecarlo")
+    montecarlo_module = importlib.import_module("fatjax._montecarlo")
     system = fatjax.Unicycle()
     # _draw reads these three fields of montecarlo's _Problem.
     problem = types.SimpleNamespace(sampler=fatjax.Box.default(system), system=system, perturbations=())

@@ -78,7 +78,7 @@ def run(quick: bool = False) -> dict:
     from scipy.integrate import solve_ivp
 
     import fatjax
-    from fatjax.montecarlo import MONTECARLO_OPTIONS
+    from fatjax._montecarlo import MONTECARLO_OPTIONS
 
     _configure(None)
 

@@ -2,13 +2,13 @@
 
 The public names are loaded on first use (PEP 562), so that `import fatjax` (and the
 `fatjax` command's `--help`) does not pay for JAX, diffrax and optax until something
-needs them."""
+needs them. Implementation modules are private (`fatjax._simulate`, ...) where a public
+function has the concept's name (`fatjax.simulate`, `fatjax.montecarlo`, ...)."""
 
 from __future__ import annotations
 
 import importlib
 import sys
-import types
 from typing import TYPE_CHECKING
 
 __version__ = "0.1.0"
@@ -27,13 +27,13 @@ _NAMES = {
         "Polynomial",
         "make_basis",
     ),
-    "compare": ("Summary", "compare", "summarize"),
+    "_compare": ("Summary", "compare", "summarize"),
     "controller": ("AbstractController", "FATController", "Feedback"),
     "devices": ("cpu_cores", "use_cpu_cores"),
     "disturbances": ("AbstractDisturbance", "BandLimitedNoise", "ConstantBias", "Sinusoid", "Sum"),
     "gains": ("AbstractGain", "ConstantGain", "ExponentialGain"),
     "loss": ("Cost", "Objective"),
-    "montecarlo": ("MonteCarloResult", "montecarlo"),
+    "_montecarlo": ("MonteCarloResult", "montecarlo"),
     "samplers": (
         "AbstractPerturbation",
         "AbstractSampler",
@@ -49,7 +49,7 @@ _NAMES = {
     "_options": ("SolveOptions",),
     "_results": ("RESULTS", "result_name"),
     "robust": ("ROBUST_NAMES", "AbstractRobust", "Saturation", "Sign", "Tanh", "make_robust"),
-    "simulate": ("Rollout", "closed_loop", "simulate", "simulate_batch"),
+    "_simulate": ("Rollout", "closed_loop", "simulate", "simulate_batch"),
     "solvers": ("Tsit5Unrolled",),
     "systems": (
         "AbstractSystem",
@@ -64,14 +64,10 @@ _NAMES = {
         "wrap_angle",
         "wrap_angles",
     ),
-    "worst_case": ("WorstCaseResult", "worst_case"),
+    "_worst_case": ("WorstCaseResult", "worst_case"),
 }
 _MODULES = ("loss", "paper", "statistics", "tune", "zoo")  # public as modules: fatjax.paper.unicycle(), ...
 _WHERE = {name: module for module, names in _NAMES.items() for name in names}
-# Where a public function has its submodule's name (fatjax.simulate, .compare, .montecarlo),
-# the function wins, however the submodule came to be imported.
-_SHADOWED = frozenset(name for name in _WHERE if name in _NAMES)
-
 __all__ = sorted([*_WHERE, *_MODULES])
 
 
@@ -90,21 +86,14 @@ def __dir__():
     return sorted({*globals(), *__all__})
 
 
-class _Package(types.ModuleType):
-    def __setattr__(self, name, value):
-        # The import system binds `fatjax.simulate` to the submodule once it is loaded;
-        # keep the public function there instead.
-        if name in _SHADOWED and isinstance(value, types.ModuleType):
-            value = getattr(value, name)
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package
-
 if TYPE_CHECKING:  # what static tools see: the eager imports the table above stands for
     from . import loss, paper, statistics, tune, zoo
+    from ._compare import Summary, compare, summarize
+    from ._montecarlo import MonteCarloResult, montecarlo
     from ._options import SolveOptions
     from ._results import RESULTS, result_name
+    from ._simulate import Rollout, closed_loop, simulate, simulate_batch
+    from ._worst_case import WorstCaseResult, worst_case
     from .analysis import Accessibility, accessibility, accessibility_rank, bracket_words, lie_bracket
     from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
     from .basis import (
@@ -117,13 +106,11 @@ if TYPE_CHECKING:  # what static tools see: the eager imports the table above st
         Polynomial,
         make_basis,
     )
-    from .compare import Summary, compare, summarize
     from .controller import AbstractController, FATController, Feedback
     from .devices import cpu_cores, use_cpu_cores
     from .disturbances import AbstractDisturbance, BandLimitedNoise, ConstantBias, Sinusoid, Sum
     from .gains import AbstractGain, ConstantGain, ExponentialGain
     from .loss import Cost, Objective
-    from .montecarlo import MonteCarloResult, montecarlo
     from .robust import ROBUST_NAMES, AbstractRobust, Saturation, Sign, Tanh, make_robust
     from .samplers import (
         AbstractPerturbation,
@@ -137,7 +124,6 @@ if TYPE_CHECKING:  # what static tools see: the eager imports the table above st
         ScaleParameter,
         default_box,
     )
-    from .simulate import Rollout, closed_loop, simulate, simulate_batch
     from .solvers import Tsit5Unrolled
     from .systems import (
         AbstractSystem,
@@ -152,4 +138,3 @@ if TYPE_CHECKING:  # what static tools see: the eager imports the table above st
         wrap_angle,
         wrap_angles,
     )
-    from .worst_case import WorstCaseResult, worst_case

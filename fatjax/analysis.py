@@ -31,7 +31,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._checks import check_int, check_positive
-from .simulate import cast_floats
+from ._simulate import cast_floats
 from .systems import AbstractSystem
 
 __all__ = ["Accessibility", "accessibility", "accessibility_rank", "bracket_words", "lie_bracket"]

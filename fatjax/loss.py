@@ -52,8 +52,8 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._checks import check_finite, check_int, check_nonnegative, check_positive, concrete
 from ._options import SolveOptions
+from ._simulate import simulate
 from .controller import AbstractController, Feedback
-from .simulate import simulate
 from .systems import AbstractSystem
 
 __all__ = ["OBJECTIVES", "OBJECTIVE_OPTIONS", "Cost", "MemberCost", "Objective", "log_error"]

@@ -103,13 +103,13 @@ def test_lazy_package_names():
 
     for name in fatjax.__all__:
         assert getattr(fatjax, name) is not None, name
-    import fatjax.compare
-    import fatjax.montecarlo
-    import fatjax.simulate  # noqa: F401
+    import fatjax._compare
+    import fatjax._montecarlo
+    import fatjax._simulate  # noqa: F401
 
-    # The functions, not the submodules of the same names.
+    # The functions: their implementation modules are private, so nothing shadows them.
     assert callable(fatjax.simulate) and callable(fatjax.montecarlo) and callable(fatjax.compare)
-    assert fatjax.simulate.__module__ == "fatjax.simulate"
+    assert fatjax.simulate.__module__ == "fatjax._simulate"
     assert {"Unicycle", "montecarlo", "paper", "use_cpu_cores"} <= set(dir(fatjax))
     with pytest.raises(AttributeError, match="no attribute 'frobnicate'"):
         fatjax.frobnicate  # noqa: B018

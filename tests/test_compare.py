@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import fatjax
+from fatjax._compare import QUANTILES
 from fatjax.cli import main
 from fatjax.cli.compare import _applicable
-from fatjax.compare import QUANTILES
 
 
 def test_error_wraps_angles_only():

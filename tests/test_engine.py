@@ -12,7 +12,7 @@ import pytest
 import fatjax
 from fatjax import statistics
 from fatjax._engine import StudyFolderWarning
-from fatjax.montecarlo import MEMBER_FIELDS
+from fatjax._montecarlo import MEMBER_FIELDS
 
 from .test_montecarlo import T1, N, assert_same_study, study
 

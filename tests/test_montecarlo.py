@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 import fatjax
+from fatjax._montecarlo import MEMBER_FIELDS
 from fatjax.cli import main
-from fatjax.montecarlo import MEMBER_FIELDS
 
 T1 = 2.0
 N = 40

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import fatjax
+from fatjax._worst_case import _surrogate
 from fatjax.cli import main
-from fatjax.worst_case import _surrogate
 
 from . import reference
 

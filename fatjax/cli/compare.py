@@ -83,7 +83,7 @@ def _applicable(setup, names):
 
 
 def run(args):
-    from ..compare import QUANTILES, compare
+    from .._compare import QUANTILES, compare
 
     setup = setup_from_args(args)
     controllers = _applicable(setup, args.controllers)

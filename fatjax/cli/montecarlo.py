@@ -232,8 +232,8 @@ def run(args):
     import diffrax
     import jax
 
+    from .._montecarlo import MONTECARLO_OPTIONS, montecarlo
     from .._options import SolveOptions
-    from ..montecarlo import MONTECARLO_OPTIONS, montecarlo
 
     result = montecarlo(
         setup.system,

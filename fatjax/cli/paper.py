@@ -54,7 +54,7 @@ def run(args):
     import numpy as np
 
     from .. import paper, plot
-    from ..simulate import simulate
+    from .._simulate import simulate
     from .simulate import summary
 
     os.makedirs(args.out, exist_ok=True)

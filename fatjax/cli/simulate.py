@@ -38,7 +38,7 @@ def summary(name: str, setup, rollout) -> dict:
 
 def run(args):
     from .._options import SolveOptions
-    from ..simulate import simulate
+    from .._simulate import simulate
 
     setup = setup_from_args(args)
     rollout = simulate(*setup, options=SolveOptions(rtol=args.rtol, atol=args.atol))

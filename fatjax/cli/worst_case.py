@@ -136,7 +136,7 @@ def run(args):
     import jax
     import numpy as np
 
-    from ..worst_case import worst_case
+    from .._worst_case import worst_case
 
     result = worst_case(
         setup.system,

@@ -32,9 +32,9 @@ from ._checks import check_int, check_positive
 from ._engine import LANE_MULTIPLE, Engine, chunk_length, fingerprint
 from ._options import SolveOptions
 from ._results import RESULTS, result_code, result_name
+from ._simulate import simulate, simulate_batch
 from .controller import AbstractController
 from .samplers import AbstractPerturbation, AbstractSampler, Box
-from .simulate import simulate, simulate_batch
 from .systems import AbstractSystem
 
 __all__ = ["MEMBER_FIELDS", "MONTECARLO_OPTIONS", "MonteCarloResult", "montecarlo"]

@@ -41,12 +41,12 @@ import numpy as np
 import optax
 
 from ._checks import check_finite, check_int, check_nonnegative, check_positive
+from ._montecarlo import MONTECARLO_OPTIONS
 from ._options import SolveOptions
+from ._simulate import Rollout, simulate
 from .controller import AbstractController
 from .disturbances import ConstantBias, Sum
-from .montecarlo import MONTECARLO_OPTIONS
 from .samplers import Box, default_box
-from .simulate import Rollout, simulate
 from .systems import AbstractSystem
 from .tune import smooth
 

@@ -26,9 +26,9 @@ import numpy as np
 
 from . import statistics
 from ._checks import check_finite
+from ._montecarlo import MonteCarloResult, montecarlo
 from ._options import SolveOptions
 from .controller import AbstractController
-from .montecarlo import MonteCarloResult, montecarlo
 from .samplers import InitialStates
 from .systems import AbstractSystem
 
