@@ -392,7 +392,12 @@ def tune(
     start = tunable_values(controller, objective.system, names)
     theta, history, failed, first = unconstrain(start, controller), [], [], 0
     if resume and os.path.exists(checkpoint):
-        values, meta = read_params(checkpoint)
+        try:
+            values, meta = read_params(checkpoint)
+        except ValueError as error:
+            # A checkpoint cut short (a kill mid-write cannot do it: writes are atomic, but a
+            # full disk or a bad copy can) is lost progress, not lost work: say how to go on.
+            raise ValueError(f"{error}; delete it (or tune without resume) to start over") from None
         if set(values) != set(names):
             raise ValueError(
                 f"checkpoint {os.fspath(checkpoint)!r} holds {sorted(values)}, "

@@ -161,12 +161,13 @@ def test_signal_keeps_finished_chunks_and_resume_equals_uninterrupted(
     last = err.strip().splitlines()[-1]
     assert last == f"fatjax: {word}; finished chunks are in {out}: run the same command again to resume", err
     kept = _chunk_files(out)
-    assert 0 < len(kept) < 16
+    chunk = json.loads(uninterrupted)["chunk_size"]  # members per chunk file: --chunk per device
+    assert 0 < len(kept) < 4096 // chunk
 
     again = subprocess.run(_fatjax(*STUDY, "--out", out), capture_output=True, text=True, timeout=300, env=_env(cache))
     assert again.returncode == 0, again.stderr
     resumed = json.loads(again.stdout)
-    assert resumed["computed"] == 4096 - 256 * len(kept)
+    assert resumed["computed"] == 4096 - chunk * len(kept)
     assert resumed["devices"] == len(os.sched_getaffinity(0))  # one CPU device per core by default
     assert _statistics(again.stdout) == _statistics(uninterrupted)
 
@@ -276,3 +277,13 @@ def test_damaged_chunk_file_is_one_line_or_recomputed(tmp_path, cache):
     warning = [line for line in again.stderr.splitlines() if str(chunk) in line]
     assert len(warning) == 1 and warning[0].startswith("fatjax: warning:") and "computing it again" in warning[0]
     assert _statistics(again.stdout) == _statistics(first.stdout)
+
+
+@pytest.mark.parametrize("content", ['{"format": "fatjax-params", "params": {"a": [1.0, ', "\x00garbage", "[]"])
+def test_damaged_tuning_checkpoint_says_what_to_do(capsys, tmp_path, content):
+    checkpoint = tmp_path / "best.json"
+    checkpoint.write_text(content)
+    code = main(["tune", "unicycle", "--checkpoint", str(checkpoint), "--resume", "--steps", "1", "--batch", "2"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "\n" not in err and "Traceback" not in err, err
+    assert str(checkpoint) in err and "delete it" in err
