@@ -13,14 +13,18 @@ tools drive it unchanged. `Feedback.ustar` is the commanded velocity `G u` for a
 from __future__ import annotations
 
 import math
+import operator
+from collections.abc import Mapping
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._checks import check_positive
+from .constraints import Positive, Tunable
 from .controller import AbstractController, Feedback
-from .gains import AbstractGain, ConstantGain
+from .gains import AbstractGain, ConstantGain, gain_tunables
 from .systems import AbstractSystem, ChainedForm, Unicycle, wrap_angle
 
 __all__ = ["PolarUnicycle", "ProjectedFeedback", "SamsonChained"]
@@ -33,6 +37,10 @@ def _as_float(value) -> Array:
 def _no_state(x) -> Array:
     """The controller state of a stateless controller (and its derivative)."""
     return jnp.zeros((0,), x.dtype)
+
+
+def _positive_scalars(*names: str) -> dict[str, Tunable]:
+    return {name: Tunable(operator.attrgetter(name), Positive(), "scalar") for name in names}
 
 
 def _driven(system: AbstractSystem, x, u) -> Feedback:
@@ -58,6 +66,8 @@ class ProjectedFeedback(AbstractController):
     """
 
     gain: AbstractGain
+
+    tunables: ClassVar[Mapping[str, Tunable]] = gain_tunables()
 
     def __init__(self, gain: AbstractGain | float = 1.0):
         self.gain = gain if isinstance(gain, AbstractGain) else ConstantGain(gain)
@@ -105,6 +115,8 @@ class PolarUnicycle(AbstractController):
     gamma: Float[Array, ""]
     k: Float[Array, ""]
     h: Float[Array, ""]
+
+    tunables: ClassVar[Mapping[str, Tunable]] = _positive_scalars("gamma", "k", "h")
 
     def __init__(self, gamma=3.0, k=6.0, h=1.0):
         for name, value in (("gamma", gamma), ("k", k), ("h", h)):
@@ -156,6 +168,8 @@ class SamsonChained(AbstractController):
     rate: Float[Array, ""]
     excitation: Float[Array, ""]
     frequency: Float[Array, ""]
+
+    tunables: ClassVar[Mapping[str, Tunable]] = _positive_scalars("k1", "rate", "excitation", "frequency")
 
     def __init__(self, k1=2.0, rate=2.0, excitation=3.0, frequency=1.0):
         for name, value in (("k1", k1), ("rate", rate), ("excitation", excitation), ("frequency", frequency)):

@@ -9,7 +9,9 @@ shape `(N + 1, m)`, and the augmented state is the pytree `(x, dhat)`.
 from __future__ import annotations
 
 import abc
-from typing import Any, NamedTuple
+import operator
+from collections.abc import Mapping
+from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -18,7 +20,8 @@ from jaxtyping import Array, Float
 
 from ._checks import check_nonnegative, check_positive, check_vector, concrete
 from .basis import AbstractBasis, Polynomial
-from .gains import AbstractGain, ConstantGain
+from .constraints import SPD, NonNegative, Positive, Real, Tunable
+from .gains import AbstractGain, ConstantGain, gain_tunables
 from .robust import AbstractRobust, Sign
 from .systems import AbstractSystem
 
@@ -33,7 +36,13 @@ class Feedback(NamedTuple):
 
 
 class AbstractController(eqx.Module):
-    """The interface `simulate`, `montecarlo` and `tune` drive."""
+    """The interface `simulate`, `montecarlo` and `tune` drive.
+
+    `tunables`: the parameters `fatjax.tune` may move, name -> `fatjax.constraints.Tunable`
+    (where the field lives, how it is constrained, the shape it is tuned in).
+    """
+
+    tunables: ClassVar[Mapping[str, Tunable]] = {}
 
     @abc.abstractmethod
     def init(self, system: AbstractSystem, x0: Float[Array, " m"]) -> Any:
@@ -78,6 +87,15 @@ class FATController(AbstractController):
     robust: AbstractRobust
     weight: Float[Array, "m m"] | None
     dhat0: Float[Array, "size m"] | None
+
+    tunables: ClassVar[Mapping[str, Tunable]] = {
+        **gain_tunables(),
+        "gamma": Tunable(operator.attrgetter("gamma"), Positive()),
+        "delta": Tunable(operator.attrgetter("delta"), NonNegative()),
+        "width": Tunable(operator.attrgetter("robust.width"), Positive()),  # the robust term's boundary layer
+        "weight": Tunable(operator.attrgetter("weight"), SPD(), "matrix"),
+        "dhat0": Tunable(operator.attrgetter("dhat0"), Real(), "table"),
+    }
 
     def __init__(
         self,

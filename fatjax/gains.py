@@ -6,6 +6,8 @@ Gain values are arrays, so changing them never recompiles and gradients flow to 
 from __future__ import annotations
 
 import abc
+from collections.abc import Mapping
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -13,8 +15,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._checks import check_finite, check_nonnegative, check_positive, concrete
+from .constraints import NonNegative, Positive, Real, Tunable
 
-__all__ = ["AbstractGain", "ConstantGain", "ExponentialGain"]
+__all__ = ["AbstractGain", "ConstantGain", "ExponentialGain", "gain_tunables"]
 
 
 def _as_float(value) -> Array:
@@ -22,7 +25,13 @@ def _as_float(value) -> Array:
 
 
 class AbstractGain(eqx.Module):
-    """The diagonal of the positive gain matrix `K(t)` in eq. (13)."""
+    """The diagonal of the positive gain matrix `K(t)` in eq. (13).
+
+    `tunables`: the parameters `fatjax.tune` may move, name -> `Tunable(get, constraint,
+    shape)` with `get` taking the gain.
+    """
+
+    tunables: ClassVar[Mapping[str, Tunable]] = {}
 
     @abc.abstractmethod
     def __call__(self, t) -> Float[Array, "*m"]:
@@ -33,6 +42,8 @@ class ConstantGain(AbstractGain):
     """`K = diag(k)`, constant."""
 
     k: Float[Array, "*m"]
+
+    tunables: ClassVar[Mapping[str, Tunable]] = {"k": Tunable(lambda g: g.k, Positive())}
 
     def __init__(self, k):
         check_positive("k", k)
@@ -55,6 +66,12 @@ class ExponentialGain(AbstractGain):
     rate: Float[Array, "*m"]
     t0: Float[Array, "*m"]
 
+    tunables: ClassVar[Mapping[str, Tunable]] = {
+        "a": Tunable(lambda g: g.a, NonNegative()),
+        "b": Tunable(lambda g: g.b, NonNegative()),
+        "rate": Tunable(lambda g: g.rate, Real()),
+    }
+
     def __init__(self, a=0.0, b=1.0, rate=1.0, t0=0.0):
         check_nonnegative("a", a)
         check_nonnegative("b", b)
@@ -67,3 +84,19 @@ class ExponentialGain(AbstractGain):
 
     def __call__(self, t):
         return self.a + self.b * jnp.exp(self.rate * (t + self.t0))
+
+
+def _through_gain(get):
+    return lambda controller: get(controller.gain)
+
+
+def gain_tunables(*classes: type[AbstractGain]) -> dict[str, Tunable]:
+    """The `tunables` entries of a controller with a `gain` field: those of each gain
+    class in `classes` (default `ConstantGain`, `ExponentialGain`), reached through the
+    controller and marked with their gain class (tunable only while the gain is one)."""
+    classes = classes or (ConstantGain, ExponentialGain)
+    return {
+        name: Tunable(_through_gain(entry.get), entry.constraint, entry.shape, gain=cls)
+        for cls in classes
+        for name, entry in cls.tunables.items()
+    }

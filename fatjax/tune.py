@@ -5,7 +5,9 @@ parameters (`tunable(controller)`: the FAT controller's, and the baselines' own,
 comparison can put tuned against tuned) is moved by an optax optimiser to lower the batch
 cost of `fatjax.loss.Objective`; everything else stays as given.
 
-- Parameters live in an unconstrained space: positive ones (`k`, `gamma`, `width`, the
+- Each controller class declares what may be tuned (its `tunables` table, of
+  `fatjax.constraints.Tunable`); the constraint objects map each parameter to and
+  from an unconstrained space. Parameters live in that space: positive ones (`k`, `gamma`, `width`, the
   baselines' gains, and the entries of `a`, `b`, `delta` that start positive) through
   `log`, `W` through a Cholesky factor with a log-diagonal (so it stays symmetric
   positive definite), the gains' `rate` and `dhat0` as they are. Entries of `a`, `b`,
@@ -28,7 +30,6 @@ import dataclasses
 import functools
 import json
 import math
-import operator
 import os
 import sys
 import tempfile
@@ -44,8 +45,8 @@ import optax
 from . import statistics
 from ._checks import check_int, check_nonnegative, check_positive
 from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
+from .constraints import Tunable
 from .controller import AbstractController, FATController
-from .gains import ConstantGain, ExponentialGain
 from .loss import Objective
 from .robust import AbstractRobust, make_robust
 from .systems import AbstractSystem
@@ -71,48 +72,16 @@ __all__ = [
 _FORMAT = "fatjax-params"
 
 
-class _Field(NamedTuple):
-    get: Callable  # controller -> the field (None where it defaults)
-    kind: str  # "positive", "nonnegative" (structural zeros kept), "real", "spd"
-    shape: str = "state"  # tuned as: "state" one per state (m,); "scalar" (); "matrix" (m, m); "table" (N + 1, m)
-    gain: type | None = None  # the gain class the field belongs to, if any
+# The controllers `tune` knows: each declares its parameters (and how they are
+# constrained) as its class's `tunables` table; a new one is a class and an entry here.
+_CONTROLLERS: tuple[type[AbstractController], ...] = (FATController, ProjectedFeedback, PolarUnicycle, SamsonChained)
+TUNABLE = {cls.__name__: tuple(cls.tunables) for cls in _CONTROLLERS}
 
 
-# The parameters of a gain schedule (`FATController.gain`, `ProjectedFeedback.gain`).
-_GAIN_FIELDS = {
-    "k": _Field(lambda c: c.gain.k, "positive", gain=ConstantGain),
-    "a": _Field(lambda c: c.gain.a, "nonnegative", gain=ExponentialGain),
-    "b": _Field(lambda c: c.gain.b, "nonnegative", gain=ExponentialGain),
-    "rate": _Field(lambda c: c.gain.rate, "real", gain=ExponentialGain),
-}
-
-
-def _positive_scalars(*names: str) -> dict[str, _Field]:
-    return {name: _Field(operator.attrgetter(name), "positive", "scalar") for name in names}
-
-
-# controller class -> name -> where the parameter lives in it and how it is constrained.
-_FIELDS: dict[type, dict[str, _Field]] = {
-    FATController: {
-        **_GAIN_FIELDS,
-        "gamma": _Field(lambda c: c.gamma, "positive"),
-        "delta": _Field(lambda c: c.delta, "nonnegative"),
-        "width": _Field(lambda c: c.robust.width, "positive"),  # the robust term's boundary layer
-        "weight": _Field(lambda c: c.weight, "spd", "matrix"),
-        "dhat0": _Field(lambda c: c.dhat0, "real", "table"),
-    },
-    ProjectedFeedback: _GAIN_FIELDS,
-    PolarUnicycle: _positive_scalars("gamma", "k", "h"),
-    SamsonChained: _positive_scalars("k1", "rate", "excitation", "frequency"),
-}
-TUNABLE = {cls.__name__: tuple(fields) for cls, fields in _FIELDS.items()}
-
-
-def _fields(controller) -> dict[str, _Field]:
-    for cls in type(controller).__mro__:
-        if cls in _FIELDS:
-            return _FIELDS[cls]
-    raise TypeError(f"controller must be one of fatjax's {', '.join(TUNABLE)}, got {controller!r}")
+def _fields(controller) -> Mapping[str, Tunable]:
+    if not isinstance(controller, _CONTROLLERS):
+        raise TypeError(f"controller must be one of fatjax's {', '.join(TUNABLE)}, got {controller!r}")
+    return type(controller).tunables
 
 
 def tunable(controller: AbstractController) -> tuple[str, ...]:
@@ -147,7 +116,7 @@ def _check_names(controller, names) -> tuple[str, ...]:
     return names
 
 
-def _shape(field: _Field, controller, system: AbstractSystem) -> tuple[int, ...]:
+def _shape(field: Tunable, controller, system: AbstractSystem) -> tuple[int, ...]:
     """The shape a parameter is tuned (and saved) in."""
     m = system.state_dim
     if field.shape == "table":
@@ -167,12 +136,9 @@ def tunable_values(controller: AbstractController, system: AbstractSystem, names
         shape = _shape(field, controller, system)
         value = field.get(controller)
         if value is None:  # only W and dhat0 default to None
-            value = jnp.eye(shape[0], dtype=dtype) if field.kind == "spd" else jnp.zeros(shape, dtype)
+            value = field.constraint.default(shape, dtype)
         value = jnp.broadcast_to(jnp.asarray(value, dtype), shape)
-        if field.kind == "nonnegative" and not np.any(np.asarray(value) > 0):
-            raise ValueError(
-                f"{name!r} is 0 in every state, and zeros stay zero when tuned; give it a small positive start"
-            )
+        field.constraint.check_start(name, value)
         values[name] = value
     return values
 
@@ -180,18 +146,8 @@ def tunable_values(controller: AbstractController, system: AbstractSystem, names
 def unconstrain(values: Mapping[str, jax.Array], controller: AbstractController) -> dict[str, jax.Array]:
     """The unconstrained parameters that `constrain` maps back to `values` (parameters of
     `controller`, whose class says how each is constrained)."""
-    fields, theta = _fields(controller), {}
-    for name, value in values.items():
-        kind = fields[name].kind
-        if kind in ("positive", "nonnegative"):
-            # Zeros (structural, see the module docstring) get log 1 = 0 and a mask later.
-            theta[name] = jnp.log(jnp.where(value > 0, value, jnp.ones_like(value)))
-        elif kind == "spd":
-            factor = jnp.linalg.cholesky(value)
-            theta[name] = jnp.tril(factor, -1) + jnp.diag(jnp.log(jnp.diag(factor)))
-        else:
-            theta[name] = value
-    return theta
+    fields = _fields(controller)
+    return {name: fields[name].constraint.unconstrain(value) for name, value in values.items()}
 
 
 def constrain(
@@ -199,19 +155,8 @@ def constrain(
 ) -> dict[str, jax.Array]:
     """Parameter values of `controller` from unconstrained `theta`; `start` (the values
     tuning began from) says where the structural zeros of `a`, `b`, `delta` are."""
-    fields, values = _fields(controller), {}
-    for name, value in theta.items():
-        kind = fields[name].kind
-        if kind == "positive":
-            values[name] = jnp.exp(value)
-        elif kind == "nonnegative":
-            values[name] = jnp.where(start[name] > 0, jnp.exp(value), jnp.zeros_like(value))
-        elif kind == "spd":
-            factor = jnp.tril(value, -1) + jnp.diag(jnp.exp(jnp.diag(value)))
-            values[name] = factor @ factor.T
-        else:
-            values[name] = value
-    return values
+    fields = _fields(controller)
+    return {name: fields[name].constraint.constrain(value, start.get(name)) for name, value in theta.items()}
 
 
 def with_values(controller: AbstractController, values: Mapping[str, Any]) -> AbstractController:
@@ -571,12 +516,8 @@ def load_params(path: str | os.PathLike, controller: AbstractController, system:
                 f"{where!r}: parameter {name!r} must have shape {expected} "
                 f"for {type(system).__name__}, got {value.shape}"
             )
-        kind = field.kind
-        finite = np.all(np.isfinite(value))
-        if not finite or (kind == "positive" and np.any(value <= 0)) or (kind == "nonnegative" and np.any(value < 0)):
-            bound = {"positive": " and > 0", "nonnegative": " and >= 0"}.get(kind, "")
-            raise ValueError(f"{where!r}: parameter {name!r} must be finite{bound}, got {value.tolist()}")
-        if kind == "spd" and (not np.allclose(value, value.T) or np.any(np.linalg.eigvalsh(value) <= 0)):
-            raise ValueError(f"{where!r}: parameter 'weight' (W) must be symmetric positive definite")
+        problem = field.constraint.problem(value)
+        if problem is not None:
+            raise ValueError(f"{where!r}: parameter {name!r} {problem}")
     dtype = jnp.result_type(float)
     return with_values(controller, {name: jnp.asarray(value, dtype) for name, value in values.items()})
