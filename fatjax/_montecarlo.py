@@ -73,6 +73,45 @@ def _draw(problem: _Problem, key, index):
     return x0, system
 
 
+def _drawn_parameters(problem: _Problem, key, index) -> list[dict]:
+    """What each perturbation of member `index` drew (`parameters`), by `_draw`'s keys."""
+    _, plant_key = jax.random.split(jax.random.fold_in(key, index))
+    system, drawn = problem.system, []
+    for number, perturbation in enumerate(problem.perturbations):
+        perturbation_key = jax.random.fold_in(plant_key, number)
+        drawn.append(perturbation.parameters(perturbation_key, system))
+        system = perturbation(perturbation_key, system)
+    return drawn
+
+
+def _perturbation_columns(problem: _Problem, key, n: int) -> dict[str, np.ndarray]:
+    """`{column: (n,) values}`: every member's perturbation parameters, one column per
+    number (`bias_x`, `scale_radius`, ...; a name two perturbations share is numbered:
+    `bias1_x`, `bias2_x`). Empty without perturbations."""
+    if not problem.perturbations:
+        return {}
+    draw = eqx.filter_jit(eqx.filter_vmap(_drawn_parameters, in_axes=(None, None, 0)))
+    drawn = jax.device_get(draw(problem, key, jnp.arange(n, dtype=jnp.result_type(int))))
+    names = [name for parameters in drawn for name in parameters]
+    seen: dict[str, int] = {}
+    columns = {}
+    for perturbation, parameters in zip(problem.perturbations, drawn, strict=True):
+        for name, values in parameters.items():
+            scalar = np.ndim(values) == 1  # one number per member
+            values = np.asarray(values).reshape(n, -1)
+            if names.count(name) > 1:
+                seen[name] = seen.get(name, 0) + 1
+                name = f"{name}{seen[name]}"
+            if scalar:
+                parts = [""]
+            elif perturbation.per_state and values.shape[1] == len(problem.system.state_names):
+                parts = [f"_{state}" for state in problem.system.state_names]
+            else:
+                parts = [f"_{j}" for j in range(values.shape[1])]
+            columns |= {f"{name}{part}": values[:, j] for j, part in enumerate(parts)}
+    return columns
+
+
 def _reduce(problem: _Problem, x0, rollout):
     """One member's trajectory reduced to the kept numbers."""
     xs = rollout.xs
@@ -161,6 +200,9 @@ class MonteCarloResult(eqx.Module):
     config: dict
     config_hash: str
     until_ci: float | None = None  # the stopping half-width of a sequential study
+    # `{column: (n,)}`: each member's drawn perturbation parameters (`bias_x`,
+    # `scale_radius`, ...; see `AbstractPerturbation.parameters`); empty without perturbations.
+    perturbation: dict[str, np.ndarray] = eqx.field(default_factory=dict)
 
     @property
     def n(self) -> int:
@@ -268,7 +310,8 @@ class MonteCarloResult(eqx.Module):
 
     def to_pandas(self):
         """One row per member: index, `x0` and final state per named state, final error,
-        converged, settling time, peak input and `dhat`, steps, result name, retried.
+        converged, settling time, peak input and `dhat`, steps, result name, retried, and
+        the member's perturbation parameters if the study has perturbations (`bias_x`, ...).
         (Needs pandas: `pip install "fatjax[tables]"`.)"""
         try:
             import pandas as pd
@@ -292,6 +335,7 @@ class MonteCarloResult(eqx.Module):
             "result": np.array([result_name(code) for code in self.result], dtype=object),
             "retried": self.retried,
         }
+        columns |= self.perturbation
         return columns
 
 
@@ -487,4 +531,5 @@ def montecarlo(
         config=config,
         config_hash=engine.config_hash,
         until_ci=until_ci,
+        perturbation=_perturbation_columns(problem, key, used),
     )

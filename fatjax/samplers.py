@@ -13,6 +13,7 @@ under `vmap` they give a batch of plants.
 from __future__ import annotations
 
 import abc
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -223,7 +224,18 @@ class InitialStates(AbstractSampler):
 
 
 class AbstractPerturbation(eqx.Module):
-    """A random change to one member's plant: `perturbation(key, system) -> system`."""
+    """A random change to one member's plant: `perturbation(key, system) -> system`.
+
+    `parameters(key, system)` gives the numbers drawn with `key` (what a Monte-Carlo
+    study's table lists per member); `__call__` draws through it, so the two agree.
+    When `per_state` is true, each parameter is a vector with one entry per state.
+    """
+
+    per_state: ClassVar[bool] = False
+
+    @abc.abstractmethod
+    def parameters(self, key, system: AbstractSystem) -> dict[str, Array]:
+        """`{name: value}`: what `__call__` draws with `key` for `system`."""
 
     @abc.abstractmethod
     def __call__(self, key, system: AbstractSystem) -> AbstractSystem:
@@ -249,6 +261,7 @@ def _bound(name: str, value, system: AbstractSystem) -> None:
 class RandomBias(AbstractPerturbation):
     """A constant disturbance `xi = b`, `b_j` uniform in `[-bound_j, bound_j]` (so `|xi_j| <= bound_j`)."""
 
+    per_state: ClassVar[bool] = True
     bound: Float[Array, "*m"]
 
     def __init__(self, bound):
@@ -258,15 +271,19 @@ class RandomBias(AbstractPerturbation):
     def check(self, system):
         _bound("bound", self.bound, system)
 
-    def __call__(self, key, system):
+    def parameters(self, key, system):
         dtype = jnp.result_type(float)
         bound = jnp.broadcast_to(self.bound.astype(dtype), (system.state_dim,))
-        return _add_disturbance(system, ConstantBias(jax.random.uniform(key, bound.shape, dtype, -bound, bound)))
+        return {"bias": jax.random.uniform(key, bound.shape, dtype, -bound, bound)}
+
+    def __call__(self, key, system):
+        return _add_disturbance(system, ConstantBias(self.parameters(key, system)["bias"]))
 
 
 class RandomSinusoid(AbstractPerturbation):
     """`xi_j = amplitude_j sin(2 pi frequency_j t + phase_j)`, `phase_j` uniform in `[0, 2 pi)`."""
 
+    per_state: ClassVar[bool] = True
     amplitude: Float[Array, "*m"]
     frequency: Float[Array, "*m"]
 
@@ -279,10 +296,12 @@ class RandomSinusoid(AbstractPerturbation):
         _bound("amplitude", self.amplitude, system)
         _bound("frequency", self.frequency, system)
 
-    def __call__(self, key, system):
+    def parameters(self, key, system):
         dtype = jnp.result_type(float)
-        phase = jax.random.uniform(key, (system.state_dim,), dtype, 0.0, 2 * jnp.pi)
-        return _add_disturbance(system, Sinusoid(self.amplitude, self.frequency, phase))
+        return {"phase": jax.random.uniform(key, (system.state_dim,), dtype, 0.0, 2 * jnp.pi)}
+
+    def __call__(self, key, system):
+        return _add_disturbance(system, Sinusoid(self.amplitude, self.frequency, self.parameters(key, system)["phase"]))
 
 
 class ScaleParameter(AbstractPerturbation):
@@ -305,8 +324,11 @@ class ScaleParameter(AbstractPerturbation):
         if not isinstance(getattr(system, self.name, None), jax.Array):
             raise ValueError(f"{type(system).__name__} has no array parameter {self.name!r} to perturb")
 
-    def __call__(self, key, system):
+    def parameters(self, key, system):
         value = getattr(system, self.name)
         spread = self.spread.astype(value.dtype)
-        factor = jax.random.uniform(key, value.shape, value.dtype, 1 - spread, 1 + spread)
-        return eqx.tree_at(lambda s: getattr(s, self.name), system, value * factor)
+        return {f"scale_{self.name}": jax.random.uniform(key, value.shape, value.dtype, 1 - spread, 1 + spread)}
+
+    def __call__(self, key, system):
+        factor = self.parameters(key, system)[f"scale_{self.name}"]
+        return eqx.tree_at(lambda s: getattr(s, self.name), system, getattr(system, self.name) * factor)

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 
 import jax
 import jax.numpy as jnp
@@ -405,6 +406,64 @@ def test_cli_table_csv_round_trip(capsys, tmp_path):
     final_error = np.array([float(row["final_error"]) for row in rows])
     np.testing.assert_array_equal(converged == 1, final_error < 1.0)
     assert {row["result"] for row in rows} == {"successful"}
+
+
+def test_table_lists_each_members_perturbation_parameters():
+    from fatjax import _montecarlo
+
+    t1 = 0.5
+    setup = fatjax.paper.rolling_ball(t1=t1)
+    perturbations = (
+        fatjax.RandomBias(0.05),
+        fatjax.RandomSinusoid(0.01, 2.0),
+        fatjax.ScaleParameter("radius", 0.1),
+        fatjax.RandomBias(0.02),
+    )
+    key = jax.random.key(3)
+    options = dict(key=key, t1=t1, chunk_size=8, perturbations=perturbations, progress=False)
+    result = fatjax.montecarlo(setup.system, setup.controller, None, 12, **options)
+    table = result.table()
+    names = setup.system.state_names
+    extra = [
+        *(f"bias1_{name}" for name in names),
+        *(f"phase_{name}" for name in names),
+        "scale_radius",
+        *(f"bias2_{name}" for name in names),
+    ]
+    assert list(table)[-len(extra) :] == extra and list(result.to_pandas().columns) == list(table)
+    assert all(table[column].shape == (12,) for column in extra)
+    # What each member's plant actually got, from montecarlo's own `_draw`.
+    problem = types.SimpleNamespace(
+        sampler=fatjax.Box.default(setup.system), system=setup.system, perturbations=perturbations
+    )
+    for index in (0, 5, 11):
+        _, plant = _montecarlo._draw(problem, key, index)
+        terms = jax.tree_util.tree_leaves(
+            plant.disturbance, is_leaf=lambda node: isinstance(node, (fatjax.ConstantBias, fatjax.Sinusoid))
+        )
+        biases = [term.bias for term in terms if isinstance(term, fatjax.ConstantBias)]
+        phases = [term.phase for term in terms if isinstance(term, fatjax.Sinusoid)]
+        for column, drawn in (("bias1", biases[-2]), ("phase", phases[-1]), ("bias2", biases[-1])):
+            np.testing.assert_array_equal([table[f"{column}_{name}"][index] for name in names], drawn)
+        np.testing.assert_allclose(table["scale_radius"][index] * setup.system.radius, plant.radius, rtol=1e-15)
+    # No perturbations, no extra columns.
+    plain = fatjax.montecarlo(setup.system, setup.controller, None, 8, **options | {"perturbations": ()})
+    assert plain.perturbation == {} and list(plain.table())[-1] == "retried"
+
+
+def test_cli_table_csv_has_the_perturbation_columns(capsys, tmp_path):
+    path = tmp_path / "members.csv"
+    argv = ["montecarlo", "unicycle", "--n", "8", "--t1", "0.5", "--chunk", "8", "--bias", "0.05", "--sinusoid", "0.01"]
+    assert main([*argv, "--json", "--table", str(path)]) == 0
+    capsys.readouterr()
+    with open(path, newline="") as file:
+        rows = list(csv.DictReader(file))
+    states = ("x", "y", "theta")
+    assert list(rows[0])[-6:] == [*(f"bias_{name}" for name in states), *(f"phase_{name}" for name in states)]
+    bias = np.array([[float(row[f"bias_{name}"]) for name in states] for row in rows])
+    phase = np.array([[float(row[f"phase_{name}"]) for name in states] for row in rows])
+    assert bias.shape == (8, 3) and np.all(np.abs(bias) <= 0.05) and len(np.unique(bias)) == bias.size
+    assert np.all((phase >= 0) & (phase < 2 * np.pi))
 
 
 def test_cli_table_parquet_or_a_one_line_error(capsys, tmp_path):

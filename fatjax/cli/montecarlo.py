@@ -133,7 +133,8 @@ def add_parser(subparsers):
         type=output_file(formats=TABLE_FORMATS),
         metavar="FILE",
         help="write one row per member (x0, final state and error, converged, settling time, peaks, steps, "
-        'result) to FILE.csv, or FILE.parquet (needs pandas and pyarrow: pip install "fatjax[tables]")',
+        "result, and any --bias/--sinusoid/--radius-spread draws) to FILE.csv, or FILE.parquet (needs pandas "
+        'and pyarrow: pip install "fatjax[tables]")',
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object (and no progress bar)")
     add_machine_arguments(parser)
