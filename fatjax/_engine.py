@@ -254,6 +254,7 @@ class Engine:
         self.config = config
         self.config_hash = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
         self.store = None if out is None else Store(os.fspath(out), config, self.config_hash)
+        self.compile_seconds = 0.0  # spent compiling this engine's programs (none when cached)
 
     def records(self, members: Callable, problem, key) -> Records:
         """Empty records of the shapes `members` produces (nan, -1 for integers)."""
@@ -267,9 +268,10 @@ class Engine:
         )
 
     def _shapes(self, members, problem, key) -> dict[str, tuple[tuple, np.dtype]]:
-        """Per-member shape and dtype of each array `members` returns."""
-        index = jax.ShapeDtypeStruct((self.lanes,), jnp.result_type(int))
-        shapes = eqx.filter_eval_shape(members, problem, key, index)
+        """Per-member shape and dtype of each array `members` returns, read off the chunk
+        program (compiled here if it is not yet: tracing a diffrax solve takes about a
+        second, so the study traces it once, for both)."""
+        _, shapes = self._compiled(members, problem, key, self.chunk)
         return {name: (s.shape[1:], np.dtype(s.dtype)) for name, s in shapes.items()}
 
     def load(self, stage: str, members: Callable, problem, key, records: Records) -> None:
@@ -282,13 +284,14 @@ class Engine:
                 records.put(chunk)
 
     def _compiled(self, members: Callable, problem, key, chunk: int):
-        """`(run, compile_seconds)`, `run(dynamic, key, indices)` running one chunk."""
+        """`(run, out_shapes)`: `run(dynamic, key, indices)` runs one chunk; its compile
+        time is added to `compile_seconds`."""
         mesh = self.mesh
         dynamic, static = eqx.partition(problem, eqx.is_array)
         leaves, treedef = jax.tree_util.tree_flatten(dynamic)
         signature = (members, static, treedef, tuple((x.shape, x.dtype) for x in leaves), key.dtype, chunk, mesh)
         if signature in _COMPILED:
-            return _COMPILED[signature], 0.0
+            return _COMPILED[signature]
 
         def run(dynamic, key, indices):
             sharded = jax.shard_map(
@@ -305,9 +308,10 @@ class Engine:
         replicated, batched = NamedSharding(mesh, PartitionSpec()), NamedSharding(mesh, PartitionSpec(_AXIS))
         start = time.perf_counter()
         index = jax.ShapeDtypeStruct((chunk,), jnp.result_type(int))
-        compiled = jax.jit(run, in_shardings=(replicated, replicated, batched)).lower(dynamic, key, index).compile()
-        _COMPILED[signature] = compiled
-        return compiled, time.perf_counter() - start
+        traced = jax.jit(run, in_shardings=(replicated, replicated, batched)).trace(dynamic, key, index)
+        _COMPILED[signature] = traced.lower().compile(), traced.out_info
+        self.compile_seconds += time.perf_counter() - start
+        return _COMPILED[signature]
 
     def run(
         self,
@@ -321,9 +325,9 @@ class Engine:
         stop: Callable[[Records, int], bool] | None = None,
         looks: int | None = None,
         shrink: bool = False,
-    ) -> tuple[float, int, int | None]:
+    ) -> tuple[int, int | None]:
         """Run every member of `records` not yet done, chunk by chunk, saving each chunk as
-        it finishes. Returns `(compile_seconds, computed, stopped_at)`.
+        it finishes. Returns `(computed, stopped_at)`.
 
         - `fallback=(needs, problem2)`: a finished chunk whose arrays satisfy `needs`
           (e.g. a lockstep chunk that failed as a whole) is run again with `problem2`
@@ -337,12 +341,12 @@ class Engine:
         todo = np.flatnonzero(~records.done)
         stopped = self._stopped(records, stop, looks, 0)
         if todo.size == 0 or stopped is not None:
-            return 0.0, 0, stopped
+            return 0, stopped
         processes, me = jax.process_count(), jax.process_index()
         if stop is not None and processes > 1:
             raise ValueError("a sequential study (a stopping rule) runs in one process")
         chunk = min(self.chunk, chunk_length(todo.size, len(self.devices), self.lanes)) if shrink else self.chunk
-        compiled, compile_seconds = self._compiled(members, problem, key, chunk)
+        compiled, _ = self._compiled(members, problem, key, chunk)
         replicated = NamedSharding(self.mesh, PartitionSpec())
         batched = NamedSharding(self.mesh, PartitionSpec(_AXIS))
         dynamic, key = jax.device_put((eqx.filter(problem, eqx.is_array), key), replicated)
@@ -359,12 +363,11 @@ class Engine:
             return program(arrays, key, jax.device_put(indices.astype(index_dtype), batched))
 
         def finish(pending):
-            nonlocal compile_seconds, computed
+            nonlocal computed
             launched, indices, valid = pending
             arrays = {name: np.asarray(value)[valid] for name, value in launched.items()}
             if fallback is not None and fallback[0](arrays):
-                program, seconds = self._compiled(members, fallback[1], key, chunk)
-                compile_seconds += seconds
+                program, _ = self._compiled(members, fallback[1], key, chunk)
                 again = launch(program, jax.device_put(eqx.filter(fallback[1], eqx.is_array), replicated), indices)
                 arrays = {name: np.asarray(value)[valid] for name, value in again.items()}
             arrays["indices"] = indices[valid]
@@ -399,7 +402,7 @@ class Engine:
 
             multihost_utils.sync_global_devices(f"fatjax-{self.label}-{stage}-end")
             self.load(stage, members, problem, key, records)
-        return compile_seconds, computed, stopped
+        return computed, stopped
 
     def _stopped(self, records: Records, stop, looks, checked: int) -> int | None:
         """The first look `m` in `(checked, prefix]` that `stop` accepts, or None."""

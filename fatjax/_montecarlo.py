@@ -498,7 +498,7 @@ def montecarlo(
 
     fallback = (_lockstep_failed, dataclasses.replace(problem, lockstep=False)) if lockstep else None
     stop = None if until_ci is None else precise_enough
-    compile_seconds, computed, stopped = engine.run(
+    computed, stopped = engine.run(
         "chunk", _members, problem, key, records, fallback=fallback, stop=stop, looks=group
     )
     used = n if stopped is None else stopped
@@ -510,8 +510,8 @@ def montecarlo(
         again = dataclasses.replace(records.copy(), done=np.ones(n, dtype=bool))
         again.done[:used] = ~retried
         engine.load("retry", _members, retry_problem, key, again)
-        seconds, count, _ = engine.run("retry", _members, retry_problem, key, again, shrink=True)
-        compile_seconds, computed = compile_seconds + seconds, computed + count
+        count, _ = engine.run("retry", _members, retry_problem, key, again, shrink=True)
+        computed += count
         members = {name: value[:used] for name, value in again.members.items()}
     within_tol = members.pop("within_tol")
     return MonteCarloResult(
@@ -526,7 +526,7 @@ def montecarlo(
         devices=len(engine.devices),
         chunk_size=engine.chunk,
         seconds=time.perf_counter() - start,
-        compile_seconds=compile_seconds,
+        compile_seconds=engine.compile_seconds,
         computed=int(computed),
         config=config,
         config_hash=engine.config_hash,
