@@ -86,7 +86,7 @@ def compare(
     n_points: int = 201,
     options: SolveOptions | None = None,
     lockstep: bool = True,
-    chunk_size: int = 512,
+    chunk_size: int = 1024,
     out: str | os.PathLike | None = None,
     progress: bool = False,
 ) -> dict[str, Summary]:

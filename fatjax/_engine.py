@@ -219,8 +219,9 @@ def _chunks(todo: np.ndarray, chunk: int, lanes: int):
         yield indices, valid
 
 
-# Compiled chunk programs, so that a second study of the same structure (a benchmark
-# repeat, a retry) does not compile again. Keyed by everything that shapes the program.
+# Chunk programs, traced and compiled, so that a second study of the same structure (a
+# benchmark repeat, a retry) does not trace or compile again. Keyed by everything that
+# shapes the program.
 _COMPILED: dict = {}
 
 
@@ -268,10 +269,10 @@ class Engine:
         )
 
     def _shapes(self, members, problem, key) -> dict[str, tuple[tuple, np.dtype]]:
-        """Per-member shape and dtype of each array `members` returns, read off the chunk
-        program (compiled here if it is not yet: tracing a diffrax solve takes about a
-        second, so the study traces it once, for both)."""
-        _, shapes = self._compiled(members, problem, key, self.chunk)
+        """Per-member shape and dtype of each array `members` returns, read off the traced
+        chunk program (tracing a diffrax solve takes about a second: the study traces it
+        once, for its shapes and, if any member is left to run, its compile)."""
+        shapes = self._program(members, problem, key, self.chunk)["traced"].out_info
         return {name: (s.shape[1:], np.dtype(s.dtype)) for name, s in shapes.items()}
 
     def load(self, stage: str, members: Callable, problem, key, records: Records) -> None:
@@ -283,9 +284,9 @@ class Engine:
             if not records.done[chunk["indices"]].all():
                 records.put(chunk)
 
-    def _compiled(self, members: Callable, problem, key, chunk: int):
-        """`(run, out_shapes)`: `run(dynamic, key, indices)` runs one chunk; its compile
-        time is added to `compile_seconds`."""
+    def _program(self, members: Callable, problem, key, chunk: int) -> dict:
+        """The chunk program of `members` on `problem`, traced (`"traced"`), and compiled
+        once it is first run (`"compiled"`)."""
         mesh = self.mesh
         dynamic, static = eqx.partition(problem, eqx.is_array)
         leaves, treedef = jax.tree_util.tree_flatten(dynamic)
@@ -309,9 +310,18 @@ class Engine:
         start = time.perf_counter()
         index = jax.ShapeDtypeStruct((chunk,), jnp.result_type(int))
         traced = jax.jit(run, in_shardings=(replicated, replicated, batched)).trace(dynamic, key, index)
-        _COMPILED[signature] = traced.lower().compile(), traced.out_info
-        self.compile_seconds += time.perf_counter() - start
+        _COMPILED[signature] = {"traced": traced, "trace_seconds": time.perf_counter() - start, "compiled": None}
         return _COMPILED[signature]
+
+    def _compiled(self, members: Callable, problem, key, chunk: int):
+        """`run(dynamic, key, indices)`, running one chunk; the time spent tracing and
+        compiling it, if it was not yet, is added to `compile_seconds`."""
+        program = self._program(members, problem, key, chunk)
+        if program["compiled"] is None:
+            start = time.perf_counter()
+            program["compiled"] = program["traced"].lower().compile()
+            self.compile_seconds += program["trace_seconds"] + time.perf_counter() - start
+        return program["compiled"]
 
     def run(
         self,
@@ -346,7 +356,7 @@ class Engine:
         if stop is not None and processes > 1:
             raise ValueError("a sequential study (a stopping rule) runs in one process")
         chunk = min(self.chunk, chunk_length(todo.size, len(self.devices), self.lanes)) if shrink else self.chunk
-        compiled, _ = self._compiled(members, problem, key, chunk)
+        compiled = self._compiled(members, problem, key, chunk)
         replicated = NamedSharding(self.mesh, PartitionSpec())
         batched = NamedSharding(self.mesh, PartitionSpec(_AXIS))
         dynamic, key = jax.device_put((eqx.filter(problem, eqx.is_array), key), replicated)
@@ -367,7 +377,7 @@ class Engine:
             launched, indices, valid = pending
             arrays = {name: np.asarray(value)[valid] for name, value in launched.items()}
             if fallback is not None and fallback[0](arrays):
-                program, _ = self._compiled(members, fallback[1], key, chunk)
+                program = self._compiled(members, fallback[1], key, chunk)
                 again = launch(program, jax.device_put(eqx.filter(fallback[1], eqx.is_array), replicated), indices)
                 arrays = {name: np.asarray(value)[valid] for name, value in again.items()}
             arrays["indices"] = indices[valid]

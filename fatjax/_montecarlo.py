@@ -397,7 +397,7 @@ def montecarlo(
     retry: SolveOptions | None = None,
     lockstep: bool = True,
     until_ci: float | None = None,
-    chunk_size: int = 512,
+    chunk_size: int = 1024,
     devices=None,
     out: str | os.PathLike | None = None,
     progress: bool = True,
@@ -498,9 +498,7 @@ def montecarlo(
 
     fallback = (_lockstep_failed, dataclasses.replace(problem, lockstep=False)) if lockstep else None
     stop = None if until_ci is None else precise_enough
-    computed, stopped = engine.run(
-        "chunk", _members, problem, key, records, fallback=fallback, stop=stop, looks=group
-    )
+    computed, stopped = engine.run("chunk", _members, problem, key, records, fallback=fallback, stop=stop, looks=group)
     used = n if stopped is None else stopped
     members = {name: value[:used] for name, value in records.members.items()}
     retried = np.zeros(used, dtype=bool)

@@ -52,7 +52,7 @@ def add_parser(subparsers):
     )
     parser.add_argument("--seed", type=nonnegative_int, default=0, help="root random seed (default %(default)s)")
     parser.add_argument(
-        "--chunk", type=positive_int, default=512, help="members per compiled chunk (default %(default)s)"
+        "--chunk", type=positive_int, default=1024, help="members per compiled chunk (default %(default)s)"
     )
     parser.add_argument(
         "--tol", type=positive_float, default=1e-2, help="converged means max_j |x_j(t1)| < tol (default %(default)s)"
