@@ -4,6 +4,7 @@ the chosen one is imported, so `fatjax --help` answers without loading JAX."""
 from __future__ import annotations
 
 import importlib
+import os
 import signal
 import sys
 import warnings
@@ -66,10 +67,26 @@ def _what_was_kept(args) -> str:
 
 def main(argv=None) -> int:
     """Run `fatjax ARGS`; returns the exit code. From the command line (`argv=None`) it owns
-    the process: one JAX CPU device per core and the persistent compilation cache. Called
-    with `argv` from Python, it leaves those as they are (it still turns on float64)."""
+    the process: one JAX CPU device per core and the persistent compilation cache, and it
+    ends the process itself. Called with `argv` from Python, it leaves those as they are
+    (it still turns on float64)."""
     owns_process = argv is None
-    argv = sys.argv[1:] if argv is None else list(argv)
+    code, args = _run(sys.argv[1:] if owns_process else list(argv), owns_process)
+    distributed = getattr(args, "distributed", False) or getattr(args, "coordinator", None) is not None
+    if owns_process and not distributed:
+        # The interpreter's teardown (JAX's client, its thread pools, every object) takes
+        # about 0.4 s of each run and nothing a finished command wrote depends on it; a
+        # study of several processes keeps it, as jax.distributed shuts down there.
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(code)
+    return code
+
+
+def _run(argv: list[str], owns_process: bool):
+    """`(exit code, parsed arguments or None)` of `fatjax ARGV`."""
     if owns_process:
         before_imports()
         # A warning (e.g. a damaged chunk file computed again) is one line, like an error.
@@ -88,19 +105,19 @@ def main(argv=None) -> int:
         except UsageError as error:
             raise UsageError(str(error), f"fatjax {args.command}") from None
         start_jax(args, defaults=owns_process)
-        return module.run(args) or 0
+        return module.run(args) or 0, args
     except (UsageError, ValueError, TypeError) as error:
         prog = getattr(error, "prog", "fatjax")
         print(f"{prog}: error: {error}", file=sys.stderr)
-        return 2
+        return 2, args
     except (MachineError, OSError) as error:  # the machine, not the input: disk full, no coordinator, ...
         print(f"fatjax: error: {error}", file=sys.stderr)
-        return 1
+        return 1, args
     except KeyboardInterrupt as stop:
         terminated = isinstance(stop, Terminated)
         kept = "" if args is None else _what_was_kept(args)
         print(f"fatjax: {'terminated' if terminated else 'interrupted'}{'; ' + kept if kept else ''}", file=sys.stderr)
-        return 143 if terminated else 130
+        return (143 if terminated else 130), args
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
