@@ -420,7 +420,7 @@ def montecarlo(
       numbers then depend, within the tolerance, on its group-mates, so on `chunk_size`
       (part of the study's configuration), but not on the device or process count.
       `lockstep=False` solves every member on its own (`vmap`): bitwise independent of
-      `chunk_size` too, and about 1.6x the CPU time on the paper's unicycle.
+      `chunk_size` too, and about 1.3x the CPU time on the paper's unicycle.
     - `until_ci=H`: a sequential study. Members are added until the 95 % Wilson
       interval of the converged fraction has half-width at most `H` (looks after every
       `chunk_size` members), `n` being the cap; the result holds the members used, and
