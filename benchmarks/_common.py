@@ -58,12 +58,14 @@ def skipped(package: str) -> dict:
 
 
 def machine() -> dict:
-    """The CPU model, core count, memory and library versions, for the README's table."""
+    """The CPU model, core count, memory, the device that ran the benchmarks and library
+    versions, for the README's table."""
     info = {
         "python": platform.python_version(),
         "jax": jax.__version__,
         "platform": jax.default_backend(),
         "devices": jax.device_count(),
+        "device_kind": jax.devices()[0].device_kind,  # e.g. "cpu", "NVIDIA H100 80GB HBM3"
     }
     model, flags = None, ""
     try:
