@@ -6,12 +6,14 @@ import json
 import math
 import warnings
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import fatjax
 from fatjax import statistics
-from fatjax._engine import StudyFolderWarning
+from fatjax._engine import Engine, StudyFolderWarning
 from fatjax._montecarlo import MEMBER_FIELDS
 
 from .test_montecarlo import T1, N, assert_same_study, study
@@ -183,3 +185,22 @@ def test_bad_until_ci_is_refused(setup):
 def test_key_draws_differ_from_index_zero(reference):
     # A guard against a padding bug: every member is its own draw.
     assert np.unique(reference.x0, axis=0).shape[0] == N
+
+
+def test_a_study_traces_its_chunk_program_once():
+    """The records' shapes and the compile come from one trace (tracing a diffrax solve
+    takes about a second); the program runs every chunk, the padded last one included."""
+    traces = []
+
+    def members(problem, key, indices):
+        traces.append(indices.shape)
+        return {"value": problem * indices.astype(problem.dtype)}
+
+    problem, key = jnp.asarray(2.0), jax.random.key(0)
+    engine = Engine(40, config={"test": "one trace"}, chunk_size=16, devices=jax.local_devices()[:1], progress=False)
+    records = engine.records(members, problem, key)
+    assert records.members["value"].shape == (40,) and engine.compile_seconds == 0.0  # traced, not compiled
+    computed, stopped = engine.run("chunk", members, problem, key, records)
+    assert (computed, stopped) == (40, None) and engine.compile_seconds > 0.0
+    assert traces == [(16,)]
+    np.testing.assert_array_equal(records.members["value"], 2.0 * np.arange(40))
