@@ -31,6 +31,7 @@ import time
 import warnings
 import zipfile
 from collections.abc import Callable
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -225,6 +226,16 @@ def _chunks(todo: np.ndarray, chunk: int, lanes: int):
 _COMPILED: dict = {}
 
 
+@dataclasses.dataclass
+class _Program:
+    """A chunk program: its output shapes, and its trace until it is compiled."""
+
+    out_info: dict
+    traced: Any  # `jax.jit(...).trace(...)`; None once compiled
+    trace_seconds: float
+    compiled: Any = None
+
+
 class Engine:
     """Runs a study's member function over `n` members in chunks (see the module
     docstring). `config` is the study's configuration as plain data: its hash names
@@ -272,7 +283,7 @@ class Engine:
         """Per-member shape and dtype of each array `members` returns, read off the traced
         chunk program (tracing a diffrax solve takes about a second: the study traces it
         once, for its shapes and, if any member is left to run, its compile)."""
-        shapes = self._program(members, problem, key, self.chunk)["traced"].out_info
+        shapes = self._program(members, problem, key, self.chunk).out_info
         return {name: (s.shape[1:], np.dtype(s.dtype)) for name, s in shapes.items()}
 
     def load(self, stage: str, members: Callable, problem, key, records: Records) -> None:
@@ -284,9 +295,8 @@ class Engine:
             if not records.done[chunk["indices"]].all():
                 records.put(chunk)
 
-    def _program(self, members: Callable, problem, key, chunk: int) -> dict:
-        """The chunk program of `members` on `problem`, traced (`"traced"`), and compiled
-        once it is first run (`"compiled"`)."""
+    def _program(self, members: Callable, problem, key, chunk: int) -> _Program:
+        """The chunk program of `members` on `problem`: traced here, compiled when first run."""
         mesh = self.mesh
         dynamic, static = eqx.partition(problem, eqx.is_array)
         leaves, treedef = jax.tree_util.tree_flatten(dynamic)
@@ -310,18 +320,18 @@ class Engine:
         start = time.perf_counter()
         index = jax.ShapeDtypeStruct((chunk,), jnp.result_type(int))
         traced = jax.jit(run, in_shardings=(replicated, replicated, batched)).trace(dynamic, key, index)
-        _COMPILED[signature] = {"traced": traced, "trace_seconds": time.perf_counter() - start, "compiled": None}
+        _COMPILED[signature] = _Program(traced.out_info, traced, time.perf_counter() - start)
         return _COMPILED[signature]
 
     def _compiled(self, members: Callable, problem, key, chunk: int):
         """`run(dynamic, key, indices)`, running one chunk; the time spent tracing and
         compiling it, if it was not yet, is added to `compile_seconds`."""
         program = self._program(members, problem, key, chunk)
-        if program["compiled"] is None:
+        if program.compiled is None:
             start = time.perf_counter()
-            program["compiled"] = program["traced"].lower().compile()
-            self.compile_seconds += program["trace_seconds"] + time.perf_counter() - start
-        return program["compiled"]
+            program.compiled, program.traced = program.traced.lower().compile(), None
+            self.compile_seconds += program.trace_seconds + time.perf_counter() - start
+        return program.compiled
 
     def run(
         self,

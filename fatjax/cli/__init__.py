@@ -9,7 +9,15 @@ import signal
 import sys
 import warnings
 
-from ._common import ArgumentParser, MachineError, UsageError, before_imports, check_machine_arguments, start_jax
+from ._common import (
+    ArgumentParser,
+    MachineError,
+    UsageError,
+    before_imports,
+    check_machine_arguments,
+    shares_processes,
+    start_jax,
+)
 
 # name -> one-line summary for `fatjax --help` (each module's parser has its own help).
 COMMANDS = {
@@ -72,8 +80,7 @@ def main(argv=None) -> int:
     (it still turns on float64)."""
     owns_process = argv is None
     code, args = _run(sys.argv[1:] if owns_process else list(argv), owns_process)
-    distributed = getattr(args, "distributed", False) or getattr(args, "coordinator", None) is not None
-    if owns_process and not distributed:
+    if owns_process and not shares_processes(args):
         # The interpreter's teardown (JAX's client, its thread pools, every object) takes
         # about 0.4 s of each run and nothing a finished command wrote depends on it; a
         # study of several processes keeps it, as jax.distributed shuts down there.

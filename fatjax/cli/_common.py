@@ -364,6 +364,11 @@ def before_imports() -> None:
         os.environ.setdefault("EQX_ON_ERROR", "nan")
 
 
+def shares_processes(args) -> bool:
+    """Whether the command joins a study of several processes (`jax.distributed`)."""
+    return getattr(args, "distributed", False) or getattr(args, "coordinator", None) is not None
+
+
 def use_compilation_cache() -> str | None:
     """Turn on JAX's persistent compilation cache (FATJAX_CACHE_DIR, default
     $XDG_CACHE_HOME/fatjax/jax or ~/.cache/fatjax/jax; FATJAX_CACHE_DIR=off or empty:
@@ -425,7 +430,7 @@ def start_jax(args, *, defaults: bool = True) -> None:
         use_cpu_cores(cpu_cores())
     if defaults:
         use_compilation_cache()
-    if getattr(args, "distributed", False) or getattr(args, "coordinator", None) is not None:
+    if shares_processes(args):
         if defaults:
             _keep_stdout_for_us()
         try:
