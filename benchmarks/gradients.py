@@ -6,12 +6,15 @@ rollout of the same batch, and diffrax's adjoints against each other.
 For each of the paper's plants, at `fatjax tune`'s defaults (t1 = 5 s, batch 32, its
 default parameters and cost): the forward loss and `value_and_grad` (as `tune` steps
 with it: per-member gradients, failed ones masked), each jit-compiled, compile time
-apart from the median of repeats, and their ratio `grad_over_forward`. Then the same
-gradient under each adjoint (`RecursiveCheckpointAdjoint`, the default, whose memory is
-bounded through `max_steps`; the same with few checkpoints; `BacksolveAdjoint`, which
-solves a second ODE backwards; `DirectAdjoint`), with the XLA peak temporary memory
-of each compiled program (`memory_analysis()`) and its gradient's largest relative
-difference from the default's.
+apart from the median of repeats (every program run in turn, round after round), and
+their ratio `grad_over_forward` (under the objective's default adjoint,
+`fatjax.StoredStepsAdjoint`). Then the same gradient under
+each adjoint (`StoredStepsAdjoint`; diffrax's `RecursiveCheckpointAdjoint`, the default
+of a plain `SolveOptions`, whose memory is bounded through `max_steps`, also with 16 and
+1,024 checkpoints; `BacksolveAdjoint`, which solves a second ODE backwards;
+`DirectAdjoint`; `ForwardMode`, `jacfwd`), with the XLA peak temporary memory of each
+compiled program (`memory_analysis()`) and its gradient's largest relative difference
+from the default's.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402
 
 ADJOINTS = {
+    "stored_steps": fatjax.StoredStepsAdjoint,  # the objective's default
     "recursive_checkpoint": diffrax.RecursiveCheckpointAdjoint,
     "recursive_checkpoint_16": lambda: diffrax.RecursiveCheckpointAdjoint(checkpoints=16),
     "recursive_checkpoint_1024": lambda: diffrax.RecursiveCheckpointAdjoint(checkpoints=1024),
@@ -48,21 +52,33 @@ ADJOINTS = {
 }
 
 
-def _measure(jitted, args, repeats: int) -> dict:
-    """Compile (lowering included) apart from the median of `repeats` runs; peak memory."""
+def _compile(jitted, args) -> dict:
+    """Compile (lowering included), timed; the first run's value (that run also
+    allocates, so it is not timed); the compiled program's peak temporary memory."""
     start = time.perf_counter()
     compiled = jitted.lower(*args).compile()
     compile_s = time.perf_counter() - start
-    value, _ = _common.timed(lambda: compiled(*args))  # the first run also allocates: not timed
-    times = [_common.timed(lambda: compiled(*args))[1] for _ in range(repeats)]
+    value, _ = _common.timed(lambda: compiled(*args))
     memory = compiled.memory_analysis()
     return {
+        "program": lambda: compiled(*args),
         "value": value,
         "compile_s": compile_s,
-        "run_ms_median": 1e3 * statistics.median(times),
-        "run_ms_spread": 1e3 * (max(times) - min(times)),
         "temp_mib": None if memory is None else memory.temp_size_in_bytes / 2**20,
     }
+
+
+def _time_interleaved(measured: dict, repeats: int) -> None:
+    """Median and spread of `repeats` runs of each program, run in turn (one of each per
+    round), so that a slow spell of this shared machine falls on all of them alike."""
+    times = {name: [] for name in measured}
+    for _ in range(repeats):
+        for name, item in measured.items():
+            times[name].append(_common.timed(item["program"])[1])
+    for name, item in measured.items():
+        del item["program"]
+        item["run_ms_median"] = 1e3 * statistics.median(times[name])
+        item["run_ms_spread"] = 1e3 * (max(times[name]) - min(times[name]))
 
 
 def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
@@ -81,7 +97,14 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
     def parameterise(theta):
         return tuning.with_values(controller, tuning.constrain(theta, start, controller))
 
-    forward = _measure(jax.jit(lambda theta, x0s: objective()(parameterise(theta), x0s)), (theta, x0s), repeats)
+    args = (theta, x0s)
+    forward = _compile(jax.jit(lambda theta, x0s: objective()(parameterise(theta), x0s)), args)
+    gradients = {}
+    for adjoint_name in adjoints:
+        adjoint = ADJOINTS[adjoint_name]()
+        step = jax.jit(lambda theta, x0s: objective(adjoint).value_and_grad(parameterise, theta, x0s))
+        gradients[adjoint_name] = _compile(step, args)
+    _time_interleaved({"loss": forward} | {f"grad/{n}": m for n, m in gradients.items()}, repeats)
     loss, members = forward.pop("value")
     row = {
         "system": name,
@@ -95,10 +118,7 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
         "adjoints": {},
     }
     reference = None
-    for adjoint_name in adjoints:
-        adjoint = ADJOINTS[adjoint_name]()
-        step = jax.jit(lambda theta, x0s: objective(adjoint).value_and_grad(parameterise, theta, x0s))
-        measured = _measure(step, (theta, x0s), repeats)
+    for adjoint_name, measured in gradients.items():
         (_, grad_members), grads = measured.pop("value")
         flat = np.asarray(ravel_pytree(grads)[0])
         if reference is None:
@@ -107,14 +127,14 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
         measured["failed"] = int(np.sum(grad_members.failed))
         measured["grad_over_forward"] = measured["run_ms_median"] / forward["run_ms_median"]
         row["adjoints"][adjoint_name] = measured
-    row["grad_over_forward"] = row["adjoints"]["recursive_checkpoint"]["grad_over_forward"]
+    row["grad_over_forward"] = row["adjoints"]["stored_steps"]["grad_over_forward"]
     return row
 
 
 def run(quick: bool = False) -> dict:
     repeats = 2 if quick else 5
     batch = 8 if quick else 32
-    adjoints = ("recursive_checkpoint", "forward") if quick else tuple(ADJOINTS)
+    adjoints = ("stored_steps", "recursive_checkpoint") if quick else tuple(ADJOINTS)
     cases = (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball))
     return {name: _case(name, make, batch, repeats, adjoints) for name, make in cases}
 

@@ -15,6 +15,7 @@ __version__ = "0.1.0"
 
 # Public name -> the submodule that defines it.
 _NAMES = {
+    "_adjoint": ("StoredStepsAdjoint",),
     "analysis": ("Accessibility", "accessibility", "accessibility_rank", "bracket_words", "lie_bracket"),
     "baselines": ("PolarUnicycle", "ProjectedFeedback", "SamsonChained"),
     "basis": (

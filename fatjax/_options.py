@@ -15,6 +15,7 @@ import dataclasses
 import diffrax
 import equinox as eqx
 
+from ._adjoint import StoredStepsAdjoint
 from ._checks import check_int, check_positive
 from .solvers import Tsit5Unrolled
 
@@ -29,7 +30,9 @@ class SolveOptions(eqx.Module):
     - `stepsize_controller`: default `diffrax.PIDController(rtol=1e-6, atol=1e-8)`.
       `rtol=`/`atol=` are a shortcut for a PID controller with those tolerances.
     - `adjoint`: default `diffrax.RecursiveCheckpointAdjoint()` (memory bounded through
-      `max_steps`); `diffrax.ForwardMode()` for `jax.jacfwd` with few parameters.
+      `max_steps`); `fatjax.StoredStepsAdjoint()`, the same gradient for less time and
+      `max_steps` states of memory (`fatjax.loss.Objective`'s default);
+      `diffrax.ForwardMode()` for `jax.jacfwd`.
     - `dt0`: the first step (default: diffrax's heuristic).
     - `max_steps`: steps before a solve stops with `RESULTS.max_steps_reached`. Static:
       a new value compiles a new program.
@@ -37,7 +40,7 @@ class SolveOptions(eqx.Module):
 
     solver: diffrax.AbstractSolver
     stepsize_controller: diffrax.AbstractStepSizeController
-    adjoint: diffrax.AbstractAdjoint
+    adjoint: diffrax.AbstractAdjoint | StoredStepsAdjoint
     dt0: float | None
     max_steps: int = eqx.field(static=True)
 
@@ -45,7 +48,7 @@ class SolveOptions(eqx.Module):
         self,
         solver: diffrax.AbstractSolver | None = None,
         stepsize_controller: diffrax.AbstractStepSizeController | None = None,
-        adjoint: diffrax.AbstractAdjoint | None = None,
+        adjoint: diffrax.AbstractAdjoint | StoredStepsAdjoint | None = None,
         *,
         rtol: float | None = None,
         atol: float | None = None,
@@ -59,8 +62,11 @@ class SolveOptions(eqx.Module):
                 "stepsize_controller must be a diffrax step-size controller "
                 f"(e.g. diffrax.PIDController(rtol=1e-6, atol=1e-8)), got {stepsize_controller!r}"
             )
-        if adjoint is not None and not isinstance(adjoint, diffrax.AbstractAdjoint):
-            raise TypeError(f"adjoint must be a diffrax adjoint (e.g. diffrax.ForwardMode()), got {adjoint!r}")
+        if adjoint is not None and not isinstance(adjoint, (diffrax.AbstractAdjoint, StoredStepsAdjoint)):
+            raise TypeError(
+                "adjoint must be a diffrax adjoint (e.g. diffrax.ForwardMode()) or "
+                f"fatjax.StoredStepsAdjoint(), got {adjoint!r}"
+            )
         if stepsize_controller is not None and (rtol is not None or atol is not None):
             raise ValueError("give either stepsize_controller or rtol/atol (a PID controller's), not both")
         if stepsize_controller is None:

@@ -17,8 +17,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float, Int
 
+from ._adjoint import solve_at
 from ._checks import check_finite, check_int, concrete
 from ._options import SolveOptions
 from ._results import RESULTS
@@ -55,6 +57,17 @@ def _vector_field(t, state, args):
     x, z = state
     feedback = controller(t, x, z, system)
     return feedback.xdot + system.xi(t, x), feedback.zdot
+
+
+def _flat(unravel):
+    """The closed loop on one flat state vector (`unravel` gives its pytree). Why: the
+    solver's own work per step (stage sums, error estimate, dense output) and its
+    transpose are then one array operation where they were one per leaf of `(x, z)` (and
+    of the tuning cost's extra state): under `vmap`, batch 32, the rolling ball's tuning
+    loss 31.6 -> 23.0 ms and its gradient 167 -> 102 ms; the unicycle's loss unchanged.
+    Not for lockstep batches, whose `(B, ...)` leaves would become strided slices of one
+    `(B, D)` array: 4.7 -> 6.6 s for 1,024 balls there."""
+    return lambda t, y, args: ravel_pytree(_vector_field(t, unravel(y), args))[0]
 
 
 def _lockstep_vector_field(batch_system: bool, t, state, args):
@@ -108,45 +121,43 @@ def _simulate(system, controller, x0, t0, t1, ts, n_points, options, throw, lock
     if ts is None:
         ts = jnp.linspace(t0, t1, n_points).at[-1].set(t1)
     if lockstep is None:
-        z0 = controller.init(system, x0)
-        term, stepsize_controller = _vector_field, options.stepsize_controller
+        y0, unravel = ravel_pytree((x0, controller.init(system, x0)))
+        term, stepsize_controller = _flat(unravel), options.stepsize_controller
     else:
-        z0 = jax.vmap(lambda x: controller.init(system, x))(x0)
-        term = functools.partial(_lockstep_vector_field, lockstep)
+        y0 = (x0, jax.vmap(lambda x: controller.init(system, x))(x0))
+        term, unravel = functools.partial(_lockstep_vector_field, lockstep), None
         stepsize_controller = _lockstep_controller(options.stepsize_controller)
-    solution = diffrax.diffeqsolve(
-        # The plant and controller travel as `args`, not in a closure, so that every
-        # adjoint can differentiate with respect to them (BacksolveAdjoint cannot
-        # differentiate closed-over values).
+    saved = solve_at(
         diffrax.ODETerm(term),
         options.solver,
-        t0=t0,
-        t1=t1,
-        dt0=options.dt0,
-        y0=(x0, z0),
-        args=(system, controller),
-        saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=stepsize_controller,
-        max_steps=options.max_steps,
+        stepsize_controller,
+        t0,
+        t1,
+        options.dt0,
+        ts,
+        y0,
+        # The plant and controller travel as `args`, not in a closure, so that every
+        # adjoint can differentiate with respect to them (BacksolveAdjoint cannot
+        # differentiate closed-over values). Failures are raised below, through
+        # `RESULTS`, so that a non-finite state raises too.
+        (system, controller),
         adjoint=options.adjoint,
-        # Failures are raised below, through `RESULTS`, so that a non-finite state
-        # raises too.
-        throw=False,
+        max_steps=options.max_steps,
     )
-    xs, zs = solution.ys
+    xs, zs = saved.ys if unravel is None else jax.vmap(unravel)(saved.ys)
     inputs = jax.vmap(lambda s, t, x, z: controller(t, x, z, s), in_axes=(None, 0, 0, 0))
-    result, num_steps = RESULTS.promote(solution.result), solution.stats["num_steps"]
+    result, num_steps = RESULTS.promote(saved.result), saved.num_steps
     if lockstep is None:
-        feedback = inputs(system, solution.ts, xs, zs)
-        ts, batch_dims = solution.ts, 0
+        feedback = inputs(system, saved.ts, xs, zs)
+        ts, batch_dims = saved.ts, 0
     else:
         # Saved as (T, B, ...); a batched rollout is (B, T, ...), like a vmapped one.
         xs, zs = jax.tree.map(lambda leaf: jnp.moveaxis(leaf, 0, 1), (xs, zs))
         batch = x0.shape[0]
         feedback = eqx.filter_vmap(inputs, in_axes=(eqx.if_array(0) if lockstep else None, None, 0, 0))(
-            system, solution.ts, xs, zs
+            system, saved.ts, xs, zs
         )
-        ts, num_steps = (jnp.broadcast_to(v, (batch,) + jnp.shape(v)) for v in (solution.ts, num_steps))
+        ts, num_steps = (jnp.broadcast_to(v, (batch,) + jnp.shape(v)) for v in (saved.ts, num_steps))
         batch_dims = 1
     # Past a failed solve the saved points are inf by design; only a solve that
     # succeeded can be non-finite. (In lockstep this gives each member its own result.)

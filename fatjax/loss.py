@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ._adjoint import StoredStepsAdjoint
 from ._checks import check_finite, check_int, check_nonnegative, check_positive, concrete
 from ._options import SolveOptions
 from ._simulate import simulate
@@ -65,8 +66,10 @@ _FAILURE_PENALTY = {"running": 1e4, "terminal": float(np.log(1e3)), "converged":
 
 
 # A batch's gradient waits for its slowest member: a modest step budget makes a stuck
-# member fail (and be penalised) instead of stalling every step of the tuning.
-OBJECTIVE_OPTIONS = SolveOptions(max_steps=4096)
+# member fail (and be penalised) instead of stalling every step of the tuning. The
+# stored-steps adjoint is the cheaper reverse pass here (benchmarks/gradients.py); its
+# memory is that budget's.
+OBJECTIVE_OPTIONS = SolveOptions(adjoint=StoredStepsAdjoint(), max_steps=4096)
 
 
 def _as_float(value) -> Array:
@@ -248,8 +251,11 @@ class Objective(eqx.Module):
     `n_points` saved points (for the peak input); `options` (a `fatjax.SolveOptions`,
     default `OBJECTIVE_OPTIONS`) go to `simulate`. Its `max_steps` is modest: under `vmap`
     every member runs as long as the slowest, and a member that needs more fails and is
-    penalised rather than stalling the batch; the default adjoint's memory
-    (`RecursiveCheckpointAdjoint`) is bounded through it too.
+    penalised rather than stalling the batch. The default adjoint,
+    `fatjax.StoredStepsAdjoint`, keeps every accepted step of every member for the
+    backward pass: `max_steps` states a member (for the rolling ball's 21 states, 4,096
+    steps, 0.7 MB a member). For very large batches, `options.replace(adjoint=
+    diffrax.RecursiveCheckpointAdjoint())` gives the same gradient in bounded memory, slower.
     """
 
     system: AbstractSystem
