@@ -151,11 +151,15 @@ def _stored_bwd(residuals, grad_obj, perturbed, inputs, static: _Static):
     # neither their cotangents nor their carry cost anything in the loop below.
     diff_args, fixed_args = eqx.partition(args, args_perturbed)
 
+    def start_time(n):
+        """The time at the start of accepted step `n`."""
+        return jnp.where(n == 0, t0, step_ts[jnp.maximum(n - 1, 0)])
+
     def start(n):
         """Time and state at the start of accepted step `n`."""
-        first, previous = n == 0, jnp.maximum(n - 1, 0)
-        y = jax.tree.map(lambda a, store: jnp.where(first, a, store[previous]), y0, step_ys)
-        return jnp.where(first, t0, step_ts[previous]), y
+        previous = jnp.maximum(n - 1, 0)
+        y = jax.tree.map(lambda a, store: jnp.where(n == 0, a, store[previous]), y0, step_ys)
+        return start_time(n), y
 
     # Each saved time belongs to the first step that ends at or after it (as diffrax
     # saves it), and is that step's dense output there: linear in the step's dense info,
@@ -165,8 +169,8 @@ def _stored_bwd(residuals, grad_obj, perturbed, inputs, static: _Static):
     zero_dense = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), dense_shape)
 
     def point_ct(t, n, ct):
-        t_a, _ = start(n)
-        evaluate = lambda dense: static.solver.interpolation_cls(t0=t_a, t1=step_ts[n], **dense).evaluate(t)
+        t_a, t_b = start_time(n), step_ts[n]
+        evaluate = lambda dense: static.solver.interpolation_cls(t0=t_a, t1=t_b, **dense).evaluate(t)
         (dense_ct,) = jax.linear_transpose(evaluate, zero_dense)(ct)
         return dense_ct
 
