@@ -149,7 +149,14 @@ def test_signal_keeps_finished_chunks_and_resume_equals_uninterrupted(
 ):
     out = tmp_path / "study"
     child = subprocess.Popen(
-        _fatjax(*STUDY, "--out", out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(cache)
+        _fatjax(*STUDY, "--out", out),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(cache),
+        # A shell starts its background jobs with SIGINT ignored, and a child inherits
+        # that: under `pytest &` the study would never see the Ctrl-C this test sends.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         _wait_for_chunks(out, 1, [child])
