@@ -6,7 +6,8 @@ rollout of the same batch, and diffrax's adjoints against each other.
 For each of the paper's plants, at `fatjax tune`'s defaults (t1 = 5 s, batch 32, its
 default parameters and cost): the forward loss and `value_and_grad` (as `tune` steps
 with it: per-member gradients, failed ones masked), each jit-compiled, compile time
-apart from the median of repeats (every program run in turn, round after round), and
+apart from the median of repeats (each gradient timed in turn with the forward, round
+after round, its ratio to the forward runs of its own rounds), and
 their ratio `grad_over_forward` (under the objective's default adjoint,
 `fatjax.StoredStepsAdjoint`). Then the same gradient under
 each adjoint (`StoredStepsAdjoint`; diffrax's `RecursiveCheckpointAdjoint`, the default
@@ -68,17 +69,27 @@ def _compile(jitted, args) -> dict:
     }
 
 
-def _time_interleaved(measured: dict, repeats: int) -> None:
-    """Median and spread of `repeats` runs of each program, run in turn (one of each per
-    round), so that a slow spell of this shared machine falls on all of them alike."""
-    times = {name: [] for name in measured}
+def _median_spread(seconds: list) -> dict:
+    return {"run_ms_median": 1e3 * statistics.median(seconds), "run_ms_spread": 1e3 * (max(seconds) - min(seconds))}
+
+
+def _time_pair(forward: dict, gradient: dict, repeats: int) -> dict:
+    """Time `repeats` runs of the forward loss and of one gradient, in turn (one of each
+    per round), so that a slow spell of this shared machine falls on both alike; the
+    gradient's ratio is to the forward runs of its own pair, whose figures are returned.
+    Pairs, not one round of every program: a forward run right after a large program
+    (forward mode, `DirectAdjoint`) starts with cold caches, which made it up to 1.7x
+    slower (rolling ball: 34.8 ms in rounds of all eight, 21 ms in pairs) and every
+    ratio to it flattering."""
+    forward_s, gradient_s = [], []
     for _ in range(repeats):
-        for name, item in measured.items():
-            times[name].append(_common.timed(item["program"])[1])
-    for name, item in measured.items():
-        del item["program"]
-        item["run_ms_median"] = 1e3 * statistics.median(times[name])
-        item["run_ms_spread"] = 1e3 * (max(times[name]) - min(times[name]))
+        forward_s.append(_common.timed(forward["program"])[1])
+        gradient_s.append(_common.timed(gradient["program"])[1])
+    del gradient["program"]
+    gradient.update(_median_spread(gradient_s))
+    paired = _median_spread(forward_s)
+    gradient["grad_over_forward"] = gradient["run_ms_median"] / paired["run_ms_median"]
+    return paired
 
 
 def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
@@ -104,7 +115,10 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
         adjoint = ADJOINTS[adjoint_name]()
         step = jax.jit(lambda theta, x0s: objective(adjoint).value_and_grad(parameterise, theta, x0s))
         gradients[adjoint_name] = _compile(step, args)
-    _time_interleaved({"loss": forward} | {f"grad/{n}": m for n, m in gradients.items()}, repeats)
+    # The forward's figures are those of the headline (the first) adjoint's pair.
+    paired = [_time_pair(forward, measured, repeats) for measured in gradients.values()]
+    forward.update(paired[0])
+    del forward["program"]
     loss, members = forward.pop("value")
     row = {
         "system": name,
@@ -125,7 +139,6 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
             reference = flat
         measured["grad_rel_diff"] = float(np.max(np.abs(flat - reference)) / np.max(np.abs(reference)))
         measured["failed"] = int(np.sum(grad_members.failed))
-        measured["grad_over_forward"] = measured["run_ms_median"] / forward["run_ms_median"]
         row["adjoints"][adjoint_name] = measured
     row["grad_over_forward"] = row["adjoints"]["stored_steps"]["grad_over_forward"]
     return row

@@ -128,11 +128,11 @@ def _stored_fwd(perturbed, inputs, static: _Static):
     return _forward(inputs, static)
 
 
-def _step(static: _Static, t_a, t_b, y_a, args):
-    """One step of the solver from `(t_a, y_a)` to `t_b`: `(y_b, dense output info)`."""
-    state = static.solver.init(static.term, t_a, t_b, y_a, args)
-    y_b, _, dense, _, _ = static.solver.step(static.term, t_a, t_b, y_a, args, state, made_jump=False)
-    return y_b, dense
+def _step(static: _Static, t_a, t_b, y_a, args, state_a):
+    """One step of the solver from `(t_a, y_a)` and its state there to `t_b`:
+    `(y_b, dense output info, state at t_b)`."""
+    y_b, _, dense, state_b, _ = static.solver.step(static.term, t_a, t_b, y_a, args, state_a, made_jump=False)
+    return y_b, dense, state_b
 
 
 @_stored.def_bwd
@@ -165,7 +165,8 @@ def _stored_bwd(residuals, grad_obj, perturbed, inputs, static: _Static):
     # saves it), and is that step's dense output there: linear in the step's dense info,
     # so its cotangent maps onto that info by the transpose, once for every point.
     owner = jnp.searchsorted(step_ts, ts, side="left")
-    dense_shape = jax.eval_shape(lambda: _step(static, t0, ts[-1], y0, args)[1])
+    init = lambda t_a, t_b, y_a, a: static.solver.init(static.term, t_a, t_b, y_a, a)
+    dense_shape = jax.eval_shape(lambda: _step(static, t0, ts[-1], y0, args, init(t0, ts[-1], y0, args))[1])
     zero_dense = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), dense_shape)
 
     def point_ct(t, n, ct):
@@ -185,20 +186,44 @@ def _stored_bwd(residuals, grad_obj, perturbed, inputs, static: _Static):
     )
     group_step = jnp.full((n_saved,), jnp.iinfo(owner.dtype).max, owner.dtype).at[group].set(owner)
 
+    # The solver's state at a step's start (the first stage, for a first-same-as-last
+    # solver) is rebuilt from that start by `init`, but its cotangent is carried back to
+    # the step before, whose last stage it is: each step's stages are differentiated
+    # once, as the forward solve evaluated them once.
+    def pull_step(n, y_ct, state_ct, dense_ct):
+        t_a, y_a = start(n)
+        t_b = step_ts[n]
+        state_diff, state_fixed = eqx.partition(init(t_a, t_b, y_a, args), eqx.is_inexact_array)
+
+        def step(y, s, a):
+            y_b, dense, state_b = _step(static, t_a, t_b, y, eqx.combine(a, fixed_args), eqx.combine(s, state_fixed))
+            return y_b, dense, eqx.filter(state_b, eqx.is_inexact_array)
+
+        _, pull = jax.vjp(step, y_a, state_diff, diff_args)
+        return pull((y_ct, dense_ct, state_ct))
+
     def body(carry):
-        n, y_ct, args_ct = carry
+        n, y_ct, state_ct, args_ct = carry
         # One comparison with every group, not a binary search: a loop per step costs more.
         g = jnp.minimum(jnp.searchsorted(group_step, n, method="compare_all"), n_saved - 1)
         hit = group_step[g] == n
         dense_ct = jax.tree.map(lambda c: jnp.where(hit, c[g], jnp.zeros_like(c[g])), dense_cts)
-        t_a, y_a = start(n)
-        _, pull = jax.vjp(lambda y, a: _step(static, t_a, step_ts[n], y, eqx.combine(a, fixed_args)), y_a, diff_args)
-        y_ct, step_args_ct = pull((y_ct, dense_ct))
-        return n - 1, y_ct, jax.tree.map(jnp.add, args_ct, step_args_ct)
+        y_ct, state_ct, step_args_ct = pull_step(n, y_ct, state_ct, dense_ct)
+        return n - 1, y_ct, state_ct, jax.tree.map(jnp.add, args_ct, step_args_ct)
 
     zeros = lambda tree: jax.tree.map(jnp.zeros_like, tree)
-    _, y0_ct, args_ct = jax.lax.while_loop(
-        lambda carry: carry[0] >= 0, body, (num_accepted - 1, zeros(y0), zeros(diff_args))
+    state_shape = jax.eval_shape(lambda: eqx.filter(init(t0, ts[-1], y0, args), eqx.is_inexact_array))
+    state_zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), state_shape)
+    _, y0_ct, state_ct, args_ct = jax.lax.while_loop(
+        lambda carry: carry[0] >= 0, body, (num_accepted - 1, zeros(y0), state_zeros, zeros(diff_args))
     )
+    # The first step's state came from `init` at the initial state.
+    first_end = jnp.where(num_accepted > 0, step_ts[0], t0)
+    _, pull_init = jax.vjp(
+        lambda y, a: eqx.filter(init(t0, first_end, y, eqx.combine(a, fixed_args)), eqx.is_inexact_array), y0, diff_args
+    )
+    init_y_ct, init_args_ct = pull_init(state_ct)
+    y0_ct = jax.tree.map(jnp.add, y0_ct, init_y_ct)
+    args_ct = jax.tree.map(jnp.add, args_ct, init_args_ct)
     y0_ct = jax.tree.map(lambda ct, p: ct if p else None, y0_ct, y0_perturbed)
     return y0_ct, args_ct, None, None, None

@@ -23,7 +23,6 @@ of an SDE or CDE); tests/test_solver_contract.py holds it to `diffrax.Tsit5` on 
 from __future__ import annotations
 
 import diffrax
-import equinox as eqx
 import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
@@ -55,10 +54,12 @@ class Tsit5Unrolled(diffrax.AbstractAdaptiveSolver):
     def init(self, terms, t0, t1, y0, args):
         if terms.is_vf_expensive(t0, t1, y0, args):
             return None  # no FSAL: see `step`
-        # The stored first stage has the field's structure, not y0's (a tuple for a
-        # MultiTerm, a matrix for a ControlTerm): read it off a trace, which costs no run time.
-        f0 = jax.tree.map(lambda f: jnp.zeros(f.shape, f.dtype), eqx.filter_eval_shape(terms.vf, t0, y0, args))
-        return jnp.array(True), f0  # (no valid first stage yet)
+        # The first stage, evaluated here rather than in the first step: the solver state
+        # at any step's start is then the field there, a function of that step's start
+        # alone, which lets `fatjax.StoredStepsAdjoint` rebuild it and carry its
+        # cotangent from step to step. (diffrax's Tsit5 defers it behind a flag and a
+        # `cond`, whose transpose is most of a step's backward cost with parameters.)
+        return terms.vf(t0, y0, args)
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
@@ -71,11 +72,13 @@ class Tsit5Unrolled(diffrax.AbstractAdaptiveSolver):
         # as diffrax does, every stage is a `vf_prod` and there is no stored stage to reuse.
         fsal = solver_state is not None
         if fsal:
-            stale, f0 = solver_state
             # The last stage of a step is the field at its end (FSAL): the next step starts
-            # from it, except on the first step and after a jump. Under vmap, every member
-            # evaluates it if any one must (as diffrax does), so the `cond` stays a branch.
-            f = jax.lax.cond(eqxi.unvmap_any(stale | made_jump), lambda: terms.vf(t0, y0, args), lambda: f0)
+            # from it, except after a jump. Under vmap, every member evaluates it if any
+            # one must (as diffrax does), so the `cond` stays a branch; a caller that
+            # knows there is no jump (a Python `False`) gets no `cond` at all.
+            f = solver_state
+            if made_jump is not False:
+                f = jax.lax.cond(eqxi.unvmap_any(made_jump), lambda: terms.vf(t0, y0, args), lambda: f)
             ks = [terms.prod(f, control)]
         else:
             ks = [terms.vf_prod(t0, y0, args, control)]
@@ -91,5 +94,5 @@ class Tsit5Unrolled(diffrax.AbstractAdaptiveSolver):
         y1 = y
         y_error = _weighted_sum(_B_ERROR, ks)
         dense_info = dict(y0=y0, y1=y1, k=jax.tree.map(lambda *k: jnp.stack(k), *ks))
-        new_state = (jnp.array(False), f) if fsal else None
+        new_state = f if fsal else None
         return y1, y_error, dense_info, new_state, diffrax.RESULTS.successful

@@ -285,43 +285,61 @@ class RollingBall(AbstractSystem):
         )
 
     def _trig(self, x):
+        """The shared factors of `G*` and `P`, with the denominators as reciprocals: XLA
+        fuses a product into each entry that uses it but computes a division once and
+        stores it, and a division's transpose is two more; under `vmap` the rolling ball's
+        field and its `jax.vjp` then take fewer kernels (its tuning gradient about 20 %
+        cheaper, benchmarks/gradients.py)."""
         R = self.radius
         sp, cp = jnp.sin(x[4]), jnp.cos(x[4])
         s, c = jnp.sin(x[3]), jnp.cos(x[3])
         gamma1 = 1 + R**2
-        e = 1 + R**2 * c**2  # gamma2 / 2 in the paper's notation
-        return R, sp, cp, s, c, gamma1, e
+        inv_e = 1 / (1 + R**2 * c**2)  # 1 / (gamma2 / 2) in the paper's notation
+        inv_g = 1 / gamma1
+        return R, sp, cp, s, c, gamma1, inv_g, inv_e
 
     def closed_form_pseudoinverse(self, x):
-        R, sp, cp, s, c, gamma1, e = self._trig(x)
-        D = gamma1 * e
+        R, sp, cp, s, c, gamma1, inv_g, inv_e = self._trig(x)
+        inv_D = inv_g * inv_e
         zero = jnp.zeros_like(sp)
         return jnp.stack(
             [
                 jnp.stack(
-                    [-R * sp * cp * s**2 / D, -R * (gamma1 * c**2 + cp**2 * s**2) / D, -sp * c / e, -cp / gamma1, zero]
+                    [
+                        -R * sp * cp * s**2 * inv_D,
+                        -R * (gamma1 * c**2 + cp**2 * s**2) * inv_D,
+                        -sp * c * inv_e,
+                        -cp * inv_g,
+                        zero,
+                    ]
                 ),
                 jnp.stack(
-                    [R * (1 + R**2 * c**2 - cp**2 * s**2) / D, R * sp * cp * s**2 / D, -cp * c / e, sp / gamma1, zero]
+                    [
+                        R * (1 + R**2 * c**2 - cp**2 * s**2) * inv_D,
+                        R * sp * cp * s**2 * inv_D,
+                        -cp * c * inv_e,
+                        sp * inv_g,
+                        zero,
+                    ]
                 ),
-                jnp.stack([-R * cp * s * c / e, R * sp * s * c / e, s / e, zero, zero - 1]),
+                jnp.stack([-R * cp * s * c * inv_e, R * sp * s * c * inv_e, s * inv_e, zero, zero - 1]),
             ]
         )
 
     def closed_form_projector(self, x):
-        R, sp, cp, s, c, gamma1, e = self._trig(x)
-        D = gamma1 * e
+        R, sp, cp, s, c, _, inv_g, inv_e = self._trig(x)
+        inv_D = inv_g * inv_e
         zero, one = jnp.zeros_like(sp), jnp.ones_like(sp)
-        off = R**2 * sp * cp * s**2 / D
-        p13, p23 = -R * cp * c / e, R * sp * c / e
-        p14, p24 = R * sp / gamma1, R * cp / gamma1
+        off = R**2 * sp * cp * s**2 * inv_D
+        p13, p23 = -R * cp * c * inv_e, R * sp * c * inv_e
+        p14, p24 = R * sp * inv_g, R * cp * inv_g
         # P is symmetric (an orthogonal projection for W = I): rows equal columns g_i*.
         return jnp.stack(
             [
-                jnp.stack([R**2 * (R**2 * c**2 + sp**2 + cp**2 * c**2) / D, off, p13, p14, zero]),
-                jnp.stack([off, R**2 * (1 + R**2 - R**2 * s**2 - sp**2 * s**2) / D, p23, p24, zero]),
-                jnp.stack([p13, p23, 1 / e, zero, zero]),
-                jnp.stack([p14, p24, zero, 1 / gamma1 + zero, zero]),
+                jnp.stack([R**2 * (R**2 * c**2 + sp**2 + cp**2 * c**2) * inv_D, off, p13, p14, zero]),
+                jnp.stack([off, R**2 * (1 + R**2 - R**2 * s**2 - sp**2 * s**2) * inv_D, p23, p24, zero]),
+                jnp.stack([p13, p23, inv_e, zero, zero]),
+                jnp.stack([p14, p24, zero, inv_g + zero, zero]),
                 jnp.stack([zero, zero, zero, zero, one]),
             ]
         )
