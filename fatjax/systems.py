@@ -108,10 +108,19 @@ class AbstractSystem(eqx.Module):
     def input_dim(self) -> int:
         return len(self.input_names)
 
+    def _closed_form(self, method, x):
+        """`method(self, x)` (a `closed_form_*`), rematerialised under reverse mode: its
+        entries are then recomputed inside their own transpose, where XLA fuses them,
+        instead of each being stored for it as an array of its own. Under `vmap` this
+        halves the kernels of the rolling ball's field's `jax.vjp` (36 to 22 at batch
+        32) and takes its tuning gradient from about 3.3x to 2.9x its forward pass
+        (benchmarks/gradients.py); a pass with no reverse mode is unchanged."""
+        return jax.checkpoint(method)(self, x)
+
     def pseudoinverse(self, x: Float[Array, " m"], weight: Float[Array, "m m"] | None = None) -> Float[Array, "n m"]:
         """`G*(x)` of eq. (3): the closed form where `W = I` and the plant has one."""
         if weight is None:
-            closed = self.closed_form_pseudoinverse(x)
+            closed = self._closed_form(type(self).closed_form_pseudoinverse, x)
             if closed is not None:
                 return closed
         return weighted_pseudoinverse(self.input_matrix(x), weight)
@@ -119,7 +128,7 @@ class AbstractSystem(eqx.Module):
     def projector(self, x: Float[Array, " m"], weight: Float[Array, "m m"] | None = None) -> Float[Array, "m m"]:
         """`P(x) = G G*`: the rank-n projection the restructured plant (4) moves along."""
         if weight is None:
-            closed = self.closed_form_projector(x)
+            closed = self._closed_form(type(self).closed_form_projector, x)
             if closed is not None:
                 return closed
         return self.input_matrix(x) @ self.pseudoinverse(x, weight)
