@@ -20,6 +20,10 @@ numba's JIT, compile, the run, printing), one after another on the same machine:
   one call over all members on one device), run by this file as a child
   (`--child-plain N`).
 
+- (d) (a)'s second run and (b)'s second again, in turn, three times (`--quick`,
+  `--smoke`: once), with the ratio of each round and their median: one row of each is a
+  single sample of a noisy machine.
+
 The statistics each child reports (converged fraction, final-error quantiles) are checked
 against fatjax's for the same members. `--quick`: 4,000 and 1,000 members; `--smoke`: 64 and 32.
 """
@@ -29,6 +33,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -169,23 +174,27 @@ def run(quick: bool = False, smoke: bool = False) -> dict:
     import _common
 
     big, small = (64, 32) if smoke else (4000, 1000) if quick else (20_000, 4000)
-    rows = {}
-    with tempfile.TemporaryDirectory(prefix="fatjax-cache-") as cache:
+    rows, alternating = {}, None
+    with (
+        tempfile.TemporaryDirectory(prefix="fatjax-cache-") as cache,
+        tempfile.TemporaryDirectory(prefix="numba-cache-") as numba_cache,
+    ):
         rows["fatjax CLI, run 1"] = _fatjax_row("fatjax run 1", big, cache=cache)
         rows["fatjax CLI, run 2 (warm caches)"] = _fatjax_row("fatjax run 2", big, cache=cache)
         # The same compiled chunk program: what a user's second study of another size costs.
         rows[f"fatjax CLI, n = {small}"] = _fatjax_row(f"fatjax n={small}", small, cache=cache)
-    rows["fatjax CLI --cpu-devices 1 --no-lockstep"] = _fatjax_row(
-        "fatjax old defaults", big, "--cpu-devices", "1", "--no-lockstep"
-    )
-    if _common.have("numba"):
-        with tempfile.TemporaryDirectory(prefix="numba-cache-") as cache:
-            rows["numba script, empty cache (compiles)"] = _numba_row("numba cold", big, cache)
-            rows["numba script, cache filled (cache=True)"] = _numba_row("numba warm", big, cache)
-    else:
-        rows["numba script"] = _common.skipped("numba")
-    rows[f"fatjax CLI, n = {small}, no cache"] = _fatjax_row(f"fatjax n={small}, no cache", small)
-    rows[f"plain vmap(diffeqsolve) script, n = {small}"] = _plain_row(f"plain n={small}", small)
+        rows["fatjax CLI --cpu-devices 1 --no-lockstep"] = _fatjax_row(
+            "fatjax old defaults", big, "--cpu-devices", "1", "--no-lockstep"
+        )
+        if _common.have("numba"):
+            rows["numba script, empty cache (compiles)"] = _numba_row("numba cold", big, numba_cache)
+            rows["numba script, cache filled (cache=True)"] = _numba_row("numba warm", big, numba_cache)
+        else:
+            rows["numba script"] = _common.skipped("numba")
+        rows[f"fatjax CLI, n = {small}, no cache"] = _fatjax_row(f"fatjax n={small}, no cache", small)
+        rows[f"plain vmap(diffeqsolve) script, n = {small}"] = _plain_row(f"plain n={small}", small)
+        if _common.have("numba"):
+            alternating = _alternate(big, cache, numba_cache, rounds=1 if quick or smoke else 3)
 
     out = {"members": big, "members_small": small, "machine": _common.machine(), "rows": rows}
     fat1, fat2 = rows["fatjax CLI, run 1"], rows["fatjax CLI, run 2 (warm caches)"]
@@ -214,8 +223,29 @@ def run(quick: bool = False, smoke: bool = False) -> dict:
             fat1["child"]["final_abs_quantiles"] == fat2["child"]["final_abs_quantiles"]
             and fat1["child"]["n_converged"] == fat2["child"]["n_converged"]
         )
+    if alternating is not None:
+        out["alternating"] = alternating
+        ratios["median over alternating rounds of fatjax warm / numba cached"] = alternating["median_ratio"]
     out["ratios"] = ratios
     return out
+
+
+def _alternate(n: int, cache: str, numba_cache: str, rounds: int) -> dict:
+    """The headline pair again, `rounds` times in turn (fatjax with its warm cache, then
+    numba from its cache): one run of each moved by 1.3x to 2.3x between two whole runs
+    of this script on this shared machine, so the ratio is also given as the median of
+    rounds a few seconds apart."""
+    fatjax_s, numba_s = [], []
+    for r in range(rounds):
+        fatjax_s.append(_fatjax_row(f"alternating {r + 1}: fatjax", n, cache=cache)["wall_s"])
+        numba_s.append(_numba_row(f"alternating {r + 1}: numba", n, numba_cache)["wall_s"])
+    ratios = [f / m for f, m in zip(fatjax_s, numba_s)]
+    return {
+        "fatjax_wall_s": fatjax_s,
+        "numba_wall_s": numba_s,
+        "ratios": ratios,
+        "median_ratio": statistics.median(ratios),
+    }
 
 
 def print_table(results: dict) -> None:

@@ -17,14 +17,20 @@ controller stops gradients through the error estimate) with less work:
   coefficients of the step each point falls in (the dense output is linear in them);
 - one backward loop over the accepted steps, in reverse, recomputes each step's stages
   from its start and pulls the cotangent back through them (`jax.vjp` of the solver's
-  own `step`): one recomputation per step, no controller, no rejected steps, no saving.
+  own `step`): one recomputation per step, no controller, no rejected steps, no saving;
+- the solver's state at a step's start (for `fatjax.Tsit5Unrolled`, the first stage,
+  which is the previous step's last: first-same-as-last) is rebuilt from that start by
+  the solver's `init`, and its cotangent is carried back to the step before, so that each
+  stage is differentiated once, as the forward solve evaluated it once.
 
 It agrees with `diffrax.RecursiveCheckpointAdjoint(checkpoints=max_steps)` to rounding
 (tests/test_adjoint.py). What it costs: memory for `max_steps` states per member (the
 step store is allocated at its full size, as diffrax's `SaveAt(steps=True)` is), so it
 suits solves with a modest step budget, like `fatjax.loss.Objective`'s (4,096 steps),
 whose default adjoint it is. What it does not do: forward mode (`jax.jvp`), higher
-derivatives, or derivatives with respect to `t0`, `t1` or the save times.
+derivatives, derivatives with respect to `t0`, `t1` or the save times, or solvers whose
+state carries more than `init` rebuilds from a step's start (a single-step Runge-Kutta
+method, as diffrax's and fatjax's Tsit5, carries nothing more).
 """
 
 from __future__ import annotations

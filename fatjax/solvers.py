@@ -58,7 +58,8 @@ class Tsit5Unrolled(diffrax.AbstractAdaptiveSolver):
         # at any step's start is then the field there, a function of that step's start
         # alone, which lets `fatjax.StoredStepsAdjoint` rebuild it and carry its
         # cotangent from step to step. (diffrax's Tsit5 defers it behind a flag and a
-        # `cond`, whose transpose is most of a step's backward cost with parameters.)
+        # `cond`, whose transpose was close to half of a ball step's backward pass with
+        # respect to its parameters.)
         return terms.vf(t0, y0, args)
 
     def func(self, terms, t0, y0, args):

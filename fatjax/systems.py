@@ -115,7 +115,9 @@ class AbstractSystem(eqx.Module):
         halves the kernels of the rolling ball's field's `jax.vjp` (36 to 22 at batch
         32) and takes its tuning gradient from about 3.3x to 2.9x its forward pass
         (benchmarks/gradients.py); a pass with no reverse mode is unchanged."""
-        return jax.checkpoint(method)(self, x)
+        # Only the arrays are arguments: a plant may hold functions (a user's field).
+        arrays, rest = eqx.partition(self, eqx.is_array)
+        return jax.checkpoint(lambda a, x: method(eqx.combine(a, rest), x))(arrays, x)
 
     def pseudoinverse(self, x: Float[Array, " m"], weight: Float[Array, "m m"] | None = None) -> Float[Array, "n m"]:
         """`G*(x)` of eq. (3): the closed form where `W = I` and the plant has one."""

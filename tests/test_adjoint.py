@@ -62,6 +62,25 @@ def test_gradient_matches_diffrax_reverse_pass(name):
     np.testing.assert_allclose(g_stored, g_ref, rtol=1e-10, atol=1e-12 * np.max(np.abs(g_ref)))
 
 
+def test_gradient_under_diffrax_tsit5_matches_diffrax_reverse_pass():
+    """With diffrax's own Tsit5, whose solver state at a step's start is a flag and a
+    deferred first stage (not the field there, as `Tsit5Unrolled`'s is): the carried
+    cotangent of that state meets a boolean leaf and a stage the step recomputes."""
+    system, controller = _setup("unicycle")
+    params = (jnp.full((3,), 0.3), jnp.full((3,), 0.8))
+    x0 = jnp.array([2.0, -1.0, 0.5])
+    grads = [
+        ravel_pytree(
+            jax.jit(jax.grad(_loss(system, controller, options.replace(solver=diffrax.Tsit5())), argnums=(0, 1)))(
+                params, x0
+            )
+        )[0]
+        for options in (STORED, REFERENCE)
+    ]
+    assert np.max(np.abs(grads[1])) > 0
+    np.testing.assert_allclose(grads[0], grads[1], rtol=1e-10, atol=1e-12 * np.max(np.abs(grads[1])))
+
+
 def test_lockstep_batch_gradient_matches_diffrax_reverse_pass():
     system, controller = _setup("unicycle")
     params = (jnp.full((3,), 0.3), jnp.full((3,), 0.8))

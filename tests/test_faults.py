@@ -130,6 +130,15 @@ def _wait_for_chunks(folder, count, processes, timeout=240):
     pytest.fail(f"no chunk file in {folder} after {timeout} s")
 
 
+def _with_default_sigint(command: list[str]) -> list[str]:
+    """`command`, started with SIGINT at its default. A shell starts its background jobs
+    with SIGINT ignored and a child inherits that, so under `pytest &` the study would
+    never see the Ctrl-C a test sends. A small interpreter resets it and execs the command
+    (a `preexec_fn` would fork this multithreaded JAX process)."""
+    reset = "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); os.execv(sys.argv[1], sys.argv[1:])"
+    return [sys.executable, "-c", reset, *command]
+
+
 STUDY = ("montecarlo", "unicycle", "--n", "4096", "--chunk", "256", "--json")
 
 
@@ -149,14 +158,11 @@ def test_signal_keeps_finished_chunks_and_resume_equals_uninterrupted(
 ):
     out = tmp_path / "study"
     child = subprocess.Popen(
-        _fatjax(*STUDY, "--out", out),
+        _with_default_sigint(_fatjax(*STUDY, "--out", out)),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         env=_env(cache),
-        # A shell starts its background jobs with SIGINT ignored, and a child inherits
-        # that: under `pytest &` the study would never see the Ctrl-C this test sends.
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         _wait_for_chunks(out, 1, [child])
