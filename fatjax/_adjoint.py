@@ -141,6 +141,16 @@ def _step(static: _Static, t_a, t_b, y_a, args, state_a):
     return y_b, dense, state_b
 
 
+def _inexact(tree):
+    """The floating-point arrays of `tree` (a solver state's differentiable part), others None."""
+    return eqx.filter(tree, eqx.is_inexact_array)
+
+
+def _zeros_of(shapes):
+    """Zeros of the shapes and dtypes of a `jax.eval_shape` result."""
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+
 @_stored.def_bwd
 def _stored_bwd(residuals, grad_obj, perturbed, inputs, static: _Static):
     step_ts, step_ys, num_accepted = residuals
@@ -172,8 +182,7 @@ def _stored_bwd(residuals, grad_obj, perturbed, inputs, static: _Static):
     # so its cotangent maps onto that info by the transpose, once for every point.
     owner = jnp.searchsorted(step_ts, ts, side="left")
     init = lambda t_a, t_b, y_a, a: static.solver.init(static.term, t_a, t_b, y_a, a)
-    dense_shape = jax.eval_shape(lambda: _step(static, t0, ts[-1], y0, args, init(t0, ts[-1], y0, args))[1])
-    zero_dense = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), dense_shape)
+    zero_dense = _zeros_of(jax.eval_shape(lambda: _step(static, t0, ts[-1], y0, args, init(t0, ts[-1], y0, args))[1]))
 
     def point_ct(t, n, ct):
         t_a, t_b = start_time(n), step_ts[n]
@@ -203,7 +212,7 @@ def _stored_bwd(residuals, grad_obj, perturbed, inputs, static: _Static):
 
         def step(y, s, a):
             y_b, dense, state_b = _step(static, t_a, t_b, y, eqx.combine(a, fixed_args), eqx.combine(s, state_fixed))
-            return y_b, dense, eqx.filter(state_b, eqx.is_inexact_array)
+            return y_b, dense, _inexact(state_b)
 
         _, pull = jax.vjp(step, y_a, state_diff, diff_args)
         return pull((y_ct, dense_ct, state_ct))
@@ -218,16 +227,13 @@ def _stored_bwd(residuals, grad_obj, perturbed, inputs, static: _Static):
         return n - 1, y_ct, state_ct, jax.tree.map(jnp.add, args_ct, step_args_ct)
 
     zeros = lambda tree: jax.tree.map(jnp.zeros_like, tree)
-    state_shape = jax.eval_shape(lambda: eqx.filter(init(t0, ts[-1], y0, args), eqx.is_inexact_array))
-    state_zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), state_shape)
+    state_zeros = _zeros_of(jax.eval_shape(lambda: _inexact(init(t0, ts[-1], y0, args))))
     _, y0_ct, state_ct, args_ct = jax.lax.while_loop(
         lambda carry: carry[0] >= 0, body, (num_accepted - 1, zeros(y0), state_zeros, zeros(diff_args))
     )
     # The first step's state came from `init` at the initial state.
     first_end = jnp.where(num_accepted > 0, step_ts[0], t0)
-    _, pull_init = jax.vjp(
-        lambda y, a: eqx.filter(init(t0, first_end, y, eqx.combine(a, fixed_args)), eqx.is_inexact_array), y0, diff_args
-    )
+    _, pull_init = jax.vjp(lambda y, a: _inexact(init(t0, first_end, y, eqx.combine(a, fixed_args))), y0, diff_args)
     init_y_ct, init_args_ct = pull_init(state_ct)
     y0_ct = jax.tree.map(jnp.add, y0_ct, init_y_ct)
     args_ct = jax.tree.map(jnp.add, args_ct, init_args_ct)
