@@ -2,43 +2,56 @@
 from which the closed loop ends farthest from the goal.
 
 The quantity maximised is the final error `max_j |e_j(t1)|`, `e = system.error(x)`
-(angles wrapped). The search is multi-start projected gradient ascent with optax through
-the closed loop:
+(angles wrapped). Every point the search looks at is one exact rollout with the real
+controller, so the answer is the worst of everything evaluated, never a surrogate's.
 
-- The search variables are the box's coordinates scaled to `[0, 1]` (one per state, and
-  one per state of the bias where `disturbance_bound` is given), so that one learning
-  rate fits every state whatever its unit; projection is a clip to `[0, 1]`.
-- The ascent climbs a smooth surrogate: the log-sum-exp, at `temperature`, of
-  `log |e_j(t1)|`. In log space the temperature is a relative one (0.1: errors within
-  ~10 % of the largest share the gradient), and starts whose errors differ by orders of
-  magnitude get steps of the same size. The controller's sign robust term (eq. 15),
-  whose derivative is zero almost everywhere, is replaced by its `tanh` version during
-  the search (`fatjax.tune.smooth`).
-- Every start is tracked at its best point so far (by the hard max of the search
-  rollout); at the end each start's best point is re-evaluated exactly, with the real
-  controller, and the worst of those is reported.
+The search, in box coordinates scaled to `[0, 1]` (one per state, and one per state of
+the bias where `disturbance_bound` is given, so that one step size fits every state
+whatever its unit):
 
-Budget: a *rollout* is one closed-loop solve of one member; a value-and-gradient counts as
-one. With `S = starts` and `k = steps`, the search uses `S * k` value-and-gradients (the
-first of each start's evaluates the random start itself) and `S` exact re-evaluations:
-`evaluations = S * (k + 1) <= budget`. By default `S = max(1, budget // 16)` and
-`k = (budget - S) // S`.
+1. **Exploration**: the first members of a uniform random stream (member `i` from
+   `fold_in(key, i)`), about a quarter of the budget.
+2. **Local refinement**: from each of the `starts` best explored points, a compass
+   (pattern) search: each step polls the point `+-h` along every coordinate (clipped to
+   the box), moves to the best poll if it is worse than the point (keeping `h`), and
+   halves `h` otherwise; `h` starts at a tenth of the box.
 
-For comparison, `budget` states drawn uniformly from the box with the same key (member
-`i` from `fold_in(key, i)`; the search's starts are members `0..S-1`) are evaluated
-exactly: the best of random sampling at the same number of rollouts.
+Why derivative-free: the closed loops of the zoo differ in kind. Where the final error is a
+smooth function of the start (the paper's unicycle), a compass search climbs to the worst
+corner as precisely as gradient ascent did, with forward solves only. Where the loop
+diverges (the car and the chained form with `K = I`), the final error at `t1` depends on
+the start chaotically: changing `x0` by `1e-9`, or the solver's tolerance, moves it by a
+factor of several. A gradient there is the derivative of numerical noise, and ascent on it
+did worse than random sampling; local polling of the worst points found still finds larger
+values than random draws, because large errors cluster in regions of the box.
+
+Budget: a *rollout* is one closed-loop solve of one member. With `S = starts`, `k`
+search variables and `n` steps, the refinement polls `S * 2k` points a step and the
+exploration takes the rest: `budget = exploration + n * S * 2k`, with at least `S`
+explored points. By default `n` is about 10 and the exploration about a quarter.
+
+For comparison, `budget` uniform draws from the same stream are evaluated too (the
+exploration is their first part, reused, not solved again): the best of random sampling
+with the same number of rollouts. The result is the worst of both, and says which found it.
+
+How good the answer is: the best so far after each step (`search.best_so_far`), the gain
+of the last quarter of the search (`late_gain`: above 0, more budget was still helping),
+and the worst start solved again at a 100 times tighter tolerance
+(`tight_final_error`): where that differs by more than 1 % (`sensitive`), the final error
+is not determined by the closed loop at the solver's tolerance, and the number is a sample
+of a chaotic or diverging loop rather than a bound.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from typing import Any, NamedTuple
+from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from ._checks import check_finite, check_int, check_nonnegative, check_positive
 from ._montecarlo import MONTECARLO_OPTIONS
@@ -48,11 +61,13 @@ from .controller import AbstractController
 from .disturbances import ConstantBias, Sum
 from .samplers import Box, default_box
 from .systems import AbstractSystem
-from .tune import smooth
 
-__all__ = ["WorstCaseResult", "worst_case"]
+__all__ = ["Sample", "SearchTrace", "WorstCaseResult", "worst_case"]
 
-_TINY = 1e-30  # keeps log(e^2) finite where a final error is exactly 0
+_INITIAL_STEP = 0.1  # of the box's width, in every search variable
+_TARGET_STEPS = 10  # compass steps per start the default `starts` aims at
+_SENSITIVE = 1e-2  # relative change under a tighter tolerance that marks a sensitive answer
+_TIGHTER = 100.0  # how much tighter the confirming solve's tolerances are
 
 
 def _rollout(system: AbstractSystem, controller: AbstractController, x0, bias, t1, n_points, options) -> Rollout:
@@ -67,126 +82,145 @@ class _Problem(eqx.Module):
     """What one member's rollout depends on, apart from its search variables."""
 
     system: AbstractSystem
+    controller: AbstractController
     low: Any
     high: Any
     bound: Any  # bias bound (m,), or None: no disturbance searched
     t1: Any
     options: SolveOptions
 
+    @property
+    def size(self) -> int:
+        """The number of search variables."""
+        m = self.low.shape[0]
+        return m if self.bound is None else 2 * m
+
     def decode(self, p):
-        """`(x0, bias)` from search variables `p` in `[0, 1]^k`."""
+        """`(x0, bias)` from search variables `p` in `[0, 1]^size`."""
         m = self.low.shape[0]
         x0 = self.low + p[:m] * (self.high - self.low)
         bias = None if self.bound is None else self.bound * (2 * p[m:] - 1)
         return x0, bias
 
-    def final(self, controller, p):
+    def final(self, p):
         """`(e(t1), ok)` of the member at `p`: its final error vector and whether the solve
         succeeded with finite values (a failed member's error is zeros)."""
         x0, bias = self.decode(p)
-        rollout = _rollout(self.system, controller, x0, bias, self.t1, 2, self.options)
+        rollout = _rollout(self.system, self.controller, x0, bias, self.t1, 2, self.options)
         error = self.system.error(rollout.final_state)
         ok = rollout.successful & jnp.all(jnp.isfinite(error))
         return jnp.where(ok, error, jnp.zeros_like(error)), ok
 
 
-def _surrogate(error, temperature):
-    """Smooth max of `log |e_j|`: `T logsumexp(log|e_j| / T)`."""
-    log_abs = 0.5 * jnp.log(error**2 + jnp.asarray(_TINY, error.dtype))
-    return temperature * jax.nn.logsumexp(log_abs / temperature)
-
-
 @eqx.filter_jit
-def _ascent_step(problem, controller, params, opt_state, best_params, best_error, temperature, learning_rate):
-    """One value-and-gradient per start, one Adam step (ascent), the clip to the box,
-    and each start's best point so far (by the hard max of its search rollout). Adam is
-    built here from a traced learning rate, so that a new rate does not recompile."""
-
-    def member(p):
-        error, ok = problem.final(controller, p)
-        value = jnp.where(ok, _surrogate(error, temperature), jnp.zeros((), error.dtype))
-        return value, (jnp.max(jnp.abs(error)), ok)
-
-    (_, (hard, ok)), grads = jax.vmap(jax.value_and_grad(member, has_aux=True))(params)
-    ok = ok & jnp.all(jnp.isfinite(grads), axis=1)
-    grads = jnp.where(ok[:, None], grads, jnp.zeros_like(grads))
-    hard = jnp.where(ok, hard, -jnp.inf)
-    improved = hard > best_error
-    best_params = jnp.where(improved[:, None], params, best_params)
-    best_error = jnp.where(improved, hard, best_error)
-    with jax.numpy_dtype_promotion("standard"):  # optax's int step counts meet floats
-        updates, opt_state = optax.adam(learning_rate).update(-grads, opt_state, params)  # optax descends; we ascend
-        params = jnp.clip(optax.apply_updates(params, updates), 0.0, 1.0)
-    return params, opt_state, best_params, best_error, jnp.sum(~ok)
-
-
-@eqx.filter_jit
-def _exact(problem, controller, params):
-    """Exact final errors `max_j |e_j(t1)|` (nan where the solve failed) and final errors."""
-    errors, ok = jax.vmap(lambda p: problem.final(controller, p))(params)
+def _exact(problem, params):
+    """Final errors `max_j |e_j(t1)|` (nan where the solve failed) and error vectors."""
+    errors, ok = jax.vmap(problem.final)(params)
     return jnp.where(ok, jnp.max(jnp.abs(errors), axis=1), jnp.nan), errors
 
 
-def _exact_chunked(problem, controller, params, chunk: int):
-    """`_exact` over fixed-shape chunks of `chunk` members (the last padded with copies
-    of its first), so that every call reuses one compiled program."""
-    values, errors = [], []
-    for begin in range(0, params.shape[0], chunk):
-        part = params[begin : begin + chunk]
-        count = part.shape[0]
-        if count < chunk:
-            part = jnp.concatenate([part, jnp.broadcast_to(part[:1], (chunk - count, part.shape[1]))])
-        value, error = _exact(problem, controller, part)
-        values.append(np.asarray(value)[:count])
-        errors.append(np.asarray(error)[:count])
-    return np.concatenate(values), np.concatenate(errors)
+class _Evaluator:
+    """Exact rollouts in fixed-shape chunks (the last padded with copies of its first), so
+    that every call reuses one compiled program; counts what it solved and what failed."""
+
+    def __init__(self, problem: _Problem, chunk: int):
+        self.problem, self.chunk = problem, chunk
+        self.evaluations = self.failed = 0
+
+    def __call__(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        values, errors = [], []
+        dtype = self.problem.low.dtype
+        for begin in range(0, params.shape[0], self.chunk):
+            part = params[begin : begin + self.chunk]
+            count = part.shape[0]
+            if count < self.chunk:
+                part = np.concatenate([part, np.broadcast_to(part[:1], (self.chunk - count, part.shape[1]))])
+            value, error = _exact(self.problem, jnp.asarray(part, dtype))
+            values.append(np.asarray(value)[:count])
+            errors.append(np.asarray(error)[:count])
+        values = np.concatenate(values)
+        self.evaluations += values.size
+        self.failed += int(np.sum(np.isnan(values)))
+        return values, np.concatenate(errors)
 
 
-class WorstCaseResult(NamedTuple):
-    """What `worst_case` found. Arrays are numpy; `bias` fields are None without a
-    `disturbance_bound`."""
+@dataclasses.dataclass(frozen=True)
+class Sample:
+    """The worst point one method found. Arrays are numpy; `bias` is None without a
+    `disturbance_bound`; `final_error` is nan when every rollout failed."""
 
-    x0: np.ndarray  # the worst initial state found
+    x0: np.ndarray
+    bias: np.ndarray | None
+    final_error: float  # max_j |e_j(t1)|, exact (real controller)
+    final_abs_error: np.ndarray  # |e_j(t1)| per state
+    evaluations: int  # rollouts used
+    failed: int  # of those, how many failed (solver or non-finite values)
+    best_so_far: np.ndarray  # worst final error found after each batch of rollouts
+    best_so_far_evaluations: np.ndarray  # rollouts used by then
+    seconds: float  # wall time, compiles included
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchTrace(Sample):
+    """The search's own result, with what it explored and refined."""
+
+    starts: int  # local searches
+    steps: int  # compass steps per start
+    exploration: int  # uniform draws explored first (the random comparison's first members)
+    candidates: np.ndarray  # (starts, m): each local search's final point (initial states)
+    candidate_errors: np.ndarray  # (starts,): their exact final errors (nan: failed)
+
+
+@dataclasses.dataclass(frozen=True)
+class WorstCaseResult:
+    """What `worst_case` found: the worst of every point evaluated, the search's and the
+    random comparison's (`found_by` says whose), with both methods' own results."""
+
+    x0: np.ndarray  # the worst initial state seen
     bias: np.ndarray | None  # its constant disturbance
     final_error: float  # max_j |e_j(t1)| from x0, exact (real controller)
     final_abs_error: np.ndarray  # |e_j(t1)| per state
     worst_state: int  # the state j attaining the max
-    evaluations: int  # rollouts the search used (<= budget)
+    found_by: str  # "search" or "random"
+    search: SearchTrace
+    random: Sample | None  # None when not compared
+    late_gain: float  # relative gain of the search's last quarter of rollouts (> 0: still improving)
+    tight_final_error: float  # the worst start solved again at 100x tighter tolerances
     budget: int
-    starts: int
-    steps: int  # ascent steps per start
-    best_so_far: np.ndarray  # (steps,): best search-rollout error after each step (all starts)
-    best_so_far_evaluations: np.ndarray  # (steps,): rollouts used by then (starts * (step + 1))
-    candidates: np.ndarray  # (starts, m): each start's best point
-    candidate_errors: np.ndarray  # (starts,): their exact final errors (nan: failed)
-    failed: int  # rollouts of the search (ascent and exact) whose solve failed
-    random_x0: np.ndarray | None  # the worst of `budget` uniform draws (exact)
-    random_bias: np.ndarray | None
-    random_final_error: float | None
-    random_evaluations: int  # budget, or 0 when not compared
-    random_best_so_far: np.ndarray | None  # (budget,): running max over the draws
-    random_failed: int
     t1: float
     tol: float
-    seconds: float  # wall time of the search, compiles included
-    random_seconds: float
     system: AbstractSystem
     controller: AbstractController
     options: SolveOptions
+
+    @property
+    def evaluations(self) -> int:
+        """Rollouts used: the search's and the random comparison's (the exploration once)."""
+        extra = 0 if self.random is None else self.random.evaluations - self.search.exploration
+        return self.search.evaluations + extra
 
     @property
     def converged(self) -> bool:
         """Whether even the worst case found ends within `tol` of the goal."""
         return bool(self.final_error < self.tol)
 
-    def rollout(self, n_points: int = 501) -> Rollout:
+    @property
+    def sensitive(self) -> bool:
+        """Whether the worst final error moves by more than 1 % under 100x tighter solver
+        tolerances: then it is not a property of the closed loop alone (a chaotic or
+        diverging loop) and should be read as a sample, not a bound."""
+        change = abs(self.tight_final_error - self.final_error)
+        return bool(not change <= _SENSITIVE * abs(self.final_error))
+
+    def rollout(self, n_points: int = 501, options: SolveOptions | None = None) -> Rollout:
         """The exact closed loop from the worst case found, saved at `n_points` times (one
         more rollout, outside the budget: for plots)."""
         check_int("n_points", n_points, minimum=2)
         dtype = jnp.result_type(float)
         bias = None if self.bias is None else jnp.asarray(self.bias, dtype)
         x0 = jnp.asarray(self.x0, dtype)
-        return _rollout(self.system, self.controller, x0, bias, self.t1, n_points, self.options)
+        options = self.options if options is None else options
+        return _rollout(self.system, self.controller, x0, bias, self.t1, n_points, options)
 
 
 def _check_box(box, system: AbstractSystem) -> tuple[np.ndarray, np.ndarray]:
@@ -221,64 +255,85 @@ def _check_key(key):
     raise TypeError(f"key must be one jax.random.key(seed), got {key!r}")
 
 
-def worst_case(
-    system: AbstractSystem,
-    controller: AbstractController,
-    *,
-    key,
-    budget: int = 512,
-    starts: int | None = None,
-    steps: int | None = None,
-    t1=10.0,
-    box=None,
-    disturbance_bound=None,
-    temperature: float = 0.1,
-    learning_rate: float = 0.05,
-    tol: float = 1e-2,
-    compare_random: bool = True,
-    options: SolveOptions | None = None,
-) -> WorstCaseResult:
-    """The initial state in `box` (default `system.default_box()`; a `fatjax.Box` or
-    `(low, high)`) with the largest final error `max_j |e_j(t1)|` under `controller`,
-    found by multi-start projected gradient ascent (Adam at `learning_rate`, in box
-    coordinates scaled to `[0, 1]`) on a log-sum-exp surrogate at `temperature`; see the
-    module docstring for the surrogate and the budget.
+def plan(budget: int, size: int, starts: int | None = None, steps: int | None = None) -> tuple[int, int, int]:
+    """`(starts, steps, exploration)` for a budget of rollouts and `size` search variables
+    (see the module docstring), or `ValueError` naming what does not fit."""
+    check_int("budget", budget, minimum=2)
+    polls = 2 * size
+    refine = budget - budget // 4
+    if starts is None:
+        starts = max(1, refine // (polls * _TARGET_STEPS))
+    check_int("starts", starts, minimum=1)
+    if budget < starts * (1 + polls):
+        raise ValueError(
+            f"budget must be at least starts * (1 + 2 * {size}) = {starts * (1 + polls)} (each start explored "
+            f"once and one compass step of {polls} polls), got budget {budget}; lower starts or raise budget"
+        )
+    if steps is None:
+        steps = max(1, min(refine, budget - starts) // (polls * starts))
+    check_int("steps", steps, minimum=1)
+    exploration = budget - steps * polls * starts
+    if exploration < starts:
+        raise ValueError(
+            f"steps must leave at least starts = {starts} rollouts to explore: steps <= "
+            f"{(budget - starts) // (polls * starts)} for starts {starts} and budget {budget}, got {steps}"
+        )
+    return starts, steps, exploration
 
-    - `budget`: rollouts the search may use (a value-and-gradient counts as one), at
-      least `2 * starts`: one ascent step and one exact re-evaluation per start.
-    - `starts` (default `max(1, budget // 16)`) random starts, `steps` ascent steps each
-      (default `(budget - starts) // starts`; `starts * (steps + 1) <= budget`).
-    - `disturbance_bound`: a scalar or one value per state; with it a constant bias
-      `|xi_j| <= bound_j` (eq. 1) is searched too.
-    - `tol`: `result.converged` says whether the worst case found is within it.
-    - `compare_random`: also evaluate `budget` uniform draws from the box with the exact
-      controller (member `i` from `fold_in(key, i)`; the starts are the first `starts`).
-    - `options`: how each rollout is integrated (`fatjax.SolveOptions`, default
-      `MONTECARLO_OPTIONS`: a batch of starts waits for its slowest member).
-    """
+
+def _compass(evaluate: _Evaluator, points, values, errors, steps: int):
+    """Compass search from each row of `points` (their final errors `values`, -inf where
+    failed, and error vectors `errors`): `steps` rounds of `+-h` polls along every
+    coordinate, all starts in one batch. Returns the final points, values and error
+    vectors, and the best value after each round."""
+    starts, size = points.shape
+    directions = np.concatenate([np.eye(size), -np.eye(size)])  # (2 size, size)
+    step = np.full(starts, _INITIAL_STEP)
+    rows = np.arange(starts)
+    history = []
+    for _ in range(steps):
+        polls = np.clip(points[:, None, :] + step[:, None, None] * directions, 0.0, 1.0)
+        polled, polled_errors = evaluate(polls.reshape(-1, size))
+        polled = np.where(np.isnan(polled), -np.inf, polled).reshape(starts, 2 * size)
+        best = np.argmax(polled, axis=1)
+        better = polled[rows, best] > values
+        points = np.where(better[:, None], polls[rows, best], points)
+        values = np.where(better, polled[rows, best], values)
+        errors = np.where(better[:, None], polled_errors.reshape(starts, 2 * size, -1)[rows, best], errors)
+        step = np.where(better, step, step / 2)
+        history.append(float(np.max(values)))
+    return points, values, errors, np.asarray(history)
+
+
+def _ranked(values):
+    """Final errors with failed rollouts (nan) ranked below every finite one."""
+    return np.where(np.isnan(values), -np.inf, values)
+
+
+def _worst(problem: _Problem, params, values, errors) -> dict:
+    """The fields of a `Sample` for the worst of `params` (their `values` and `errors`)."""
+    best = int(np.argmax(values))
+    x0, bias = (None if v is None else np.asarray(v) for v in problem.decode(jnp.asarray(params[best])))
+    final = float(values[best]) if np.isfinite(values[best]) else float("nan")
+    return dict(x0=x0, bias=bias, final_error=final, final_abs_error=np.abs(errors[best]))
+
+
+def _late_gain(curve: np.ndarray, evaluations: np.ndarray) -> float:
+    """The relative gain of the best so far over the last quarter of the rollouts."""
+    earlier = curve[evaluations <= 0.75 * evaluations[-1]]
+    before = earlier[-1] if earlier.size else curve[0]
+    if not (np.isfinite(before) and before > 0 and np.isfinite(curve[-1])):
+        return float("nan")
+    return float(curve[-1] / before - 1)
+
+
+def _validated(system, controller, key, t1, box, disturbance_bound, tol, compare_random, options):
+    """Every argument checked, before anything compiles: `(the search's problem, key)`."""
     if not isinstance(system, AbstractSystem):
         raise TypeError(f"system must be a fatjax system (e.g. fatjax.Unicycle()), got {system!r}")
     if not isinstance(controller, AbstractController):
         raise TypeError(f"controller must be a fatjax controller (e.g. fatjax.FATController()), got {controller!r}")
     controller.check(system)
-    key = _check_key(key)
-    check_int("budget", budget, minimum=2)
-    if starts is None:
-        starts = max(1, budget // 16)
-    check_int("starts", starts, minimum=1)
-    if budget < 2 * starts:
-        raise ValueError(
-            f"budget must be at least 2 * starts = {2 * starts} (one ascent step and one exact "
-            f"re-evaluation per start), got budget {budget}; lower starts or raise budget"
-        )
-    if steps is None:
-        steps = (budget - starts) // starts
-    check_int("steps", steps, minimum=1)
-    if starts * (steps + 1) > budget:
-        raise ValueError(
-            f"steps must satisfy starts * (steps + 1) <= budget, i.e. steps <= {budget // starts - 1} "
-            f"for starts {starts} and budget {budget}, got {steps}"
-        )
     check_positive("t1", t1)
     if np.ndim(t1) != 0:
         raise ValueError(f"t1 must be a scalar, got shape {np.shape(t1)}")
@@ -290,91 +345,134 @@ def worst_case(
             raise ValueError(
                 f"disturbance_bound must be a scalar or of shape ({m},), got shape {np.shape(disturbance_bound)}"
             )
-    for name, value in (("temperature", temperature), ("learning_rate", learning_rate), ("tol", tol)):
-        check_positive(name, value)
-        if np.ndim(value) != 0:
-            raise ValueError(f"{name} must be a scalar, got shape {np.shape(value)}")
+    check_positive("tol", tol)
+    if np.ndim(tol) != 0:
+        raise ValueError(f"tol must be a scalar, got shape {np.shape(tol)}")
     if not isinstance(compare_random, bool):
         raise TypeError(f"compare_random must be True or False, got {compare_random!r}")
-    options = MONTECARLO_OPTIONS if options is None else options
     if not isinstance(options, SolveOptions):
         raise TypeError(f"options must be a fatjax.SolveOptions, got {options!r}")
-
+    key = _check_key(key)
     dtype = jnp.result_type(float)
     bound = None if disturbance_bound is None else jnp.broadcast_to(jnp.asarray(disturbance_bound, dtype), (m,))
     problem = _Problem(
-        system, jnp.asarray(low, dtype), jnp.asarray(high, dtype), bound, jnp.asarray(t1, dtype), options
+        system, controller, jnp.asarray(low, dtype), jnp.asarray(high, dtype), bound, jnp.asarray(t1, dtype), options
     )
-    size = m if bound is None else 2 * m
-    # Member i of the random stream; the search starts from members 0..starts-1.
-    draws = budget if compare_random else starts
-    stream = jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(key, i), (size,), dtype))(jnp.arange(draws))
+    return problem, key
+
+
+def _tight_final_error(problem: _Problem, p) -> float:
+    """`max_j |e_j(t1)|` from `p` solved again with 100x tighter tolerances and 10x the step
+    budget (nan when the options' step-size controller has no tolerances, or it fails)."""
+    if problem.options.tolerances is None:
+        return float("nan")
+    rtol, atol = problem.options.tolerances
+    options = problem.options.replace(
+        rtol=rtol / _TIGHTER, atol=atol / _TIGHTER, max_steps=10 * problem.options.max_steps
+    )
+    value, _ = _exact(dataclasses.replace(problem, options=options), jnp.asarray(p)[None])
+    return float(value[0])
+
+
+def worst_case(
+    system: AbstractSystem,
+    controller: AbstractController,
+    *,
+    key,
+    budget: int = 512,
+    starts: int | None = None,
+    steps: int | None = None,
+    t1=10.0,
+    box=None,
+    disturbance_bound=None,
+    tol: float = 1e-2,
+    compare_random: bool = True,
+    options: SolveOptions | None = None,
+) -> WorstCaseResult:
+    """The initial state in `box` (default `system.default_box()`; a `fatjax.Box` or
+    `(low, high)`) with the largest final error `max_j |e_j(t1)|` under `controller`:
+    uniform exploration, then a compass search from the `starts` worst points explored
+    (see the module docstring for the method, the budget and the checks of the answer).
+
+    - `budget`: rollouts the search may use, at least `starts * (1 + 2k)` for `k` search
+      variables (the states, and the bias's with `disturbance_bound`).
+    - `starts` local searches (default: about 10 compass steps each) of `steps` steps
+      (default: what the budget leaves after exploring about a quarter of it).
+    - `disturbance_bound`: a scalar or one value per state; with it a constant bias
+      `|xi_j| <= bound_j` (eq. 1), added to the plant's own disturbance, is searched too.
+    - `tol`: `result.converged` says whether the worst case found is within it.
+    - `compare_random`: also evaluate `budget` uniform draws (member `i` from
+      `fold_in(key, i)`; the exploration is their first part). The result is the worst of
+      both.
+    - `options`: how each rollout is integrated (`fatjax.SolveOptions`, default
+      `MONTECARLO_OPTIONS`: a batch of starts waits for its slowest member).
+
+    Raises `TypeError`/`ValueError` naming the argument, before anything compiles.
+    """
+    options = MONTECARLO_OPTIONS if options is None else options
+    problem, key = _validated(system, controller, key, t1, box, disturbance_bound, tol, compare_random, options)
+    starts, steps, exploration = plan(budget, problem.size, starts, steps)
+    polls = 2 * problem.size * starts
+    draws = budget if compare_random else exploration
+    dtype = problem.low.dtype
+    stream = np.asarray(
+        jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(key, i), (problem.size,), dtype))(jnp.arange(draws))
+    )
+    evaluate = _Evaluator(problem, polls)
 
     began = time.perf_counter()
-    search_controller = smooth(controller)
-    params = stream[:starts]
-    learning_rate_, temperature_ = jnp.asarray(learning_rate, dtype), jnp.asarray(temperature, dtype)
-    with jax.numpy_dtype_promotion("standard"):
-        opt_state = optax.adam(learning_rate_).init(params)
-    best_params, best_error = params, jnp.full((starts,), -jnp.inf, dtype)
-    history, failed = [], 0
-    for _ in range(steps):
-        params, opt_state, best_params, best_error, n_failed = _ascent_step(
-            problem, search_controller, params, opt_state, best_params, best_error, temperature_, learning_rate_
-        )
-        history.append(float(jnp.max(best_error)))
-        failed += int(n_failed)
-    candidate_errors, candidate_abs = _exact_chunked(problem, controller, best_params, starts)
-    failed += int(np.sum(np.isnan(candidate_errors)))
-    evaluations = starts * (steps + 1)
-    if np.all(np.isnan(candidate_errors)):
-        worst = 0
-        final_error = float("nan")
-    else:
-        worst = int(np.nanargmax(candidate_errors))
-        final_error = float(candidate_errors[worst])
-    x0, bias = (None if v is None else np.asarray(v) for v in problem.decode(best_params[worst]))
-    final_abs = np.abs(candidate_abs[worst])
-    seconds = time.perf_counter() - began
-
-    random_x0 = random_bias = random_error = random_curve = None
-    random_failed, random_seconds = 0, 0.0
-    if compare_random:
-        began = time.perf_counter()
-        errors, _ = _exact_chunked(problem, controller, stream[:budget], starts)
-        random_seconds = time.perf_counter() - began
-        random_failed = int(np.sum(np.isnan(errors)))
-        ranked = np.where(np.isnan(errors), -np.inf, errors)
-        random_curve = np.maximum.accumulate(ranked)
-        best = int(np.argmax(ranked))
-        random_error = float(errors[best])
-        random_x0, random_bias = (None if v is None else np.asarray(v) for v in problem.decode(stream[best]))
-
-    return WorstCaseResult(
-        x0=x0,
-        bias=bias,
-        final_error=final_error,
-        final_abs_error=final_abs,
-        worst_state=int(np.argmax(final_abs)),
-        evaluations=evaluations,
-        budget=budget,
+    explored, explored_errors = evaluate(stream[:exploration])
+    ranked = _ranked(explored)
+    top = np.argsort(-ranked, kind="stable")[:starts]
+    points, values, errors, history = _compass(evaluate, stream[top], ranked[top], explored_errors[top], steps)
+    curve = np.concatenate([[np.max(ranked)], history])
+    curve_evaluations = exploration + polls * np.arange(steps + 1)
+    search = SearchTrace(
+        **_worst(problem, points, values, errors),
+        evaluations=evaluate.evaluations,
+        failed=evaluate.failed,
+        best_so_far=curve,
+        best_so_far_evaluations=curve_evaluations,
+        seconds=time.perf_counter() - began,
         starts=starts,
         steps=steps,
-        best_so_far=np.asarray(history),
-        best_so_far_evaluations=starts * np.arange(1, steps + 1),
-        candidates=np.asarray(jax.vmap(lambda p: problem.decode(p)[0])(best_params)),
-        candidate_errors=candidate_errors,
-        failed=failed,
-        random_x0=random_x0,
-        random_bias=random_bias,
-        random_final_error=random_error,
-        random_evaluations=budget if compare_random else 0,
-        random_best_so_far=random_curve,
-        random_failed=random_failed,
+        exploration=exploration,
+        candidates=np.asarray(jax.vmap(lambda p: problem.decode(p)[0])(jnp.asarray(points))),
+        candidate_errors=np.where(np.isfinite(values), values, np.nan),
+    )
+
+    random, best = None, (search, points[int(np.argmax(values))])
+    if compare_random:
+        began, failed = time.perf_counter(), evaluate.failed
+        drawn, drawn_errors = evaluate(stream[exploration:])
+        values = np.concatenate([explored, drawn])
+        errors = np.concatenate([explored_errors, drawn_errors])
+        ranked = _ranked(values)
+        random = Sample(
+            **_worst(problem, stream, ranked, errors),
+            evaluations=draws,
+            failed=int(np.sum(np.isnan(explored))) + evaluate.failed - failed,
+            best_so_far=np.maximum.accumulate(ranked),
+            best_so_far_evaluations=np.arange(1, draws + 1),
+            seconds=time.perf_counter() - began,
+        )
+        if _ranked(random.final_error) > _ranked(search.final_error):
+            best = (random, stream[int(np.argmax(ranked))])
+    worst, p = best
+    return WorstCaseResult(
+        x0=worst.x0,
+        bias=worst.bias,
+        final_error=worst.final_error,
+        final_abs_error=worst.final_abs_error,
+        worst_state=int(np.argmax(worst.final_abs_error)),
+        found_by="search" if worst is search else "random",
+        search=search,
+        random=random,
+        late_gain=_late_gain(curve, curve_evaluations),
+        tight_final_error=_tight_final_error(problem, p),
+        budget=budget,
         t1=float(t1),
         tol=float(tol),
-        seconds=seconds,
-        random_seconds=random_seconds,
         system=system,
         controller=controller,
         options=options,

@@ -1,5 +1,6 @@
-"""Worst-case search (`fatjax.worst_case`): better than random sampling, confirmed by the
-independent reference, budget kept, bad input refused before anything compiles; the CLI."""
+"""Worst-case search (`fatjax.worst_case`): better than random sampling, never reporting
+less than it saw, confirmed by the independent reference, budget kept, a diverging plant,
+bad input refused before anything compiles; the CLI."""
 
 import json
 
@@ -9,7 +10,6 @@ import numpy as np
 import pytest
 
 import fatjax
-from fatjax._worst_case import _surrogate
 from fatjax.cli import main
 
 from . import reference
@@ -38,24 +38,87 @@ def _reference_final_error(x0, t1=T1) -> tuple[float, int]:
 
 def test_budget_is_kept(found, unicycle):
     system = unicycle.system
-    assert found.starts == BUDGET // 16 and found.steps == (BUDGET - found.starts) // found.starts
-    assert found.evaluations == found.starts * (found.steps + 1) <= BUDGET
-    assert found.random_evaluations == BUDGET and found.random_best_so_far.shape == (BUDGET,)
-    assert found.best_so_far.shape == (found.steps,)
-    assert np.all(np.diff(found.best_so_far) >= 0)
-    np.testing.assert_array_equal(found.best_so_far_evaluations, found.starts * np.arange(1, found.steps + 1))
+    search, random = found.search, found.random
+    polls = 2 * system.state_dim * search.starts  # one compass step of every start
+    assert search.evaluations == search.exploration + search.steps * polls == BUDGET
+    assert search.exploration >= BUDGET // 4 and search.steps == 10
+    assert random.evaluations == BUDGET and random.best_so_far.shape == (BUDGET,)
+    # The exploration is the random comparison's first part, solved once.
+    assert found.evaluations == 2 * BUDGET - search.exploration
+    assert search.best_so_far.shape == (search.steps + 1,)
+    assert np.all(np.diff(search.best_so_far) >= 0) and np.all(np.diff(random.best_so_far) >= 0)
+    np.testing.assert_array_equal(search.best_so_far_evaluations, search.exploration + polls * np.arange(11))
+    assert search.best_so_far[0] == pytest.approx(np.max(random.best_so_far[: search.exploration]))
     low, high = fatjax.default_box(system)
-    for x in (found.x0, found.random_x0, *found.candidates):
+    for x in (found.x0, search.x0, random.x0, *search.candidates):
         assert np.all(x >= low) and np.all(x <= high)
-    assert found.failed == 0 and found.random_failed == 0
-    assert found.bias is None and found.random_bias is None
+    assert search.failed == 0 and random.failed == 0
+    assert found.bias is None and random.bias is None
 
 
 def test_beats_random_sampling_with_the_same_budget(found):
-    assert found.final_error >= found.random_final_error
-    assert found.final_error == pytest.approx(np.nanmax(found.candidate_errors))
+    assert found.found_by == "search" and found.final_error == found.search.final_error
+    assert found.final_error > found.random.final_error
+    assert found.final_error == pytest.approx(np.nanmax(found.search.candidate_errors))
     assert found.final_abs_error[found.worst_state] == pytest.approx(found.final_error)
     assert not found.converged  # the unicycle's worst start ends metres away
+    # A smooth loop: the answer does not move under 100x tighter tolerances.
+    assert not found.sensitive and found.tight_final_error == pytest.approx(found.final_error, rel=1e-4)
+
+
+def _final_errors(system, controller, t1, x0s):
+    def final_error(x0):
+        rollout = fatjax.simulate(system, controller, x0, t1, n_points=2)
+        return jnp.max(jnp.abs(system.error(rollout.final_state))), rollout.successful
+
+    errors, ok = jax.jit(jax.vmap(final_error))(x0s)
+    assert bool(jnp.all(ok))
+    return errors
+
+
+@pytest.mark.slow
+def test_within_a_tenth_of_a_percent_of_the_corner_sweep(found, unicycle):
+    """The unicycle's worst starts are corners of the box, heading nearly along x (the
+    stall at its largest): a sweep of the four corners over 1,001 headings (4,004
+    rollouts), refined around its worst heading, puts the worst at 5.2335; the search is
+    within 0.1 % of it."""
+    system, controller, _, t1 = unicycle
+    corners = np.array([[sx * 5.0, sy * 5.0] for sx in (-1, 1) for sy in (-1, 1)])
+    headings = np.linspace(-np.pi, np.pi, 1001)
+    x0s = np.column_stack([np.repeat(corners, headings.size, axis=0), np.tile(headings, 4)])
+    errors = np.asarray(_final_errors(system, controller, t1, jnp.asarray(x0s)))
+    worst = x0s[np.argmax(errors)]
+    spacing = headings[1] - headings[0]
+    fine = np.column_stack([np.tile(worst[:2], (201, 1)), worst[2] + np.linspace(-spacing, spacing, 201)])
+    sweep = max(float(errors.max()), float(jnp.max(_final_errors(system, controller, t1, jnp.asarray(fine)))))
+    assert sweep == pytest.approx(5.2335, abs=1e-4)  # the number the README states
+    assert sweep * (1 - 1e-3) <= found.final_error <= sweep * (1 + 1e-6)
+
+
+def test_never_reports_less_than_it_saw(unicycle):
+    """With a search too small to refine much, random draws sometimes beat it: the result
+    is then theirs, and says so."""
+    system, controller, _, t1 = unicycle
+    by = set()
+    for seed in range(8):
+        result = fatjax.worst_case(system, controller, key=jax.random.key(seed), budget=14, starts=1, t1=t1)
+        assert result.final_error == max(result.search.final_error, result.random.final_error)
+        assert result.found_by == ("search" if result.search.final_error >= result.random.final_error else "random")
+        np.testing.assert_array_equal(result.x0, getattr(result, result.found_by).x0)
+        by.add(result.found_by)
+    assert by == {"search", "random"}  # both outcomes were met
+
+
+def test_a_diverging_plant():
+    """The kinematic car with K = I diverges from every start, chaotically: the final error
+    is not determined at the solver's tolerance. The search still reports the worst it saw,
+    at least random sampling's, and says that the number is sensitive."""
+    setup = fatjax.zoo.car()
+    result = fatjax.worst_case(setup.system, setup.controller, key=jax.random.key(0), budget=32, starts=1, t1=setup.t1)
+    assert result.search.steps == 3 and result.search.exploration == 8
+    assert result.final_error >= result.random.final_error > 100  # metres away: diverged
+    assert result.final_error == max(result.search.final_error, result.random.final_error)
+    assert result.sensitive and np.isfinite(result.tight_final_error)
 
 
 def test_reported_error_confirmed_by_the_reference(found):
@@ -64,8 +127,8 @@ def test_reported_error_confirmed_by_the_reference(found):
     error, state = _reference_final_error(found.x0)
     assert found.final_error == pytest.approx(error, rel=1e-4)
     assert found.worst_state == state
-    random_error, _ = _reference_final_error(found.random_x0)
-    assert found.random_final_error == pytest.approx(random_error, rel=1e-4)
+    random_error, _ = _reference_final_error(found.random.x0)
+    assert found.random.final_error == pytest.approx(random_error, rel=1e-4)
 
 
 @pytest.mark.slow
@@ -75,22 +138,7 @@ def test_at_least_as_bad_as_the_worst_of_8x_random_starts(found, unicycle):
     system, controller, _, t1 = unicycle
     low, high = fatjax.default_box(system)
     x0s = jax.random.uniform(jax.random.key(1), (4096, 3), jnp.float64, jnp.asarray(low), jnp.asarray(high))
-
-    def final_error(x0):
-        rollout = fatjax.simulate(system, controller, x0, t1, n_points=2)
-        return jnp.max(jnp.abs(system.error(rollout.final_state))), rollout.successful
-
-    errors, ok = jax.jit(jax.vmap(final_error))(x0s)
-    assert bool(jnp.all(ok))
-    assert found.final_error >= float(jnp.max(errors))
-
-
-def test_surrogate_is_a_smooth_max_of_log_error():
-    error = jnp.array([3.0, -5.0, 1e-6])
-    value = _surrogate(error, jnp.asarray(0.1))
-    assert float(jnp.log(5.0)) <= float(value) <= float(jnp.log(5.0)) + 0.1 * np.log(3)
-    gradient = jax.grad(_surrogate)(error, jnp.asarray(0.1))
-    assert np.all(np.isfinite(gradient)) and gradient[1] < 0  # pushes |e_2| up
+    assert found.final_error >= float(jnp.max(_final_errors(system, controller, t1, x0s)))
 
 
 @pytest.mark.parametrize(
@@ -108,8 +156,7 @@ def test_surrogate_is_a_smooth_max_of_log_error():
         (dict(disturbance_bound=-1.0), "disturbance_bound"),
         (dict(disturbance_bound=np.ones(2)), "disturbance_bound"),
         (dict(t1=0.0), "t1"),
-        (dict(temperature=0.0), "temperature"),
-        (dict(learning_rate=-1.0), "learning_rate"),
+        (dict(tol=0.0), "tol"),
         (dict(key=0), "key"),
         (dict(compare_random=1), "compare_random"),
     ],
@@ -134,16 +181,18 @@ def test_cli_json_and_plot(found, capsys, tmp_path):
     code = main(["worst-case", "unicycle", "--budget", str(BUDGET), "--seed", "0", "--json", "--plot", str(figure)])
     assert code == 0
     info = json.loads(capsys.readouterr().out)
-    for key in ("x0", "final_error", "evaluations", "random", "system", "budget", "seed", "t1", "state_names"):
+    for key in ("x0", "final_error", "found_by", "evaluations", "random", "search", "system", "budget", "seed", "t1"):
         assert key in info
-    assert set(info["random"]) >= {"x0", "final_error", "evaluations"}
+    for method in ("search", "random"):
+        assert set(info[method]) >= {"x0", "final_error", "evaluations", "best_so_far", "best_so_far_evaluations"}
     assert info["system"] == "unicycle" and info["budget"] == BUDGET and info["seed"] == 0 and info["t1"] == T1
     assert info["state_names"] == ["x", "y", "theta"] and len(info["x0"]) == 3
-    assert info["evaluations"] <= BUDGET and info["random"]["evaluations"] == BUDGET
+    assert info["search"]["evaluations"] == BUDGET and info["random"]["evaluations"] == BUDGET
+    assert info["found_by"] == "search" and info["sensitive"] is False
     # The CLI's setup is the paper's: it finds what the library call found.
     assert info["final_error"] == pytest.approx(found.final_error, rel=1e-6)
     np.testing.assert_allclose(info["x0"], found.x0, rtol=1e-6, atol=1e-9)
-    assert info["random"]["final_error"] == pytest.approx(found.random_final_error, rel=1e-6)
+    assert info["random"]["final_error"] == pytest.approx(found.random.final_error, rel=1e-6)
     assert figure.stat().st_size > 0
 
 
@@ -151,12 +200,13 @@ def test_cli_json_and_plot(found, capsys, tmp_path):
     "argv, word",
     [
         (["--budget", "16", "--starts", "16"], "--budget"),
-        (["--budget", "20", "--starts", "11"], "--budget"),
+        (["--budget", "20", "--starts", "3"], "--budget"),
+        (["--budget", "64", "--starts", "2", "--steps", "6"], "--steps"),
+        (["--steps", "0"], "--steps"),
         (["--budget", "0"], "--budget"),
         (["--starts", "-1"], "--starts"),
         (["--seed", "-3"], "--seed"),
         (["--bias", "nan"], "--bias"),
-        (["--lr", "0"], "--lr"),
         (["--t1", "-1"], "--t1"),
         (["--plot", "no-such-folder/w.png"], "--plot"),
     ],

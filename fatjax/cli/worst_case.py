@@ -1,6 +1,7 @@
 """`fatjax worst-case SYSTEM --budget B ...`: the worst initial state in the plant's default
-box found by gradient ascent through the closed loop, against random sampling with the
-same number of rollouts; as a table or JSON, and a figure of the worst trajectory."""
+box, found by exploring it and refining the worst points by compass search, against random
+sampling with the same number of rollouts; as a table or JSON, and a figure of the worst
+trajectory and of the search's progress."""
 
 from __future__ import annotations
 
@@ -28,7 +29,12 @@ def add_parser(subparsers):
         "--budget", type=positive_int, default=512, help="rollouts the search may use (default %(default)s)"
     )
     parser.add_argument(
-        "--starts", type=positive_int, help="random starts of the ascent (default budget // 16; at most budget / 2)"
+        "--starts",
+        type=positive_int,
+        help="local searches, from the worst points explored (default: about 10 steps each)",
+    )
+    parser.add_argument(
+        "--steps", type=positive_int, help="compass steps per start (default: what a quarter of the budget leaves)"
     )
     parser.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default %(default)s)")
     parser.add_argument(
@@ -38,48 +44,47 @@ def add_parser(subparsers):
         help="also search a constant disturbance in [-B, B] per state",
     )
     parser.add_argument(
-        "--lr", type=positive_float, default=0.05, help="Adam's step, in box widths (default %(default)s)"
-    )
-    parser.add_argument(
-        "--temperature",
-        type=positive_float,
-        default=0.1,
-        help="log-sum-exp temperature of the smooth max of log|e_j| (default %(default)s)",
-    )
-    parser.add_argument(
         "--tol", type=positive_float, default=1e-2, help="converged means max_j |e_j(t1)| < tol (default %(default)s)"
     )
     parser.add_argument(
         "--plot",
         type=output_file(plot=True),
         metavar="FILE",
-        help="write an overview figure (PNG, PDF, ...) of the worst trajectory found",
+        help="write a figure (PNG, PDF, ...) of the worst trajectory found and of the search's progress",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def _starts(args) -> int:
-    starts = max(1, args.budget // 16) if args.starts is None else args.starts
-    if args.budget < 2 * starts:
-        raise UsageError(
-            f"--budget must be at least 2 x the number of starts = {2 * starts} "
-            f"(one ascent step and one exact re-evaluation per start), got {args.budget}",
-            f"fatjax {NAME}",
-        )
-    return starts
+def _plan(args, system) -> tuple[int, int, int]:
+    """`(starts, steps, exploration)`, or a usage error, before anything is compiled."""
+    from .._worst_case import plan
+
+    size = system.state_dim * (1 if args.bias is None else 2)
+    try:
+        return plan(args.budget, size, args.starts, args.steps)
+    except ValueError as error:
+        raise UsageError(f"--budget/--starts/--steps: {error}", f"fatjax {NAME}") from None
+
+
+def _method(sample) -> dict:
+    """One method's worst point, as JSON."""
+    info = {
+        "x0": sample.x0,
+        "final_error": sample.final_error,
+        "evaluations": sample.evaluations,
+        "failed": sample.failed,
+        "seconds": sample.seconds,
+        "best_so_far": sample.best_so_far,
+        "best_so_far_evaluations": sample.best_so_far_evaluations,
+    }
+    if sample.bias is not None:
+        info["bias"] = sample.bias
+    return info
 
 
 def _info(args, setup, result) -> dict:
     names = list(setup.system.state_names)
-    random = {
-        "x0": result.random_x0,
-        "final_error": result.random_final_error,
-        "evaluations": result.random_evaluations,
-        "failed": result.random_failed,
-        "seconds": result.random_seconds,
-    }
-    if result.random_bias is not None:
-        random["bias"] = result.random_bias
+    search = result.search
     info = {
         "system": args.system,
         "budget": args.budget,
@@ -88,17 +93,23 @@ def _info(args, setup, result) -> dict:
         "state_names": names,
         "x0": result.x0,
         "final_error": result.final_error,
+        "found_by": result.found_by,
         "worst_state": names[result.worst_state],
         "final_abs_error": result.final_abs_error,
+        "tight_final_error": result.tight_final_error,
+        "sensitive": result.sensitive,
+        "late_gain": result.late_gain,
         "evaluations": result.evaluations,
-        "starts": result.starts,
-        "steps": result.steps,
-        "failed": result.failed,
+        "starts": search.starts,
+        "steps": search.steps,
+        "exploration": search.exploration,
+        "failed": search.failed + (0 if result.random is None else result.random.failed),
         "converged": result.converged,
         "tol": args.tol,
-        "best_so_far": result.best_so_far,
-        "seconds": result.seconds,
-        "random": random,
+        "best_so_far": search.best_so_far,
+        "seconds": search.seconds + (0.0 if result.random is None else result.random.seconds),
+        "search": _method(search),
+        "random": None if result.random is None else _method(result.random),
         "order": args.order,
         "basis": args.basis,
         "delta": args.delta,
@@ -114,24 +125,33 @@ def _table(info: dict) -> str:
         return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"
 
     names = ", ".join(info["state_names"])
-    random = info["random"]
+    search, random = info["search"], info["random"]
     lines = [
         f"{info['system']}: worst final error max_j |e_j(t1)| at t1 = {info['t1']:g} s, "
         f"budget {info['budget']} rollouts, seed {info['seed']}",
-        f"  gradient ascent ({info['starts']} starts x {info['steps']} steps + {info['starts']} exact): "
-        f"{info['final_error']:.4g} in {info['worst_state']}, from ({names}) = {vector(info['x0'])}"
-        + (f", bias {vector(info['bias'])}" if "bias" in info else ""),
-        f"  random sampling ({random['evaluations']} draws): {random['final_error']:.4g} from {vector(random['x0'])}",
-        f"  {info['evaluations']} rollouts ({info['failed']} failed) in {info['seconds']:.1f} s "
-        f"(compile included); random {random['seconds']:.1f} s",
+        f"  worst seen: {info['final_error']:.4g} in {info['worst_state']} (found by {info['found_by']}), "
+        f"from ({names}) = {vector(info['x0'])}" + (f", bias {vector(info['bias'])}" if "bias" in info else ""),
+        f"  search ({info['exploration']} explored, then {info['starts']} compass searches x {info['steps']} steps): "
+        f"{search['final_error']:.4g}; its last quarter gained {100 * info['late_gain']:.2g} %",
+    ]
+    if random is not None:
+        lines.append(f"  random sampling ({random['evaluations']} draws): {random['final_error']:.4g}")
+    lines += [
+        f"  {info['evaluations']} rollouts ({info['failed']} failed) in {info['seconds']:.1f} s (compile included)",
+        f"  solved again at 100x tighter tolerances: {info['tight_final_error']:.4g}"
+        + (
+            " (sensitive: read the worst case as a sample of a chaotic or diverging loop, not a bound)"
+            if info["sensitive"]
+            else ""
+        ),
         f"  worst case within tol = {info['tol']:g}: {'yes' if info['converged'] else 'no'}",
     ]
     return "\n".join(lines)
 
 
 def run(args):
-    starts = _starts(args)  # before anything is built or compiled
     setup = setup_from_args(args)
+    starts, steps, _ = _plan(args, setup.system)  # before anything is compiled
 
     import jax
     import numpy as np
@@ -144,17 +164,16 @@ def run(args):
         key=jax.random.key(args.seed),
         budget=args.budget,
         starts=starts,
+        steps=steps,
         t1=setup.t1,
         disturbance_bound=args.bias,
-        temperature=args.temperature,
-        learning_rate=args.lr,
         tol=args.tol,
     )
     info = _info(args, setup, result)
     if args.plot:
         from .. import plot
 
-        plot.overview(result.rollout(), setup.system).savefig(args.plot, dpi=120)
+        plot.worst_case_overview(result).savefig(args.plot, dpi=120)
     if args.json:
         print_json(info)
     else:

@@ -9,6 +9,7 @@ from .animation import animate
 from .montecarlo import convergence, final_histogram, region_of_attraction, settling_times, study_overview
 from .rollout import dhat, inputs, overview, states, trace
 from .tuning import final_errors, loss_curve
+from .worst_case import search_progress, worst_case_overview
 
 __all__ = [
     "animate",
@@ -20,8 +21,10 @@ __all__ = [
     "loss_curve",
     "overview",
     "region_of_attraction",
+    "search_progress",
     "settling_times",
     "states",
     "study_overview",
     "trace",
+    "worst_case_overview",
 ]

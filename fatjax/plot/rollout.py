@@ -159,10 +159,12 @@ def dhat(rollout, system, ax=None):
     return axis
 
 
-def overview(rollout, system):
-    """One figure: states (one panel per unit), inputs, and the trace on the plane."""
+def overview(rollout, system, *, extra_panels: int = 0):
+    """One figure: states (one panel per unit), inputs, and the trace on the plane, then
+    `extra_panels` empty panels for the caller to draw into (`fig.axes[-extra_panels:]`)."""
     groups = len(_unit_groups(system.state_units))
-    fig, axes = plt.subplots(1, groups + 2, figsize=(4.2 * (groups + 2), 3.6), constrained_layout=True)
+    panels = groups + 2 + extra_panels
+    fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 3.6), constrained_layout=True)
     states(rollout, system, ax=axes[:groups])
     inputs(rollout, system, ax=axes[groups])
     trace(rollout, system, ax=axes[groups + 1])
