@@ -8,6 +8,7 @@ composition, and a bad value there shows up in the result code instead).
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -62,3 +63,17 @@ def check_int(name: str, value, *, minimum: int) -> None:
         raise TypeError(f"{name} must be an integer, got {value!r}")
     if value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value}")
+
+
+def as_key(key, name: str = "key"):
+    """A typed PRNG key from `jax.random.key(seed)` (or a raw `uint32[2]` `PRNGKey`): the
+    one check of every `key=` argument."""
+    if isinstance(key, jax.Array) and jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        typed = key
+    elif isinstance(key, (jax.Array, np.ndarray)) and key.dtype == np.uint32 and key.shape[-1:] == (2,):
+        typed = jax.random.wrap_key_data(key)
+    else:
+        raise TypeError(f"{name} must be a JAX PRNG key (jax.random.key(seed)), got {key!r}")
+    if typed.shape != ():
+        raise ValueError(f"{name} must be a single PRNG key, got a batch of shape {typed.shape}")
+    return typed

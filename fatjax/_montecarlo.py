@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import statistics
-from ._checks import check_int, check_positive
+from ._checks import as_key, check_int, check_positive
 from ._engine import LANE_MULTIPLE, Engine, chunk_length, fingerprint
 from ._options import SolveOptions
 from ._results import RESULTS, result_code, result_name
@@ -339,18 +339,6 @@ class MonteCarloResult(eqx.Module):
         return columns
 
 
-def _as_key(key):
-    """A typed PRNG key from either a typed key or a raw `uint32[2]` one."""
-    if isinstance(key, (int, np.integer)):
-        raise TypeError("key must be a JAX PRNG key (jax.random.key(seed)), not an integer seed")
-    key = jnp.asarray(key)
-    if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.wrap_key_data(key)
-    if key.shape != ():
-        raise ValueError(f"key must be a single PRNG key, got a batch of shape {key.shape}")
-    return key
-
-
 def _checked(system, controller, sampler, n, perturbations, options, retry, until_ci):
     """The eager checks; returns `(sampler, n, perturbations, options)`."""
     if not isinstance(system, AbstractSystem):
@@ -441,7 +429,7 @@ def montecarlo(
     check_int("n_points", n_points, minimum=2)
     if not isinstance(lockstep, bool):
         raise TypeError(f"lockstep must be True or False, got {lockstep!r}")
-    key = _as_key(key)
+    key = as_key(key)
     # Whole SIMD vectors per group, whatever the device count (see fatjax._engine).
     group = chunk_length(min(chunk_size, n), 1)
     start = time.perf_counter()

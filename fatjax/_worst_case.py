@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import check_finite, check_int, check_nonnegative, check_positive
+from ._checks import as_key, check_finite, check_int, check_nonnegative, check_positive
 from ._montecarlo import MONTECARLO_OPTIONS
 from ._options import SolveOptions
 from ._simulate import Rollout, simulate
@@ -247,14 +247,6 @@ def _check_box(box, system: AbstractSystem) -> tuple[np.ndarray, np.ndarray]:
     return low, high
 
 
-def _check_key(key):
-    if isinstance(key, jax.Array) and jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.shape == ():
-        return key
-    if isinstance(key, (jax.Array, np.ndarray)) and key.dtype == np.uint32 and key.shape == (2,):
-        return jax.random.wrap_key_data(key)
-    raise TypeError(f"key must be one jax.random.key(seed), got {key!r}")
-
-
 def plan(budget: int, size: int, starts: int | None = None, steps: int | None = None) -> tuple[int, int, int]:
     """`(starts, steps, exploration)` for a budget of rollouts and `size` search variables
     (see the module docstring), or `ValueError` naming what does not fit."""
@@ -352,7 +344,7 @@ def _validated(system, controller, key, t1, box, disturbance_bound, tol, compare
         raise TypeError(f"compare_random must be True or False, got {compare_random!r}")
     if not isinstance(options, SolveOptions):
         raise TypeError(f"options must be a fatjax.SolveOptions, got {options!r}")
-    key = _check_key(key)
+    key = as_key(key)
     dtype = jnp.result_type(float)
     bound = None if disturbance_bound is None else jnp.broadcast_to(jnp.asarray(disturbance_bound, dtype), (m,))
     problem = _Problem(

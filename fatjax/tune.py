@@ -29,12 +29,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import math
 import os
 import sys
 import tempfile
 from collections.abc import Callable, Mapping
-from typing import Any, NamedTuple
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -43,7 +42,7 @@ import numpy as np
 import optax
 
 from . import statistics
-from ._checks import check_int, check_nonnegative, check_positive
+from ._checks import as_key, check_int, check_nonnegative, check_positive
 from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
 from .constraints import Tunable
 from .controller import AbstractController, FATController
@@ -53,6 +52,7 @@ from .systems import AbstractSystem
 
 __all__ = [
     "TUNABLE",
+    "Restart",
     "TuneResult",
     "box_sampler",
     "constrain",
@@ -230,7 +230,6 @@ def _optimizer(optimizer, learning_rate: float, clip: float | None) -> optax.Gra
     return optimizer if clip is None else optax.chain(optax.clip_by_global_norm(clip), optimizer)
 
 
-@eqx.filter_jit
 def _step(theta, opt_state, start, controller, objective, optimizer, x0s, biases):
     """One optimiser step: `value_and_grad` of the batch loss, then the optax update.
     A step whose loss or gradient is still not finite (a failed member's gradient is
@@ -260,19 +259,111 @@ def _step(theta, opt_state, start, controller, objective, optimizer, x0s, biases
     )
 
 
-class TuneResult(NamedTuple):
-    """What `tune` found. `controller` carries the best values (in the smooth shape tuned)."""
+# Every restart steps in one program: the restarts are a leading axis of the parameters and
+# of the optimiser state, the batch is shared (one pass over it for all of them).
+_steps = eqx.filter_jit(eqx.filter_vmap(_step, in_axes=(0, 0, None, None, None, None, None, None)))
+
+
+@eqx.filter_jit
+def _restart_costs(objective, controllers, x0s, biases):
+    """The batch loss of each of a stack of controllers (restarts as a leading axis)."""
+    return eqx.filter_vmap(lambda c: objective(c, x0s, biases)[0])(controllers)
+
+
+@dataclasses.dataclass(frozen=True)
+class Restart:
+    """One optimisation of a multi-start run."""
+
+    values: dict[str, np.ndarray]  # its best parameter values (by its training loss)
+    best_loss: float  # its best training-batch loss
+    best_step: int
+    loss_history: list[float]  # its batch loss before each step
+    failed_history: list[int]  # failed members in each step's batch
+    skipped_steps: int  # steps whose loss or gradient was not finite (no update made)
+    score: float  # what the winner was chosen by: the validation loss (or, without one, the training loss)
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneResult:
+    """What `tune` found: the winning restart's values in `controller` (in the smooth
+    shape tuned) and its history, and every restart's own result."""
 
     controller: AbstractController
-    values: dict[str, np.ndarray]  # the best parameter values, by name
-    initial_loss: float  # loss of the starting values on the first batch
+    values: dict[str, np.ndarray]  # the winner's best parameter values, by name
+    initial_loss: float  # loss of the given starting values on the first batch
     final_loss: float  # loss of the returned values on that same batch
-    loss_history: list[float]  # the batch loss before each step
-    failed_history: list[int]  # failed members in each step's batch
+    loss_history: list[float]  # the winner's batch loss before each step
+    failed_history: list[int]  # failed members in each of the winner's batches
     best_step: int
     steps: int  # steps taken, counting those of a resumed run
     stopped_early: bool
-    skipped_steps: int  # steps whose loss or gradient was not finite (no update made)
+    skipped_steps: int  # the winner's steps whose loss or gradient was not finite
+    restarts: tuple[Restart, ...]  # every restart; the first starts from the given values
+    winner: int  # the index of the restart returned
+    validated: bool  # whether the winner was chosen on a validation batch
+
+
+def _starts(theta, key, restarts: int, spread: float):
+    """The given unconstrained parameters and `restarts - 1` perturbations of them: each
+    leaf plus `spread` times standard normal noise, restart `r` from `fold_in(key, r)`."""
+    leaves, treedef = jax.tree.flatten(theta)
+
+    def perturbed(r):
+        keys = jax.random.split(jax.random.fold_in(key, r), len(leaves))
+        return [leaf + spread * jax.random.normal(k, leaf.shape, leaf.dtype) for k, leaf in zip(keys, leaves)]
+
+    stacked = [jnp.stack(column) for column in zip(leaves, *(perturbed(r) for r in range(1, restarts)))]
+    return jax.tree.unflatten(treedef, stacked)
+
+
+def _row(tree, r):
+    return jax.tree.map(lambda leaf: leaf[r], tree)
+
+
+def _check_tune_arguments(objective, steps, learning_rate, clip, min_delta, patience, optimizer, restarts, spread):
+    if not isinstance(objective, Objective):
+        raise TypeError(f"objective must be a fatjax.loss.Objective, got {objective!r}")
+    check_int("steps", steps, minimum=1)
+    check_positive("learning_rate", learning_rate)
+    if clip is not None:
+        check_positive("clip", clip)
+    check_nonnegative("min_delta", min_delta)
+    if patience is not None:
+        check_int("patience", patience, minimum=1)
+    if optimizer is not None and not isinstance(optimizer, optax.GradientTransformation):
+        raise TypeError(f"optimizer must be an optax.GradientTransformation, got {optimizer!r}")
+    check_int("restarts", restarts, minimum=1)
+    check_positive("spread", spread)
+
+
+def _resumed(checkpoint, names, restarts: int, start, controller):
+    """`(theta per restart, loss histories, failed histories)` from a checkpoint that
+    `tune` wrote (a single-start checkpoint of before restarts counts as one restart)."""
+    try:
+        values, meta = read_params(checkpoint)
+    except ValueError as error:
+        # A checkpoint cut short (a kill mid-write cannot do it: writes are atomic, but a
+        # full disk or a bad copy can) is lost progress, not lost work: say how to go on.
+        raise ValueError(f"{error}; delete it (or tune without resume) to start over") from None
+    saved = meta.get("restarts") or [{"params": values, **meta}]
+    if len(saved) != restarts:
+        raise ValueError(
+            f"checkpoint {os.fspath(checkpoint)!r} holds {len(saved)} restarts, not the {restarts} asked for"
+        )
+    thetas, histories, failed = [], [], []
+    for entry in saved:
+        entry_values = {name: np.asarray(value, dtype=float) for name, value in entry["params"].items()}
+        if set(entry_values) != set(names):
+            raise ValueError(
+                f"checkpoint {os.fspath(checkpoint)!r} holds {sorted(entry_values)}, "
+                f"not the parameters tuned here {sorted(names)}"
+            )
+        dtypes = {name: start[name].dtype for name in names}
+        thetas.append(unconstrain({n: jnp.asarray(entry_values[n], dtypes[n]) for n in names}, controller))
+        histories.append(list(entry.get("loss_history", [])))
+        failed.append(list(entry.get("failed_history", [])))
+    theta = jax.tree.map(lambda *leaves: jnp.stack(leaves), *thetas)
+    return theta, np.asarray(histories, dtype=float).T.tolist(), np.asarray(failed, dtype=int).T.tolist()
 
 
 def tune(
@@ -285,7 +376,10 @@ def tune(
     optimizer: optax.GradientTransformation | None = None,
     learning_rate: float = 0.05,
     clip: float | None = 1.0,
-    seed: int = 0,
+    key=None,
+    restarts: int = 1,
+    spread: float = 0.5,
+    validation=None,
     patience: int | None = None,
     min_delta: float = 1e-4,
     checkpoint: str | os.PathLike | None = None,
@@ -296,121 +390,178 @@ def tune(
 
     - `batch`: the initial states, shape `(B, m)`, or a pair `(x0s, biases)` (constant
       disturbances, shape `(B, m)`), used at every step; or a function `key -> batch`
-      (e.g. `box_sampler`) called with `fold_in(PRNGKey(seed), step)` for a fresh batch
-      each step (keep its shape fixed: a new shape recompiles).
+      (e.g. `box_sampler`) called with `fold_in(batch_key, step)` for a fresh batch each
+      step (keep its shape fixed: a new shape recompiles).
+    - `key`: a `jax.random.key` (default `key(0)`), split into the fresh batches' key and
+      the restarts' perturbations.
+    - `restarts`: optimisations run side by side, vmapped in one compiled program over one
+      pass of each batch: from the given values and from `restarts - 1` perturbations of
+      them (each unconstrained parameter plus `spread` times standard normal noise). The
+      winner is the restart with the lowest loss on `validation` (a batch as `batch` is,
+      of other starts), or without one, on the first training batch.
     - `optimizer`: any `optax.GradientTransformation` (default `optax.adam(learning_rate)`),
       after gradient clipping to global norm `clip` (None: no clipping).
-    - `patience`: stop after this many steps without a relative improvement of the best
-      loss by `min_delta` (None: run all `steps`).
-    - `checkpoint`: a JSON file rewritten (atomically) whenever the best loss improves, so
-      that an interrupted run keeps its best values; `resume=True` starts from the values
+    - `patience`: stop after this many steps in which no restart improved its best loss
+      by a relative `min_delta` (None: run all `steps`).
+    - `checkpoint`: a JSON file rewritten (atomically) whenever a best loss improves, so
+      that an interrupted run keeps its best values (its `params` are the best restart's,
+      loadable with `load_params`); `resume=True` starts every restart from its values
       and loss history there (the optimiser's own state, e.g. Adam's moments, restarts).
-    - `progress`: a progress bar on stderr.
+    - `progress`: a progress bar on stderr, with each restart's best loss.
 
     The sign robust term is tuned as `tanh` (see `smooth`). With a fixed batch
-    `final_loss` is the best loss in `loss_history`; with fresh batches both
+    `final_loss` is the winner's best loss in `loss_history`; with fresh batches both
     `initial_loss` and `final_loss` are measured on the first batch.
     """
-    if not isinstance(objective, Objective):
-        raise TypeError(f"objective must be a fatjax.loss.Objective, got {objective!r}")
+    _check_tune_arguments(objective, steps, learning_rate, clip, min_delta, patience, optimizer, restarts, spread)
     names = _check_names(controller, names)
-    check_int("steps", steps, minimum=1)
-    check_positive("learning_rate", learning_rate)
-    if clip is not None:
-        check_positive("clip", clip)
-    check_nonnegative("min_delta", min_delta)
-    if patience is not None:
-        check_int("patience", patience, minimum=1)
-    if optimizer is not None and not isinstance(optimizer, optax.GradientTransformation):
-        raise TypeError(f"optimizer must be an optax.GradientTransformation, got {optimizer!r}")
     optimizer = _optimizer(optimizer, float(learning_rate), None if clip is None else float(clip))
     if resume and checkpoint is None:
         raise ValueError("resume=True needs a checkpoint file")
+    key = jax.random.key(0) if key is None else as_key(key)
     controller = smooth(controller)
     controller.check(objective.system)
+    validation = None if validation is None else _split_batch(validation)
+    batch_key, restart_key = jax.random.split(key)
     fresh = callable(batch)
-    root = jax.random.PRNGKey(seed)
 
     def batch_at(step):
-        return _split_batch(batch(jax.random.fold_in(root, step)) if fresh else batch)
+        return _split_batch(batch(jax.random.fold_in(batch_key, step)) if fresh else batch)
+
+    def controllers(theta):
+        """A stack of controllers (restarts as a leading axis) from stacked parameters."""
+        return eqx.filter_vmap(lambda t: with_values(controller, constrain(t, start, controller)))(theta)
 
     start = tunable_values(controller, objective.system, names)
-    theta, history, failed, first = unconstrain(start, controller), [], [], 0
+    theta, history, failed = _starts(unconstrain(start, controller), restart_key, restarts, spread), [], []
     if resume and os.path.exists(checkpoint):
-        try:
-            values, meta = read_params(checkpoint)
-        except ValueError as error:
-            # A checkpoint cut short (a kill mid-write cannot do it: writes are atomic, but a
-            # full disk or a bad copy can) is lost progress, not lost work: say how to go on.
-            raise ValueError(f"{error}; delete it (or tune without resume) to start over") from None
-        if set(values) != set(names):
-            raise ValueError(
-                f"checkpoint {os.fspath(checkpoint)!r} holds {sorted(values)}, "
-                f"not the parameters tuned here {sorted(names)}"
-            )
-        theta = unconstrain({name: jnp.asarray(values[name], start[name].dtype) for name in names}, controller)
-        history, failed = list(meta.get("loss_history", [])), list(meta.get("failed_history", []))
-        first = len(history)
-    opt_state = optimizer.init(theta)
-    best_loss = min(history) if history else math.inf
-    best_theta, best_step = theta, int(np.argmin(history)) if history else 0
-    since_best, skipped, stopped = 0, 0, False
+        theta, history, failed = _resumed(checkpoint, names, restarts, start, controller)
+    first = len(history)
+    opt_state = jax.vmap(optimizer.init)(theta)
+    past = np.asarray(history, dtype=float).reshape(first, restarts)
+    best_loss = past.min(axis=0) if first else np.full(restarts, np.inf)
+    best_step = past.argmin(axis=0) if first else np.zeros(restarts, dtype=int)
+    best_theta, skipped = theta, np.zeros(restarts, dtype=int)
+    since_best, stopped = 0, False
     bar = _progress(range(first, steps), progress)
     for step in bar:
         x0s, biases = batch_at(step)
-        new_theta, opt_state, loss, n_failed, finite = _step(
+        new_theta, opt_state, loss, n_failed, finite = _steps(
             theta, opt_state, start, controller, objective, optimizer, x0s, biases
         )
-        loss, n_failed = float(loss), int(n_failed)
-        history.append(loss)
-        failed.append(n_failed)
-        skipped += not bool(finite)
-        if loss < best_loss:
-            improved = loss < best_loss - min_delta * abs(best_loss)
-            best_loss, best_theta, best_step = loss, theta, step
+        loss, n_failed, finite = np.asarray(loss, dtype=float), np.asarray(n_failed), np.asarray(finite)
+        history.append(loss.tolist())
+        failed.append(n_failed.tolist())
+        skipped += ~finite
+        better = loss < best_loss
+        with np.errstate(invalid="ignore"):  # inf - inf before a first finite loss: not an improvement
+            improved = better & (loss < best_loss - min_delta * np.abs(best_loss))
+        if better.any():
+            best_theta = jax.tree.map(
+                lambda b, t: jnp.where(jnp.reshape(better, (-1,) + (1,) * (t.ndim - 1)), t, b), best_theta, theta
+            )
+            best_loss, best_step = np.where(better, loss, best_loss), np.where(better, step, best_step)
             if checkpoint is not None:
-                save_params(
-                    checkpoint,
-                    _host(constrain(best_theta, start, controller)),
-                    controller=type(controller).__name__,
-                    step=best_step,
-                    loss=best_loss,
-                    loss_history=history,
-                    failed_history=failed,
-                )
-        else:
-            improved = False
-        since_best = 0 if improved else since_best + 1
+                _save_checkpoint(checkpoint, best_theta, best_loss, best_step, history, failed, start, controller)
+        since_best = 0 if improved.any() else since_best + 1
         theta = new_theta
         if hasattr(bar, "set_postfix"):
-            bar.set_postfix(loss=f"{loss:.4g}", best=f"{best_loss:.4g}", failed=n_failed)
+            best = ", ".join(f"{value:.4g}" for value in best_loss)
+            bar.set_postfix(loss=f"{loss.min():.4g}", best=f"[{best}]", failed=int(n_failed.sum()))
         if patience is not None and since_best >= patience:
             stopped = True
             break
     if hasattr(bar, "close"):
         bar.close()
-    values = constrain(best_theta, start, controller)
-    values = {name: values[name] for name in names}  # in the caller's order, not sorted
-    best = with_values(controller, values)
+
+    stack = controllers(best_theta)
+    if validation is not None:
+        scores = np.asarray(_restart_costs(objective, stack, *validation), dtype=float)
+    elif fresh:
+        scores = np.asarray(_restart_costs(objective, stack, *batch_at(0)), dtype=float)
+    else:
+        scores = best_loss
+    winner = int(np.argmin(np.where(np.isnan(scores), np.inf, scores)))
+    if progress and restarts > 1:
+        label = "validation" if validation is not None else "training"
+        listed = ", ".join(f"{value:.4g}" for value in scores)
+        print(f"tune: {label} loss per restart [{listed}]: restart {winner} wins", file=sys.stderr)
+
+    all_values = [_host(_ordered(constrain(_row(best_theta, r), start, controller), names)) for r in range(restarts)]
+    histories = np.asarray(history, dtype=float).reshape(-1, restarts)
+    failures = np.asarray(failed, dtype=int).reshape(-1, restarts)
+    runs = tuple(
+        Restart(
+            values=all_values[r],
+            best_loss=float(best_loss[r]),
+            best_step=int(best_step[r]),
+            loss_history=histories[:, r].tolist(),
+            failed_history=failures[:, r].tolist(),
+            skipped_steps=int(skipped[r]),
+            score=float(scores[r]),
+        )
+        for r in range(restarts)
+    )
+    best = with_values(controller, all_values[winner])
     if fresh:
         x0s, biases = batch_at(0)
         initial_loss = (
-            float(_batch_cost(objective, with_values(controller, start), x0s, biases)[0]) if first else history[0]
+            float(_batch_cost(objective, with_values(controller, start), x0s, biases)[0])
+            if first
+            else runs[0].loss_history[0]
         )
         final_loss = float(_batch_cost(objective, best, x0s, biases)[0])
     else:
-        initial_loss, final_loss = history[0], best_loss
+        initial_loss, final_loss = runs[0].loss_history[0], runs[winner].best_loss
     return TuneResult(
         controller=best,
-        values=_host(values),
+        values=all_values[winner],
         initial_loss=initial_loss,
         final_loss=final_loss,
-        loss_history=history,
-        failed_history=failed,
-        best_step=best_step,
+        loss_history=runs[winner].loss_history,
+        failed_history=runs[winner].failed_history,
+        best_step=runs[winner].best_step,
         steps=len(history),
         stopped_early=stopped,
-        skipped_steps=skipped,
+        skipped_steps=runs[winner].skipped_steps,
+        restarts=runs,
+        winner=winner,
+        validated=validation is not None,
+    )
+
+
+def _ordered(values: Mapping[str, Any], names) -> dict[str, Any]:
+    """`values` in the caller's order of `names`, not sorted."""
+    return {name: values[name] for name in names}
+
+
+def _save_checkpoint(path, best_theta, best_loss, best_step, history, failed, start, controller) -> None:
+    """Every restart's best values and history; `params` (what `load_params` reads) are
+    those of the restart with the lowest best loss."""
+    histories = np.asarray(history, dtype=float).reshape(len(history), -1)
+    failures = np.asarray(failed, dtype=int).reshape(len(failed), -1)
+    entries = []
+    for r in range(best_loss.size):
+        values = _host(constrain(_row(best_theta, r), start, controller))
+        entries.append(
+            {
+                "params": {name: value.tolist() for name, value in values.items()},
+                "step": int(best_step[r]),
+                "loss": float(best_loss[r]),
+                "loss_history": histories[:, r].tolist(),
+                "failed_history": failures[:, r].tolist(),
+            }
+        )
+    lead = int(np.argmin(best_loss))
+    save_params(
+        path,
+        entries[lead]["params"],
+        controller=type(controller).__name__,
+        step=entries[lead]["step"],
+        loss=entries[lead]["loss"],
+        loss_history=entries[lead]["loss_history"],
+        failed_history=entries[lead]["failed_history"],
+        restarts=entries,
     )
 
 

@@ -226,7 +226,9 @@ def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
     fresh = tuning.tune(
         objective, controller, "a,b,gamma", sampler, steps=3, optimizer=optimizer, clip=None, progress=False
     )
-    assert fresh.initial_loss == fresh.loss_history[0] and fresh.final_loss <= fresh.initial_loss
+    # (the first batch's loss inside the restarts' vmapped step and alone: equal to rounding)
+    assert fresh.initial_loss == pytest.approx(fresh.loss_history[0], rel=1e-12)
+    assert fresh.final_loss <= fresh.initial_loss * (1 + 1e-12)
     traced = CountingBasis.traces[0]
     # A fixed batch of the same shape, with the same optimiser: no new compile.
     first = tuning.tune(

@@ -28,6 +28,14 @@ Defaults, and why:
   never move sideways: no gain removes that band (notebook 06). A tuned `dhat(0)` gives the
   heading one start-independent turn that does, and it is what takes the held-out
   fraction within `1e-2` at `t1 = 10` to 100 % (README, "Gain tuning").
+- `--restarts`: optimisations from the starting values and from random perturbations of
+  them, side by side in one compiled program; the winner is the one with the lowest loss
+  on a validation batch of other starts. One optimisation path can land in a poor basin by
+  accident (rounding-level changes to the code moved the unicycle's held-out fraction at
+  1e-2 from 100 % to 77 % with one start); see the README for the measured default.
+- Keys: `--seed` is turned into one key here, split into the training batches', the
+  validation batch's, the held-out batch's and the restarts' keys, so the three batches
+  never share a start.
 - Initial states uniform in the Monte-Carlo studies' default box
   (`fatjax.samplers.default_box`): unicycle `x, y` in `[-5, 5]` m, `theta` in
   `[-pi, pi]`; ball `u_b, v_b` in `[-1, 1]` m, angles in `[-pi, pi]`.
@@ -56,6 +64,7 @@ from ._common import (
 )
 
 DEFAULT_T1 = 5.0
+DEFAULT_RESTARTS = 1
 # What of the paper's exponential gains to tune; the other setups have a constant K.
 PAPER_GAINS = {"unicycle": "a,b", "rolling-ball": "b,rate"}
 # FAT with an objective that measures the final error: also the initial estimates dhat(0),
@@ -103,7 +112,29 @@ def add_parser(subparsers):
         help="stop after this many steps without improvement (default %(default)s)",
     )
     parser.add_argument("--resample", action="store_true", help="a fresh batch each step (default: one fixed batch)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed of the batches (default %(default)s)")
+    parser.add_argument(
+        "--restarts",
+        type=positive_int,
+        default=DEFAULT_RESTARTS,
+        help="optimisations side by side, from the starting values and perturbations of them; "
+        "the winner is chosen on a validation batch (default %(default)s)",
+    )
+    parser.add_argument(
+        "--spread",
+        type=positive_float,
+        default=0.5,
+        help="the restarts' perturbations: standard deviation in the unconstrained parameters "
+        "(log of a positive one) (default %(default)s)",
+    )
+    parser.add_argument(
+        "--validation",
+        type=positive_int,
+        default=256,
+        help="validation initial states, on which the winning restart is chosen (default %(default)s)",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="random seed of the batches and the restarts (default %(default)s)"
+    )
     parser.add_argument(
         "--bias",
         type=nonnegative_float,
@@ -181,8 +212,10 @@ def run(args):
     objective = Objective(setup.system, cost, args.t1, options=OBJECTIVE_OPTIONS.replace(max_steps=args.max_steps))
     low, high = default_box(setup.system)
     sampler = tuning.box_sampler(low, high, args.batch, args.bias)
-    # Held-out states come from their own key, never one that a training batch uses.
-    train_key, heldout_key = jax.random.split(jax.random.PRNGKey(args.seed))
+    # The one place --seed becomes keys: training, validation and held-out starts from
+    # keys of their own (never a start in two of them), and the restarts' perturbations.
+    train_key, validation_key, heldout_key, restart_key = jax.random.split(jax.random.key(args.seed), 4)
+    validation = tuning.box_sampler(low, high, args.validation, args.bias)(validation_key)
     heldout = tuning.box_sampler(low, high, args.heldout, args.bias)(heldout_key)
     start = time.perf_counter()
     result = tuning.tune(
@@ -193,7 +226,10 @@ def run(args):
         steps=args.steps,
         learning_rate=args.lr,
         clip=args.clip,
-        seed=args.seed,
+        key=restart_key,
+        restarts=args.restarts,
+        spread=args.spread,
+        validation=validation if args.restarts > 1 else None,
         patience=args.patience,
         checkpoint=args.checkpoint,
         resume=args.resume,
@@ -204,6 +240,18 @@ def run(args):
         "start": tuning.evaluate(objective, setup.controller, heldout, tol=args.tol),
         "tuned": tuning.evaluate(objective, result.controller, heldout, tol=args.tol),
     }
+    restarts = [
+        {
+            "params": run.values,
+            "best_loss": run.best_loss,
+            "best_step": run.best_step,
+            "skipped_steps": run.skipped_steps,
+            "validation": _summary(
+                tuning.evaluate(objective, tuning.with_values(result.controller, run.values), validation, tol=args.tol)
+            ),
+        }
+        for run in result.restarts
+    ]
     if isinstance(result.controller, FATController):  # tuned as tanh: also with the exact sign term
         evaluations["tuned_sign"] = tuning.evaluate(
             objective, tuning.with_robust(result.controller, "sign"), heldout, tol=args.tol
@@ -225,7 +273,13 @@ def run(args):
         "failed_history": result.failed_history,
         "params": result.values,
         "tune_seconds": tune_seconds,
-        "heldout": {name: {k: v for k, v in e.items() if k != "final_errors"} for name, e in evaluations.items()},
+        "restarts": restarts,
+        "winner": result.winner,
+        "chosen_on": "validation" if result.validated else "training",
+        "validation_members": args.validation,
+        "heldout_members": args.heldout,
+        "seed": args.seed,
+        "heldout": {name: _summary(e) for name, e in evaluations.items()},
     }
     if args.out:
         robust = getattr(getattr(result.controller, "robust", None), "name", None)  # its name, e.g. "tanh"
@@ -246,6 +300,11 @@ def run(args):
         return 0
     print(_report(info))
     return 0
+
+
+def _summary(evaluation: dict) -> dict:
+    """An evaluation without its per-member errors (for the JSON and the parameter file)."""
+    return {key: value for key, value in evaluation.items() if key != "final_errors"}
 
 
 def _plot(path, result, evaluations):
@@ -273,7 +332,22 @@ def _report(info) -> str:
     ]
     for name, value in info["params"].items():
         lines.append(f"  {name:>6} = {np.array2string(np.asarray(value), precision=4, max_line_width=120)}")
-    lines.append(f"  held-out ({info['heldout']['start']['members']} initial states, t1 = {info['t1']:g} s):")
+    if len(info["restarts"]) > 1:
+        lines.append(
+            f"  {len(info['restarts'])} restarts, chosen on {info['validation_members']} validation starts "
+            f"(restart {info['winner']} won):"
+        )
+        for index, run in enumerate(info["restarts"]):
+            v = run["validation"]
+            low, high = v["converged_fraction_ci95"]
+            lines.append(
+                f"    restart {index}: training loss {run['best_loss']:.4g}, validation loss {v['loss']:.4g}, "
+                f"< {v['tol']:g}: {v['converged_fraction']:.3f} [{low:.3f}, {high:.3f}]"
+            )
+    lines.append(
+        f"  held-out: {info['heldout_members']} initial states (t1 = {info['t1']:g} s) drawn from --seed "
+        f"{info['seed']}'s held-out key, apart from the training and validation starts; 95 % Wilson intervals:"
+    )
     tol = info["heldout"]["start"]["tol"]
     lines.append(
         f"    {'':<11} {'loss':>10} {f'< {tol:g}':>10} {'95 % CI':>15} {'failed':>7} "
