@@ -1,72 +1,786 @@
-"""The paper's claim "every state converges to zero", checked over the basis order N and
-the final time t1 on both paper setups.
+"""Every result the README states, computed: one entry a result, with the command that
+gives it and how it is checked. Results, not timings (those are the benchmarks').
 
-    python benchmarks/claims.py [--quick] [--out DIR]
+    python benchmarks/claims.py [--check | --update] [--quick] [--only NAME ...] [--list]
 
-Prints, per (system, t1, N), how many states end within 1e-2 of zero, the largest
-|x_j(t1)|, and the solver's step count (or its failure).
+- no flag: measure the claims and print what they give;
+- `--check`: measure them again and compare with what is published, exit 1 naming each
+  claim that no longer holds within its tolerance or interval. What is published is
+  `benchmarks/results/claims.json` (the numbers, each with the command, date and commit
+  that measured it), and the README's tables between `<!-- claim: NAME -->` and
+  `<!-- /claim -->` are rendered from it: a table that differs from its rendering fails
+  the check too, so no number is copied by hand;
+- `--update`: measure, write `claims.json`, and rewrite the README's tables; `--render`
+  only rewrites the tables from `claims.json` (after a change to how one is drawn);
+- `--quick`: only the claims marked quick (a few minutes: what CI checks); `--only`
+  names claims; `--list` lists them with their commands.
+
+A claim is measured as a user would get it: through the CLI where the README gives a
+command (a fresh process, as the user's), in process where it names a function. The
+checks are tolerances on numbers that the code computes deterministically (rounding-level
+changes pass, a different answer does not) and, for a fraction, the stated 95 % interval.
 """
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import datetime
+import json
 import os
+import re
+import subprocess
 import sys
+import tempfile
+from collections.abc import Callable
 
-import jax
+import numpy as np
 
-jax.config.update("jax_enable_x64", True)
-
-import numpy as np  # noqa: E402
-
-import fatjax  # noqa: E402
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import _common  # noqa: E402
-
-TOLERANCE = 1e-2
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+PUBLISHED = os.path.join(HERE, "results", "claims.json")
+DOCUMENTS = (os.path.join(ROOT, "README.md"),)
+TOLERANCE = 1e-2  # the paper's figures' scale: "within 1e-2" throughout
 
 
-def run(quick: bool = False) -> list[dict]:
-    rows = []
-    final_times = (5.0, 10.0) if quick else (5.0, 10.0, 15.0)
+@dataclasses.dataclass(frozen=True)
+class Claim:
+    """One published result: `measure()` gives its numbers (JSON-able), `check(published,
+    measured)` lists what no longer holds, `render(published)` is its README table (or
+    None: a claim stated in prose, checked all the same)."""
+
+    name: str
+    command: str
+    measure: Callable[[], dict]
+    check: Callable[[dict, dict], list[str]]
+    render: Callable[[dict], str] | None = None
+    quick: bool = False
+
+
+# --- how results are compared -------------------------------------------------------------
+
+
+def close(published, measured, *, rel: float = 1e-3, atol: float = 1e-9, where: str = "") -> list[str]:
+    """Numbers equal within `rel`/`abs`, recursively through dicts and lists; other values
+    (names, flags, counts given as strings) exactly."""
+    if isinstance(published, dict):
+        if not isinstance(measured, dict) or set(published) != set(measured):
+            return [f"{where or 'value'}: keys {sorted(published)} != {sorted(measured or {})}"]
+        return [
+            p
+            for key in published
+            for p in close(published[key], measured[key], rel=rel, atol=atol, where=f"{where}.{key}")
+        ]
+    if isinstance(published, list):
+        if not isinstance(measured, list) or len(published) != len(measured):
+            return [f"{where}: {published!r} != {measured!r}"]
+        return [
+            p
+            for i, (a, b) in enumerate(zip(published, measured))
+            for p in close(a, b, rel=rel, atol=atol, where=f"{where}[{i}]")
+        ]
+    if isinstance(published, bool) or not isinstance(published, (int, float)) or published is None:
+        return [] if published == measured else [f"{where}: published {published!r}, measured {measured!r}"]
+    if measured is None or not isinstance(measured, (int, float)):
+        return [f"{where}: published {published!r}, measured {measured!r}"]
+    if np.isnan(published) and np.isnan(measured):
+        return []
+    if np.isclose(measured, published, rtol=rel, atol=atol):
+        return []
+    return [f"{where}: published {published:.6g}, measured {measured:.6g} (rel {rel:g}, abs {atol:g})"]
+
+
+def within(interval, value, where: str) -> list[str]:
+    """A fraction measured again inside the 95 % interval published with it."""
+    low, high = interval
+    if low - 1e-12 <= value <= high + 1e-12:
+        return []
+    return [f"{where}: measured {value:.4f}, outside the published 95 % interval [{low:.4f}, {high:.4f}]"]
+
+
+# --- how claims are measured --------------------------------------------------------------
+
+
+def cli(*args: str, timeout: float = 7200) -> dict:
+    """`fatjax ARGS --json` in a fresh interpreter, as a user runs it: its JSON."""
+    done = subprocess.run(
+        [sys.executable, "-m", "fatjax", *args, "--json"], capture_output=True, text=True, timeout=timeout
+    )
+    if done.returncode != 0:
+        tail = done.stderr.strip().splitlines()[-1:] or [f"exit {done.returncode}"]
+        raise RuntimeError(f"fatjax {' '.join(args)}: {tail[0]}")
+    return json.loads(done.stdout)
+
+
+def _jax():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import fatjax
+
+    return jax, fatjax
+
+
+def _fmt(value: float) -> str:
+    """Three significant figures, scientific below 1e-2, as the README's tables have them."""
+    if value is None or not np.isfinite(value):
+        return "-"
+    return f"{value:.2e}" if abs(value) < 1e-2 and value != 0 else f"{value:.3g}"
+
+
+def _percent(fraction: float) -> str:
+    return f"{100 * fraction:.1f} %"
+
+
+def _interval(ci) -> str:
+    return f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+
+
+# --- the claims ---------------------------------------------------------------------------
+
+# The paper's setups from their own starts: `fatjax paper`.
+
+
+def _paper() -> dict:
+    report = cli("paper", "--out", tempfile.mkdtemp(prefix="claims-paper-"))
+    return {
+        name: {
+            "state_names": info["state_names"],
+            "x0": info["x0"],
+            "final_state": info["final_state"],
+            "within_tol": [abs(value) < TOLERANCE for value in info["final_state"]],
+            "num_steps": info["num_steps"],
+        }
+        for name, info in report.items()
+    }
+
+
+def _paper_check(published, measured) -> list[str]:
+    return close(published, measured, rel=1e-3, atol=1e-9)
+
+
+def _paper_render(published) -> str:
+    rows = ["| system | state | x0 | x(t1) | within 1e-2 |", "| --- | --- | ---: | ---: | :---: |"]
+    for system, info in published.items():
+        for name, start, end, ok in zip(info["state_names"], info["x0"], info["final_state"], info["within_tol"]):
+            start_text = "pi" if np.isclose(start, np.pi) else f"{start:g}"
+            rows.append(f"| {system} | {name} | {start_text} | {end:.2e} | {'yes' if ok else '**no**'} |")
+    return "\n".join(rows)
+
+
+# The claim over the basis order and the horizon.
+
+ORDERS, HORIZONS = range(5), (5.0, 10.0, 15.0)
+BLOW_UP = 10.0  # a final error above this is a diverged loop: its size is not a result
+
+
+def _order_horizon_check(published, measured) -> list[str]:
+    problems = []
+    for key, row in measured.items():
+        was = dict(published[key])
+        if was["max_abs_final"] is not None and row["max_abs_final"] is not None and was["max_abs_final"] > BLOW_UP:
+            if row["max_abs_final"] <= BLOW_UP:
+                problems.append(f"{key}: published a blow-up, measured {row['max_abs_final']:.3g}")
+            was["max_abs_final"] = row["max_abs_final"]
+        problems += close(was, row, rel=1e-2, atol=1e-6, where=key)
+    return problems
+
+
+def _order_horizon() -> dict:
+    jax, fatjax = _jax()
+    rows = {}
     for name, make in (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball)):
-        for t1 in final_times:
-            for order in range(5):
+        for t1 in HORIZONS:
+            for order in ORDERS:
                 rollout = fatjax.simulate(*make(order=order, t1=t1), options=fatjax.SolveOptions(max_steps=200_000))
                 final = np.abs(np.asarray(rollout.final_state))
-                ok = bool(rollout.successful)
-                rows.append(
-                    {
-                        "system": name,
-                        "t1": t1,
-                        "order": order,
-                        "result": fatjax.result_name(rollout.result),
-                        "num_steps": int(rollout.num_steps),
-                        "states_within_tol": int(np.sum(final < TOLERANCE)) if ok else None,
-                        "state_dim": len(final),
-                        "max_abs_final": float(final.max()) if ok else None,
-                        "abs_final": final.tolist() if ok else None,
-                    }
-                )
+                ok = bool(rollout.successful) and bool(np.all(np.isfinite(final)))
+                rows[f"{name}/{t1:g}/{order}"] = {
+                    "result": fatjax.result_name(rollout.result),
+                    "within_tol": int(np.sum(final < TOLERANCE)) if ok else None,
+                    "states": int(final.size),
+                    "max_abs_final": float(final.max()) if ok else None,
+                }
     return rows
 
 
-def print_table(rows: list[dict]) -> None:
-    print(f"{'system':<13} {'t1':>4} {'N':>2} {'within 1e-2':>11} {'max |x(t1)|':>12} {'steps':>7}")
-    for row in rows:
-        if row["states_within_tol"] is None:
-            print(f"{row['system']:<13} {row['t1']:>4g} {row['order']:>2} {row['result']:>32}")
-        else:
-            print(
-                f"{row['system']:<13} {row['t1']:>4g} {row['order']:>2} "
-                f"{row['states_within_tol']:>5}/{row['state_dim']:<5} "
-                f"{row['max_abs_final']:>12.1e} {row['num_steps']:>7}"
+def _order_horizon_render(published) -> str:
+    header = "| system | t1 | " + " | ".join(f"N = {n}" for n in ORDERS) + " |"
+    rows = [header, "| --- | --- | " + " | ".join("---" for _ in ORDERS) + " |"]
+    for name in ("unicycle", "rolling-ball"):
+        for t1 in HORIZONS:
+            cells = []
+            for order in ORDERS:
+                row = published[f"{name}/{t1:g}/{order}"]
+                if row["within_tol"] is None:
+                    cells.append(row["result"].replace("_", " "))
+                else:
+                    largest = "blow-up (> 10)" if row["max_abs_final"] > BLOW_UP else _fmt(row["max_abs_final"])
+                    cells.append(f"{row['within_tol']}/{row['states']}, {largest}")
+            rows.append(f"| {name.replace('-', ' ')} | {t1:g} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+# The paper's unicycle from 100,000 starts.
+
+
+def _montecarlo_unicycle() -> dict:
+    info = cli("montecarlo", "unicycle", "--n", "100000")
+    return {
+        "n": info["n"],
+        "n_failed": info["n_failed"],
+        "converged_fraction": info["converged_fraction"],
+        "converged_fraction_ci95": info["converged_fraction_ci95"],
+        "final_abs_quantiles": {
+            name: {q: info["final_abs_quantiles"][name][q] for q in ("p50", "p99")} for name in info["state_names"]
+        },
+    }
+
+
+def _montecarlo_check(published, measured) -> list[str]:
+    problems = within(published["converged_fraction_ci95"], measured["converged_fraction"], "converged_fraction")
+    problems += close(published["n_failed"], measured["n_failed"], where="n_failed")
+    return problems + close(published["final_abs_quantiles"], measured["final_abs_quantiles"], rel=2e-2)
+
+
+def _montecarlo_render(published) -> str:
+    q = published["final_abs_quantiles"]
+    rows = [
+        "| starts | failed | every state within 1e-2 at t1 | 95 % interval | "
+        + " | ".join(f"\\|{name}(t1)\\| p50 / p99" for name in q)
+        + " |",
+        "| ---: | ---: | ---: | ---: | " + " | ".join("---:" for _ in q) + " |",
+        f"| {published['n']:,} | {published['n_failed']} | **{_percent(published['converged_fraction'])}** | "
+        f"{_interval(published['converged_fraction_ci95'])} | "
+        + " | ".join(f"{_fmt(v['p50'])} / {_fmt(v['p99'])}" for v in q.values())
+        + " |",
+    ]
+    return "\n".join(rows)
+
+
+# Worst case on the paper's unicycle: three seeds and the corner sweep that bounds them.
+
+
+def _worst_unicycle() -> dict:
+    jax, fatjax = _jax()
+    import jax.numpy as jnp
+
+    system, controller, _, t1 = fatjax.paper.unicycle()
+    rows = {}
+    for seed in range(3):
+        info = cli("worst-case", "unicycle", "--budget", "512", "--seed", str(seed))
+        rows[str(seed)] = {
+            "final_error": info["final_error"],
+            "found_by": info["found_by"],
+            "random": info["random"]["final_error"],
+            "x0": info["x0"],
+        }
+
+    def final_error(x0):
+        rollout = fatjax.simulate(system, controller, x0, t1, n_points=2)
+        return jnp.max(jnp.abs(system.error(rollout.final_state)))
+
+    sweep = jax.jit(jax.vmap(final_error))
+    corners = np.array([[sx * 5.0, sy * 5.0] for sx in (-1, 1) for sy in (-1, 1)])
+    headings = np.linspace(-np.pi, np.pi, 1001)
+    x0s = np.column_stack([np.repeat(corners, headings.size, axis=0), np.tile(headings, 4)])
+    errors = np.asarray(sweep(jnp.asarray(x0s)))
+    worst = x0s[np.argmax(errors)]
+    step = headings[1] - headings[0]
+    fine = np.column_stack([np.tile(worst[:2], (201, 1)), worst[2] + np.linspace(-step, step, 201)])
+    rows["corner_sweep"] = max(float(errors.max()), float(np.max(np.asarray(sweep(jnp.asarray(fine))))))
+    return rows
+
+
+def _worst_unicycle_check(published, measured) -> list[str]:
+    problems = close(published, measured, rel=1e-4, atol=1e-6)
+    sweep = measured["corner_sweep"]
+    for seed in range(3):
+        found = measured[str(seed)]["final_error"]
+        if not sweep * (1 - 1e-3) <= found:
+            problems.append(f"seed {seed}: {found:.5g} is not within 0.1 % of the corner sweep {sweep:.5g}")
+    return problems
+
+
+def _worst_unicycle_render(published) -> str:
+    rows = ["| seed | worst found | by | random, same budget | x0 |", "| ---: | ---: | --- | ---: | --- |"]
+    for seed in range(3):
+        row = published[str(seed)]
+        x0 = ", ".join(f"{v:.3g}" for v in row["x0"])
+        rows.append(f"| {seed} | {row['final_error']:.5g} | {row['found_by']} | {row['random']:.4g} | ({x0}) |")
+    rows.append(f"| | corner sweep: **{published['corner_sweep']:.5g}** | | | |")
+    return "\n".join(rows)
+
+
+# Worst case on every plant of the zoo, against random sampling and a 4x larger study.
+
+ZOO = ("unicycle", "rolling-ball", "brockett", "chained", "car", "trailer")
+STUDY_SEED = 100  # the study's seed, apart from the searches' 0-2
+
+
+def _worst_zoo() -> dict:
+    rows = {}
+    for system in ZOO:
+        table = os.path.join(tempfile.mkdtemp(prefix="claims-zoo-"), "study.csv")
+        study = cli("montecarlo", system, "--n", "1024", "--seed", str(STUDY_SEED), "--table", table)
+        with open(table) as file:
+            header = file.readline().strip().split(",")
+            column = header.index("final_error")
+            errors = [float(line.split(",")[column] or "nan") for line in file]
+        row = {"study_worst": float(np.nanmax(errors)), "study_failed": study["n_failed"], "seeds": {}}
+        for seed in range(3):
+            info = cli("worst-case", system, "--budget", "256", "--seed", str(seed))
+            row["seeds"][str(seed)] = {
+                "final_error": info["final_error"],
+                "found_by": info["found_by"],
+                "search": info["search"]["final_error"],
+                "random": info["random"]["final_error"],
+                "sensitive": info["sensitive"],
+                "seconds": info["seconds"],
+            }
+        rows[system] = row
+    return rows
+
+
+def _worst_zoo_check(published, measured) -> list[str]:
+    problems = []
+    for system in ZOO:
+        old, new = published[system], measured[system]
+        for seed, found in new["seeds"].items():
+            where = f"{system} seed {seed}"
+            if found["final_error"] < found["random"]:
+                problems.append(
+                    f"{where}: reports {found['final_error']:.4g}, less than random's {found['random']:.4g}"
+                )
+            was = old["seeds"][seed]
+            if not (found["sensitive"] or was["sensitive"]):  # a chaotic loop's numbers are samples
+                problems += close(was["final_error"], found["final_error"], rel=1e-3, where=where)
+    return problems
+
+
+def _worst_zoo_render(published) -> str:
+    rows = [
+        "| plant | search, seeds 0 / 1 / 2 | by | random, same budget | worst of a 1,024-member study | "
+        "search / study (worst seed) | sensitive | time (s) |",
+        "| --- | --- | --- | --- | ---: | ---: | :---: | ---: |",
+    ]
+    for system in ZOO:
+        row = published[system]
+        seeds = [row["seeds"][str(s)] for s in range(3)]
+        ratio = min(s["final_error"] for s in seeds) / row["study_worst"]
+        found = " / ".join(f"{s['final_error']:.4g}" for s in seeds)
+        by = " / ".join(s["found_by"] for s in seeds)
+        random = " / ".join(f"{s['random']:.4g}" for s in seeds)
+        sensitive = "yes" if any(s["sensitive"] for s in seeds) else "no"
+        seconds = np.median([s["seconds"] for s in seeds])
+        rows.append(
+            f"| {system} | {found} | {by} | {random} | {row['study_worst']:.4g} | {ratio:.2f} | {sensitive} | "
+            f"{seconds:.0f} |"
+        )
+    return "\n".join(rows)
+
+
+# Tuning the unicycle at t1 = 10 to what a study measures, over seeds.
+
+TUNING_SEEDS = range(5)
+TUNE_COMMAND = ("tune", "unicycle", "--tol", "0.01", "--t1", "10", "--steps", "60", "--batch", "64")
+# The README's tuning table: objective and parameters per row (the default names where None).
+TUNING_ROWS = {
+    "running, a, b, gamma, rate": ("--objective", "running", "--tune", "a,b,gamma,rate"),
+    "terminal, a, b, gamma": ("--objective", "terminal", "--tune", "a,b,gamma"),
+    "converged, a, b, gamma": ("--objective", "converged", "--tune", "a,b,gamma"),
+    "converged, a, b, gamma, dhat0": ("--objective", "converged"),
+    "terminal, a, b, gamma, dhat0": ("--objective", "terminal"),
+}
+HEADLINE = "converged, a, b, gamma, dhat0"
+PARAMS = os.path.join(HERE, "results", "tuned")
+
+
+def _tuning() -> dict:
+    rows = {}
+    os.makedirs(PARAMS, exist_ok=True)
+    for row, options in TUNING_ROWS.items():
+        seeds = {}
+        for seed in TUNING_SEEDS:
+            out = os.path.join(PARAMS, f"unicycle-{row.replace(', ', '-').replace(' ', '')}-seed{seed}.json")
+            info = cli(*TUNE_COMMAND, *options, "--seed", str(seed), "--out", out)
+            tuned = info["heldout"]["tuned_sign"]
+            entry = {
+                "heldout": tuned["converged_fraction"],
+                "heldout_ci95": tuned["converged_fraction_ci95"],
+                "start": info["heldout"]["start"]["converged_fraction"],
+                "peak_input": tuned["peak_input"]["max"] if tuned["peak_input"] else None,
+                "restarts": len(info["restarts"]),
+                "seconds": info["tune_seconds"],
+            }
+            if row == HEADLINE:
+                study = cli("montecarlo", "unicycle", "--n", "10000", "--params", out, "--tol", "0.01")
+                entry["study"] = study["converged_fraction"]
+                entry["study_ci95"] = study["converged_fraction_ci95"]
+            seeds[str(seed)] = entry
+        rows[row] = seeds
+    return rows
+
+
+def _tuning_check(published, measured) -> list[str]:
+    problems = []
+    for row, seeds in measured.items():
+        for seed, entry in seeds.items():
+            was = published[row][seed]
+            problems += within(was["heldout_ci95"], entry["heldout"], f"{row}, seed {seed}: held-out")
+            if "study" in was:
+                problems += within(was["study_ci95"], entry["study"], f"{row}, seed {seed}: 10,000-member study")
+    return problems
+
+
+def _tuning_render(published) -> str:
+    rows = [
+        "| objective, tuned | held-out within 1e-2, start -> tuned: median | worst seed | each seed 0-4 | "
+        "peak \\|u\\| (worst) | time (median) |",
+        "| --- | --- | --- | --- | ---: | ---: |",
+    ]
+    for row, seeds in published.items():
+        entries = [seeds[str(s)] for s in TUNING_SEEDS]
+        fractions = [e["heldout"] for e in entries]
+        order = np.argsort(fractions)
+        median, worst = entries[order[len(order) // 2]], entries[order[0]]
+        peaks = [e["peak_input"] for e in entries if e["peak_input"] is not None]
+        rows.append(
+            f"| {row} | {_percent(entries[0]['start'])} -> **{_percent(median['heldout'])}** "
+            f"{_interval(median['heldout_ci95'])} | {_percent(worst['heldout'])} {_interval(worst['heldout_ci95'])} | "
+            + ", ".join(f"{100 * f:.0f}" for f in fractions)
+            + f" % | {max(peaks):.0f} | {np.median([e['seconds'] for e in entries]):.0f} s |"
+        )
+    return "\n".join(rows)
+
+
+def _tuned_study_render(published) -> str:
+    seeds = published[HEADLINE]
+    rows = [
+        "| seed | held-out (256) within 1e-2 | 10,000-member study within 1e-2 | restarts |",
+        "| ---: | ---: | ---: | ---: |",
+    ]
+    for seed in TUNING_SEEDS:
+        e = seeds[str(seed)]
+        rows.append(
+            f"| {seed} | {_percent(e['heldout'])} {_interval(e['heldout_ci95'])} | "
+            f"{_percent(e['study'])} {_interval(e['study_ci95'])} | {e['restarts']} |"
+        )
+    return "\n".join(rows)
+
+
+# FAT against the baselines from the same starts: `fatjax compare`.
+
+COMPARED = {"unicycle": "unicycle", "chained": "chained (n = 4)"}
+
+
+def _compare() -> dict:
+    rows = {}
+    for system in COMPARED:
+        info = cli("compare", system, "--n", "32")
+        rows[system] = {
+            name: {
+                "converged": c["converged"],
+                "converged_ci95": c["converged_ci95"],
+                "final_error_p50": c["final_error"][0],
+                "final_error_p90": c["final_error"][1],
+                "settling_time": c["settling_time"],
+                "peak_input": c["peak_input"],
+                "steps": c["steps"],
+            }
+            for name, c in info["controllers"].items()
+        }
+    return rows
+
+
+def _compare_check(published, measured) -> list[str]:
+    problems = []
+    for system, controllers in measured.items():
+        for name, row in controllers.items():
+            was = published[system][name]
+            where = f"{system}, {name}"
+            problems += within(was["converged_ci95"], row["converged"], f"{where}: converged")
+            for key in ("final_error_p50", "final_error_p90", "peak_input"):
+                problems += close(was[key], row[key], rel=1e-2, where=f"{where}: {key}")
+    return problems
+
+
+def _compare_render(published) -> str:
+    rows = [
+        "| plant | controller | converged | final error p50 | p90 | settling (s) | peak \\|u\\| | steps |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for system, label in COMPARED.items():
+        for name, row in published[system].items():
+            settling = "-" if row["settling_time"] is None else f"{row['settling_time']:.1f}"
+            rows.append(
+                f"| {label} | {name} | {row['converged']:.2f} | {_fmt(row['final_error_p50'])} | "
+                f"{_fmt(row['final_error_p90'])} | {settling} | {_fmt(row['peak_input'])} | {row['steps']:.0f} |"
             )
+    return "\n".join(rows)
 
 
-def main():
-    _common.script_main(__doc__, run, print_table, "claims.json", smoke=False)
+# Tuning each plant's controllers on their defaults (t1 = 5, converged within 0.05).
+
+GAIN_TUNING = (
+    ("unicycle", "fat"),
+    ("unicycle", "plain"),
+    ("unicycle", "polar"),
+    ("rolling-ball", "fat"),
+    ("chained", "fat"),
+    ("chained", "plain"),
+    ("chained", "samson"),
+)
+
+
+def _gain_tuning() -> dict:
+    rows = {}
+    for system, controller in GAIN_TUNING:
+        info = cli("tune", system, "--controller", controller, "--seed", "0")
+        start, tuned = info["heldout"]["start"], info["heldout"]["tuned_sign" if controller == "fat" else "tuned"]
+        rows[f"{system}/{controller}"] = {
+            "tuned": info["tuned"],
+            "training_loss": [info["initial_loss"], info["final_loss"]],
+            "heldout_loss": [start["loss"], tuned["loss"]],
+            "converged": [start["converged_fraction"], tuned["converged_fraction"]],
+            "converged_ci95": tuned["converged_fraction_ci95"],
+            "peak_input": [start["peak_input"]["max"], tuned["peak_input"]["max"]],
+            "seconds": info["tune_seconds"],
+        }
+    return rows
+
+
+def _gain_tuning_check(published, measured) -> list[str]:
+    problems = []
+    for row, entry in measured.items():
+        was = published[row]
+        problems += within(was["converged_ci95"], entry["converged"][1], f"{row}: converged")
+        problems += close(was["heldout_loss"], entry["heldout_loss"], rel=1e-2, where=f"{row}: held-out loss")
+    return problems
+
+
+def _gain_tuning_render(published) -> str:
+    rows = [
+        "| plant, controller (tuned) | training loss | held-out cost, start -> tuned | converged, start -> tuned | "
+        "peak \\|u\\| | time |",
+        "| --- | --- | --- | --- | --- | ---: |",
+    ]
+    for key, entry in published.items():
+        system, controller = key.split("/")
+        pair = lambda v: f"{_fmt(v[0])} -> {_fmt(v[1])}"  # noqa: E731
+        rows.append(
+            f"| {system.replace('-', ' ')}, {controller} (`{', '.join(entry['tuned'])}`) | "
+            f"{pair(entry['training_loss'])} | {pair(entry['heldout_loss'])} | "
+            f"{_percent(entry['converged'][0])} -> {_percent(entry['converged'][1])} | {pair(entry['peak_input'])} | "
+            f"{entry['seconds']:.0f} s |"
+        )
+    return "\n".join(rows)
+
+
+# Accessibility: the paper's section III.
+
+
+def _accessibility() -> dict:
+    return {
+        "unicycle": cli("check", "unicycle")["rank"],
+        "rolling-ball": cli("check", "rolling-ball")["rank"],
+        "rolling-ball restructured": cli("check", "rolling-ball", "--restructured")["rank"],
+    }
+
+
+CLAIMS = (
+    Claim("paper", "fatjax paper --json", _paper, _paper_check, _paper_render, quick=True),
+    Claim(
+        "accessibility",
+        "fatjax check unicycle; fatjax check rolling-ball [--restructured]",
+        _accessibility,
+        lambda published, measured: close(published, measured),
+        quick=True,
+    ),
+    Claim(
+        "order-horizon",
+        "python benchmarks/claims.py --only order-horizon",
+        _order_horizon,
+        _order_horizon_check,
+        _order_horizon_render,
+    ),
+    Claim(
+        "montecarlo-unicycle",
+        "fatjax montecarlo unicycle --n 100000 --json",
+        _montecarlo_unicycle,
+        _montecarlo_check,
+        _montecarlo_render,
+    ),
+    Claim(
+        "worst-case-unicycle",
+        "fatjax worst-case unicycle --budget 512 --seed S --json (S = 0, 1, 2)",
+        _worst_unicycle,
+        _worst_unicycle_check,
+        _worst_unicycle_render,
+        quick=True,
+    ),
+    Claim(
+        "worst-case-zoo",
+        "fatjax worst-case SYSTEM --budget 256 --seed S --json; fatjax montecarlo SYSTEM --n 1024 --seed 100 --table F",
+        _worst_zoo,
+        _worst_zoo_check,
+        _worst_zoo_render,
+    ),
+    Claim("compare", "fatjax compare SYSTEM --n 32 --json", _compare, _compare_check, _compare_render),
+    Claim(
+        "gain-tuning",
+        "fatjax tune SYSTEM --controller NAME --seed 0 --json",
+        _gain_tuning,
+        _gain_tuning_check,
+        _gain_tuning_render,
+    ),
+    Claim(
+        "tuning",
+        "fatjax " + " ".join(TUNE_COMMAND) + " --objective OBJ [--tune NAMES] --seed S --json (S = 0..4)",
+        _tuning,
+        _tuning_check,
+        _tuning_render,
+    ),
+)
+# A second table from the tuning claim's measurements (rendered, not measured twice).
+RENDERINGS = {"tuned-study": ("tuning", _tuned_study_render)}
+
+
+# --- the command line ---------------------------------------------------------------------
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def load_published(path: str = PUBLISHED) -> dict:
+    if not os.path.exists(path):
+        return {}
+    with open(path) as file:
+        return json.load(file)
+
+
+def renderings(published: dict) -> dict[str, str]:
+    """Every README table, by its marker name, from the published numbers."""
+    tables = {}
+    for claim in CLAIMS:
+        if claim.render is not None and claim.name in published:
+            tables[claim.name] = claim.render(published[claim.name]["values"])
+    for name, (source, render) in RENDERINGS.items():
+        if source in published:
+            tables[name] = render(published[source]["values"])
+    return tables
+
+
+_BLOCK = re.compile(r"(<!-- claim: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /claim -->)", re.S)
+
+
+def rewrite(text: str, tables: dict[str, str]) -> str:
+    """`text` with every marked block replaced by its table."""
+    return _BLOCK.sub(
+        lambda m: m.group(1) + tables.get(m.group("name"), m.group("body").rstrip("\n")) + "\n" + m.group(4), text
+    )
+
+
+def stale_documents(published: dict, documents=DOCUMENTS) -> list[str]:
+    """Marked blocks that differ from their rendering, or name no claim."""
+    tables, problems = renderings(published), []
+    for path in documents:
+        with open(path) as file:
+            text = file.read()
+        for match in _BLOCK.finditer(text):
+            name = match.group("name")
+            if name not in tables:
+                problems.append(f"{os.path.basename(path)}: block {name!r} names no published claim")
+            elif match.group("body").rstrip("\n") != tables[name]:
+                problems.append(f"{os.path.basename(path)}: the {name!r} table is not what claims.json renders")
+    return problems
+
+
+def check(claims, published: dict) -> dict[str, list[str]]:
+    """Each claim measured again against its published numbers: `{name: problems}` for
+    those that no longer hold (a claim never published, or one that fails to run, fails)."""
+    failures = {}
+    for claim in claims:
+        if claim.name not in published:
+            failures[claim.name] = ["not published: run --update"]
+            continue
+        try:
+            measured = claim.measure()
+        except Exception as error:  # a claim that cannot be measured does not hold
+            failures[claim.name] = [f"could not be measured: {type(error).__name__}: {error}"]
+            continue
+        problems = claim.check(published[claim.name]["values"], measured)
+        if problems:
+            failures[claim.name] = problems
+    return failures
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--check", action="store_true", help="measure again and compare with what is published")
+    mode.add_argument("--update", action="store_true", help="measure, publish, rewrite the README's tables")
+    mode.add_argument("--render", action="store_true", help="rewrite the README's tables from what is published")
+    mode.add_argument("--list", action="store_true", help="list the claims and their commands")
+    parser.add_argument("--quick", action="store_true", help="only the quick claims (what CI checks)")
+    parser.add_argument("--only", nargs="+", metavar="NAME", help="only these claims")
+    args = parser.parse_args(argv)
+    claims = [c for c in CLAIMS if (not args.quick or c.quick) and (not args.only or c.name in args.only)]
+    if args.only and len(claims) != len(set(args.only)):
+        known = ", ".join(c.name for c in CLAIMS)
+        print(f"claims.py: --only names claims of {known}", file=sys.stderr)
+        return 2
+    if args.list:
+        for claim in claims:
+            print(f"{claim.name}{' (quick)' if claim.quick else ''}: {claim.command}")
+        return 0
+    published = load_published()
+    if args.render:
+        _write_documents(published)
+        return 0
+    if args.check:
+        failures = check(claims, published)
+        stale = stale_documents(published)
+        for name, problems in failures.items():
+            print(f"FAILS {name}:", *problems, sep="\n  ")
+        for problem in stale:
+            print(f"STALE {problem}")
+        for claim in claims:
+            if claim.name not in failures:
+                print(f"holds {claim.name}")
+        return 1 if failures or stale else 0
+    stamp = {"date": datetime.date.today().isoformat(), "commit": _commit()}
+    for claim in claims:
+        values = claim.measure()
+        print(f"{claim.name}: {claim.command}")
+        print(json.dumps(values, indent=1) if claim.render is None else claim.render(values))
+        if args.update:
+            published[claim.name] = {"command": claim.command, **stamp, "values": values}
+    if args.update:
+        # Re-read what is published: another run (of other claims) may have written since.
+        published = load_published() | {name: published[name] for name in (c.name for c in claims)}
+        os.makedirs(os.path.dirname(PUBLISHED), exist_ok=True)
+        with open(PUBLISHED, "w") as file:
+            json.dump(published, file, indent=1)
+            file.write("\n")
+        _write_documents(published)
+    return 0
+
+
+def _write_documents(published: dict) -> None:
+    tables = renderings(published)
+    for path in DOCUMENTS:
+        with open(path) as file:
+            text = file.read()
+        with open(path, "w") as file:
+            file.write(rewrite(text, tables))
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -280,6 +280,85 @@ def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
     assert CountingBasis.traces[0] == traced
 
 
+def _restart_setup():
+    system = fatjax.Unicycle()
+    controller = fatjax.FATController(CountingBasis(fatjax.Polynomial(1)), fatjax.paper.unicycle_gain())
+    objective = Objective(system, Cost(1.0, 0.01, 10.0), 1.0, n_points=3, options=fatjax.SolveOptions(max_steps=500))
+    sampler = tuning.box_sampler([-2.0, -2.0, -1.0], [2.0, 2.0, 1.0], 4)
+    return objective, controller, sampler(jax.random.key(0)), sampler(jax.random.key(1))
+
+
+def test_restarts_run_side_by_side_in_one_program_and_the_validation_batch_picks_the_winner(tmp_path):
+    objective, controller, batch, validation = _restart_setup()
+    options = dict(steps=4, learning_rate=0.1, clip=None, key=jax.random.key(3), progress=False)
+    single = tuning.tune(objective, controller, "a,b,gamma", batch, **options)
+    traced = CountingBasis.traces[0]
+    several = tuning.tune(
+        objective,
+        controller,
+        "a,b,gamma",
+        batch,
+        restarts=3,
+        validation=validation,
+        **options,
+        checkpoint=tmp_path / "c.json",
+    )
+    # One more trace for the three restarts' step, not three; and the validation costs.
+    assert CountingBasis.traces[0] - traced <= 2
+    assert len(several.restarts) == 3 and several.validated
+    # Restart 0 starts from the given values: it is the single-start run (to rounding).
+    np.testing.assert_allclose(several.restarts[0].loss_history, single.loss_history, rtol=1e-9)
+    starts = [run.loss_history[0] for run in several.restarts]
+    assert len(set(starts)) == 3  # the others start from perturbations
+    # The winner is the restart with the lowest loss on the validation batch, computed here alone.
+    scores = [
+        float(objective(tuning.with_values(several.controller, run.values), *tuning._split_batch(validation))[0])
+        for run in several.restarts
+    ]
+    np.testing.assert_allclose([run.score for run in several.restarts], scores, rtol=1e-9)
+    assert several.winner == int(np.argmin(scores))
+    assert several.values == several.restarts[several.winner].values
+    assert several.loss_history == several.restarts[several.winner].loss_history
+    # The checkpoint holds every restart; its params are the lowest training loss's.
+    _, meta = tuning.read_params(tmp_path / "c.json")
+    assert len(meta["restarts"]) == 3
+    assert meta["loss"] == min(run.best_loss for run in several.restarts)
+    # Resuming with another number of restarts is refused, naming both.
+    with pytest.raises(ValueError, match="holds 3 restarts, not the 2 asked for"):
+        tuning.tune(
+            objective,
+            controller,
+            "a,b,gamma",
+            batch,
+            restarts=2,
+            **options,
+            checkpoint=tmp_path / "c.json",
+            resume=True,
+        )
+    resumed = tuning.tune(
+        objective,
+        controller,
+        "a,b,gamma",
+        batch,
+        restarts=3,
+        validation=validation,
+        **(options | {"steps": 6}),
+        checkpoint=tmp_path / "c.json",
+        resume=True,
+    )
+    for before, after in zip(several.restarts, resumed.restarts):
+        assert after.loss_history[:4] == before.loss_history and len(after.loss_history) == 6
+
+
+@pytest.mark.parametrize("options, name", [(dict(restarts=0), "restarts"), (dict(spread=0.0), "spread")])
+def test_bad_restart_arguments_fail_eagerly(options, name):
+    objective, controller, batch, _ = _restart_setup()
+    with pytest.raises(ValueError, match=name):
+        tuning.tune(objective, controller, "a", batch, steps=1, progress=False, **options)
+    with pytest.raises(TypeError, match="key"):
+        tuning.tune(objective, controller, "a", batch, steps=1, progress=False, key=0)
+
+
 # Each baseline on the plant its law is for, with the parameters `tune` moves in it.
 BASELINES = {
     # Starts whose headings stay inside (-pi, pi): where one crosses, the wrapped heading
@@ -493,6 +572,16 @@ def test_cli_tune_json(tmp_path, capsys):
     np.testing.assert_allclose(values["gamma"], info["params"]["gamma"])
     assert meta["system"] == "unicycle"
     assert info["objective"] == "running"
+
+
+def test_cli_tune_restarts(tmp_path, capsys):
+    info = _cli_tune(tmp_path / "tuned.json", capsys, "--order", "1", "--restarts", "2", "--validation", "3")
+    assert len(info["restarts"]) == 2 and info["winner"] in (0, 1) and info["chosen_on"] == "validation"
+    for run in info["restarts"]:
+        assert {"params", "best_loss", "validation"} <= set(run)
+        assert {"loss", "converged_fraction", "converged_fraction_ci95"} <= set(run["validation"])
+    assert info["params"] == info["restarts"][info["winner"]]["params"]
+    assert info["heldout_members"] == 3 and info["validation_members"] == 3 and info["seed"] == 0
 
 
 @pytest.mark.parametrize("objective", ["terminal", "converged"])

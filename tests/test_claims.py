@@ -1,0 +1,108 @@
+"""The claims check (`benchmarks/claims.py`): the README's result tables are what the
+published numbers render, the comparisons fail when a number moves, and a result broken
+on purpose (a gain changed in a copy of the paper's setup) fails `--check`, named."""
+
+import dataclasses
+import importlib.util
+import os
+import sys
+
+import equinox as eqx
+import numpy as np
+import pytest
+
+import fatjax
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def claims():
+    spec = importlib.util.spec_from_file_location("claims", os.path.join(ROOT, "benchmarks", "claims.py"))
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["claims"] = module
+    spec.loader.exec_module(module)
+    yield module
+    del sys.modules["claims"]
+
+
+def test_the_readme_tables_are_the_published_numbers(claims):
+    published = claims.load_published()
+    assert claims.stale_documents(published) == []
+    # Every claim with a table is published and has its block in the README.
+    with open(os.path.join(ROOT, "README.md")) as file:
+        readme = file.read()
+    for claim in claims.CLAIMS:
+        assert claim.name in published, claim.name
+        if claim.render is not None:
+            assert f"<!-- claim: {claim.name} -->" in readme, claim.name
+
+
+def test_a_hand_edited_table_is_stale(claims, tmp_path):
+    published = claims.load_published()
+    readme = tmp_path / "README.md"
+    with open(os.path.join(ROOT, "README.md")) as file:
+        text = file.read()
+    readme.write_text(text.replace("| unicycle | y | 5 |", "| unicycle | y | 6 |"))
+    problems = claims.stale_documents(published, documents=(str(readme),))
+    assert problems == ["README.md: the 'paper' table is not what claims.json renders"]
+    # --update's rewrite puts the rendering back.
+    readme.write_text(claims.rewrite(readme.read_text(), claims.renderings(published)))
+    assert claims.stale_documents(published, documents=(str(readme),)) == []
+
+
+def test_comparisons(claims):
+    assert claims.close({"a": [1.0, 2.0]}, {"a": [1.0005, 2.0]}) == []
+    assert claims.close({"a": [1.0, 2.0]}, {"a": [1.01, 2.0]}) == [
+        ".a[0]: published 1, measured 1.01 (rel 0.001, abs 1e-09)"
+    ]
+    assert claims.close({"a": 1}, {"b": 1})  # a key lost is a failure
+    assert claims.close("successful", "max_steps_reached")
+    assert claims.within([0.95, 1.0], 0.97, "x") == []
+    assert claims.within([0.985, 1.0], 0.766, "held-out") == [
+        "held-out: measured 0.7660, outside the published 95 % interval [0.9850, 1.0000]"
+    ]
+
+
+def _paper_in_process(claims, scale_gain: float = 1.0) -> dict:
+    """What the `paper` claim measures (`fatjax paper`), in this process, optionally with the
+    unicycle's position gains scaled in a copy of its setup."""
+    values = {}
+    for name, make in (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball)):
+        system, controller, x0, t1 = make()
+        if name == "unicycle" and scale_gain != 1.0:
+            controller = eqx.tree_at(lambda c: c.gain.a, controller, controller.gain.a * scale_gain)
+        rollout = fatjax.simulate(system, controller, x0, t1)
+        final = np.asarray(rollout.final_state).tolist()
+        values[name] = {
+            "state_names": list(system.state_names),
+            "x0": np.asarray(x0).tolist(),
+            "final_state": final,
+            "within_tol": [abs(v) < claims.TOLERANCE for v in final],
+            "num_steps": int(rollout.num_steps),
+        }
+    return values
+
+
+def test_a_result_broken_on_purpose_fails_the_check_by_name(claims, monkeypatch, capsys):
+    published = claims.load_published()
+    (paper,) = [c for c in claims.CLAIMS if c.name == "paper"]
+    # Measured as published, the claim holds ...
+    holding = dataclasses.replace(paper, measure=lambda: _paper_in_process(claims))
+    assert claims.check([holding], published) == {}
+    # ... and with the unicycle's position gain changed by 10 % in a copy of the setup, it fails,
+    # named, with the numbers that moved.
+    broken = dataclasses.replace(paper, measure=lambda: _paper_in_process(claims, scale_gain=1.1))
+    failures = claims.check([broken], published)
+    assert list(failures) == ["paper"]
+    assert any("unicycle.final_state" in problem for problem in failures["paper"])
+    # The command line says so and exits 1.
+    monkeypatch.setattr(claims, "CLAIMS", (broken,))
+    assert claims.main(["--check", "--only", "paper"]) == 1
+    out = capsys.readouterr().out
+    assert out.startswith("FAILS paper:") and "holds paper" not in out
+
+
+def test_only_names_known_claims(claims, capsys):
+    assert claims.main(["--list", "--only", "no-such-claim"]) == 2
+    assert "--only names claims of paper" in capsys.readouterr().err
