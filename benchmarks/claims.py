@@ -387,8 +387,8 @@ TUNE_COMMAND = ("tune", "unicycle", "--tol", "0.01", "--t1", "10", "--steps", "6
 # The README's tuning table: objective and parameters per row (the default names where None).
 TUNING_ROWS = {
     "running, a, b, gamma, rate": ("--objective", "running", "--tune", "a,b,gamma,rate"),
-    "terminal, a, b, gamma": ("--objective", "terminal", "--tune", "a,b,gamma"),
     "converged, a, b, gamma": ("--objective", "converged", "--tune", "a,b,gamma"),
+    "converged, a, b, gamma, rate": ("--objective", "converged", "--tune", "a,b,gamma,rate"),
     "converged, a, b, gamma, dhat0": ("--objective", "converged"),
     "terminal, a, b, gamma, dhat0": ("--objective", "terminal"),
 }
@@ -406,6 +406,7 @@ def _tuning() -> dict:
             info = cli(*TUNE_COMMAND, *options, "--seed", str(seed), "--out", out)
             tuned = info["heldout"]["tuned_sign"]
             entry = {
+                "params_file": os.path.relpath(out, ROOT),
                 "heldout": tuned["converged_fraction"],
                 "heldout_ci95": tuned["converged_fraction_ci95"],
                 "start": info["heldout"]["start"]["converged_fraction"],

@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh, PartitionSpec
 
 from . import statistics
 from ._checks import as_key, check_int, check_nonnegative, check_positive
@@ -259,9 +260,38 @@ def _step(theta, opt_state, start, controller, objective, optimizer, x0s, biases
     )
 
 
-# Every restart steps in one program: the restarts are a leading axis of the parameters and
-# of the optimiser state, the batch is shared (one pass over it for all of them).
-_steps = eqx.filter_jit(eqx.filter_vmap(_step, in_axes=(0, 0, None, None, None, None, None, None)))
+@eqx.filter_jit
+def _steps(theta, opt_state, start, controller, objective, optimizer, x0s, biases, mesh):
+    """Every restart's step in one program: the restarts are a leading axis of the
+    parameters and of the optimiser state, the batch is shared. With a `mesh` of several
+    devices the restarts are split over them (`shard_map`), each device stepping its share
+    over the whole batch; restarts are independent, so nothing crosses between devices."""
+    shared, static = eqx.partition((start, controller, objective, optimizer, x0s, biases), eqx.is_array)
+
+    def local(theta, opt_state, shared):
+        args = eqx.combine(shared, static)
+        return jax.vmap(lambda t, o: _step(t, o, *args))(theta, opt_state)
+
+    if mesh is None:
+        return local(theta, opt_state, shared)
+    restarts, replicated = PartitionSpec(_RESTARTS), PartitionSpec()
+    # diffrax's while loops mix per-lane and shared values; the replication checker cannot see
+    # that the program is correct as written (as for the studies' engine).
+    sharded = jax.shard_map(
+        local, mesh=mesh, in_specs=(restarts, restarts, replicated), out_specs=restarts, check_vma=False
+    )
+    return sharded(theta, opt_state, shared)
+
+
+_RESTARTS = "restarts"
+
+
+def _mesh(restarts: int):
+    """The local devices the restarts are split over: as many as divide them evenly (None:
+    one device, no split)."""
+    devices = jax.local_devices()
+    count = max(d for d in range(1, len(devices) + 1) if restarts % d == 0)
+    return None if count == 1 else Mesh(np.asarray(devices[:count]), (_RESTARTS,))
 
 
 @eqx.filter_jit
@@ -395,10 +425,11 @@ def tune(
     - `key`: a `jax.random.key` (default `key(0)`), split into the fresh batches' key and
       the restarts' perturbations.
     - `restarts`: optimisations run side by side, vmapped in one compiled program over one
-      pass of each batch: from the given values and from `restarts - 1` perturbations of
-      them (each unconstrained parameter plus `spread` times standard normal noise). The
-      winner is the restart with the lowest loss on `validation` (a batch as `batch` is,
-      of other starts), or without one, on the first training batch.
+      pass of each batch (split over the local devices, as many as divide `restarts`):
+      from the given values and from `restarts - 1` perturbations of them (each
+      unconstrained parameter plus `spread` times standard normal noise). The winner is the
+      restart with the lowest loss on `validation` (a batch as `batch` is, of other
+      starts), or without one, on the first training batch.
     - `optimizer`: any `optax.GradientTransformation` (default `optax.adam(learning_rate)`),
       after gradient clipping to global norm `clip` (None: no clipping).
     - `patience`: stop after this many steps in which no restart improved its best loss
@@ -438,6 +469,7 @@ def tune(
         theta, history, failed = _resumed(checkpoint, names, restarts, start, controller)
     first = len(history)
     opt_state = jax.vmap(optimizer.init)(theta)
+    mesh = _mesh(restarts)
     past = np.asarray(history, dtype=float).reshape(first, restarts)
     best_loss = past.min(axis=0) if first else np.full(restarts, np.inf)
     best_step = past.argmin(axis=0) if first else np.zeros(restarts, dtype=int)
@@ -447,7 +479,7 @@ def tune(
     for step in bar:
         x0s, biases = batch_at(step)
         new_theta, opt_state, loss, n_failed, finite = _steps(
-            theta, opt_state, start, controller, objective, optimizer, x0s, biases
+            theta, opt_state, start, controller, objective, optimizer, x0s, biases, mesh
         )
         loss, n_failed, finite = np.asarray(loss, dtype=float), np.asarray(n_failed), np.asarray(finite)
         history.append(loss.tolist())

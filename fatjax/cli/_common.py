@@ -427,9 +427,10 @@ def start_jax(args, *, defaults: bool = True) -> None:
             have = len(jax.devices("cpu"))
             raise UsageError(f"--cpu-devices {k}: JAX already runs with {have} CPU device(s) in this process") from None
     elif defaults and not _cpu_devices_set_elsewhere() and not backend_started():
-        # A command whose work is one device's program (`tune`) gets one device: a second
-        # would sit idle.
-        use_cpu_cores(1 if getattr(args, "one_device", False) else cpu_cores())
+        # A command whose work is one device's program (`tune` with one start) gets one
+        # device: a second would sit idle. It says so with a `devices(args)` default.
+        devices = getattr(args, "devices", None)
+        use_cpu_cores((devices(args) if devices else None) or cpu_cores())
     if defaults:
         use_compilation_cache()
     if shares_processes(args):

@@ -64,7 +64,9 @@ from ._common import (
 )
 
 DEFAULT_T1 = 5.0
-DEFAULT_RESTARTS = 1
+# One restart in three reached >= 95 % held out on the README's command (12 of 36 tried):
+# all of 8 miss about one time in 25, all of 4 one time in 5 (README, "Gain tuning").
+DEFAULT_RESTARTS = 8
 # What of the paper's exponential gains to tune; the other setups have a constant K.
 PAPER_GAINS = {"unicycle": "a,b", "rolling-ball": "b,rate"}
 # FAT with an objective that measures the final error: also the initial estimates dhat(0),
@@ -86,8 +88,9 @@ def default_names(system: str, controller_name: str, controller, objective: str 
 def add_parser(subparsers):
     parser = subparsers.add_parser("tune", help="tune a controller's gains by gradient descent on a closed-loop cost")
     add_setup_arguments(parser, x0=False)
-    # Tuning runs one program on one device, so `start_jax` makes just one.
-    parser.set_defaults(t1=DEFAULT_T1, one_device=True)
+    # One start is one device's program, so `start_jax` makes one device for it; restarts
+    # are split over a device per core.
+    parser.set_defaults(t1=DEFAULT_T1, devices=lambda args: 1 if args.restarts == 1 else None)
     parser.add_argument(
         "--tune",
         metavar="NAMES",
