@@ -97,11 +97,11 @@ def _time_pair(forward: dict, gradient: dict, repeats: int) -> dict:
 
 def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
     setup = make(t1=DEFAULT_T1)
-    controller = tuning.smooth(setup.controller)
+    controller = fatjax.smooth(setup.controller)
     names = default_names(name, "fat", controller)
     start = tuning.tunable_values(controller, setup.system, names)
     theta = tuning.unconstrain(start, controller)
-    x0s = tuning.box_sampler(*default_box(setup.system), batch)(jax.random.PRNGKey(0))
+    x0s = fatjax.box_batches(*default_box(setup.system), batch)(jax.random.PRNGKey(0))
     cost = Cost(1.0, 0.01, 10.0)
 
     def objective(adjoint=None):
@@ -109,7 +109,7 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
         return Objective(setup.system, cost, DEFAULT_T1, options=options)
 
     def parameterise(theta):
-        return tuning.with_values(controller, tuning.constrain(theta, start, controller))
+        return fatjax.with_values(controller, tuning.constrain(theta, start, controller))
 
     args = (theta, x0s)
     forward = _compile(jax.jit(lambda theta, x0s: objective()(parameterise(theta), x0s)), args)

@@ -29,7 +29,7 @@ _NAMES = {
         "make_basis",
     ),
     "_compare": ("Summary", "compare", "summarize"),
-    "controller": ("AbstractController", "FATController", "Feedback"),
+    "controller": ("AbstractController", "FATController", "Feedback", "smooth", "with_robust", "with_values"),
     "devices": ("cpu_cores", "use_cpu_cores"),
     "disturbances": ("AbstractDisturbance", "BandLimitedNoise", "ConstantBias", "Sinusoid", "Sum"),
     "gains": ("AbstractGain", "ConstantGain", "ExponentialGain"),
@@ -45,6 +45,7 @@ _NAMES = {
         "RandomBias",
         "RandomSinusoid",
         "ScaleParameter",
+        "box_batches",
         "default_box",
     ),
     "_options": ("SolveOptions",),
@@ -107,7 +108,7 @@ if TYPE_CHECKING:  # what static tools see: the eager imports the table above st
         Polynomial,
         make_basis,
     )
-    from .controller import AbstractController, FATController, Feedback
+    from .controller import AbstractController, FATController, Feedback, smooth, with_robust, with_values
     from .devices import cpu_cores, use_cpu_cores
     from .disturbances import AbstractDisturbance, BandLimitedNoise, ConstantBias, Sinusoid, Sum
     from .gains import AbstractGain, ConstantGain, ExponentialGain
@@ -123,6 +124,7 @@ if TYPE_CHECKING:  # what static tools see: the eager imports the table above st
         RandomBias,
         RandomSinusoid,
         ScaleParameter,
+        box_batches,
         default_box,
     )
     from .solvers import Tsit5Unrolled

@@ -58,7 +58,7 @@ from ._montecarlo import MONTECARLO_OPTIONS
 from ._options import SolveOptions
 from ._simulate import Rollout, simulate
 from .controller import AbstractController
-from .disturbances import ConstantBias, Sum
+from .disturbances import with_bias
 from .samplers import Box, default_box
 from .systems import AbstractSystem
 
@@ -72,9 +72,7 @@ _TIGHTER = 100.0  # how much tighter the confirming solve's tolerances are
 
 def _rollout(system: AbstractSystem, controller: AbstractController, x0, bias, t1, n_points, options) -> Rollout:
     """The one place this module calls `simulate`."""
-    if bias is not None:
-        xi = ConstantBias(bias) if system.disturbance is None else Sum(system.disturbance, ConstantBias(bias))
-        system = eqx.tree_at(lambda s: s.disturbance, system, xi, is_leaf=lambda node: node is None)
+    system = system if bias is None else with_bias(system, bias)
     return simulate(system, controller, x0, t1, n_points=n_points, options=options)
 
 

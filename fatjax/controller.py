@@ -9,6 +9,7 @@ shape `(N + 1, m)`, and the augmented state is the pytree `(x, dhat)`.
 from __future__ import annotations
 
 import abc
+import dataclasses
 import operator
 from collections.abc import Mapping
 from typing import Any, ClassVar, NamedTuple
@@ -22,10 +23,19 @@ from ._checks import check_nonnegative, check_positive, check_vector, concrete
 from .basis import AbstractBasis, Polynomial
 from .constraints import SPD, NonNegative, Positive, Real, Tunable
 from .gains import AbstractGain, ConstantGain, gain_tunables
-from .robust import AbstractRobust, Sign
+from .robust import AbstractRobust, Sign, make_robust
 from .systems import AbstractSystem
 
-__all__ = ["AbstractController", "FATController", "Feedback"]
+__all__ = [
+    "AbstractController",
+    "FATController",
+    "Feedback",
+    "check_tunable_names",
+    "smooth",
+    "tunable_table",
+    "with_robust",
+    "with_values",
+]
 
 
 class Feedback(NamedTuple):
@@ -163,3 +173,69 @@ class FATController(AbstractController):
         xdot = system.projector(x, self.weight) @ ustar
         dhat_dot = self.gamma * psi[:, None] * x[None, :]
         return Feedback(u=u, ustar=ustar, xdot=xdot, zdot=dhat_dot)
+
+
+# Edits of a controller: new values in the same structure (no recompile), or another robust term.
+
+
+def tunable_table(controller) -> Mapping[str, Tunable]:
+    """`controller`'s table of tunable parameters (its class's `tunables`)."""
+    table = type(controller).tunables if isinstance(controller, AbstractController) else {}
+    if not table:
+        raise TypeError(
+            "controller must be a fatjax controller with tunable parameters (FATController, ProjectedFeedback, "
+            f"PolarUnicycle, SamsonChained), got {controller!r}"
+        )
+    return table
+
+
+def check_tunable_names(controller, names) -> tuple[str, ...]:
+    """`names` (a comma-separated string or a sequence) as a tuple, each a parameter of
+    `controller` (of its gain, only those of the gain class it has); `ValueError` otherwise."""
+    fields = tunable_table(controller)
+    if isinstance(names, str):
+        names = tuple(n.strip() for n in names.split(",") if n.strip())
+    names = tuple(names)
+    known = ", ".join(fields)
+    if not names:
+        raise ValueError(f"names must name at least one of {known}")
+    for name in names:
+        if name not in fields:
+            raise ValueError(f"cannot tune {name!r}: the parameters of {type(controller).__name__} are {known}")
+        gain = fields[name].gain
+        if gain is not None and not isinstance(controller.gain, gain):
+            raise ValueError(
+                f"{name!r} is a parameter of {gain.__name__}, but the "
+                f"controller's gain is {type(controller.gain).__name__}"
+            )
+    if len(set(names)) != len(names):
+        raise ValueError(f"names must not repeat, got {list(names)}")
+    return names
+
+
+def with_values(controller: AbstractController, values: Mapping[str, Any]) -> AbstractController:
+    """`controller` with the named tunable parameters replaced (by `eqx.tree_at`; no recompile)."""
+    names = check_tunable_names(controller, tuple(values))
+    fields = [tunable_table(controller)[name].get for name in names]
+    replace = [jnp.asarray(values[name]) for name in names]
+    return eqx.tree_at(lambda c: [get(c) for get in fields], controller, replace, is_leaf=lambda v: v is None)
+
+
+def with_robust(controller: FATController, robust: AbstractRobust | str) -> FATController:
+    """`controller` with the robust term replaced: by a `fatjax.AbstractRobust`, or by the
+    shape named (`"sign"`, `"saturation"`, `"tanh"`) with the current term's `width`."""
+    if not isinstance(controller, FATController):
+        raise TypeError(f"only a FATController has a robust term to reshape, got {type(controller).__name__}")
+    if isinstance(robust, str):
+        robust = make_robust(robust, controller.robust.width)
+    return dataclasses.replace(controller, robust=robust)
+
+
+def smooth(controller: AbstractController) -> AbstractController:
+    """`controller` with the FAT sign robust term (eq. 15) replaced by `tanh` of the same
+    width: a boundary-layer version whose gradient is informative (what tuning and the
+    smooth objectives differentiate). Other controllers, and FAT with `saturation` or
+    `tanh`, are returned as they are."""
+    if isinstance(controller, FATController) and controller.robust.smooth() is not controller.robust:
+        return with_robust(controller, controller.robust.smooth())
+    return controller

@@ -15,7 +15,7 @@ from jaxtyping import Array, Float
 
 from ._checks import check_finite, check_int, check_nonnegative
 
-__all__ = ["AbstractDisturbance", "BandLimitedNoise", "ConstantBias", "Sinusoid", "Sum"]
+__all__ = ["AbstractDisturbance", "BandLimitedNoise", "ConstantBias", "Sinusoid", "Sum", "add_disturbance", "with_bias"]
 
 
 def _as_float(value) -> Array:
@@ -116,3 +116,16 @@ class Sum(AbstractDisturbance):
 
     def __call__(self, t, x):
         return sum((jnp.broadcast_to(term(t, x), x.shape).astype(x.dtype) for term in self.terms), jnp.zeros_like(x))
+
+
+def add_disturbance(system, xi):
+    """`system` with the disturbance `xi` added to the one it already has (eq. 1): the one
+    meaning of a disturbance put on a plant, in studies (perturbations), tuning (`bias`)
+    and the worst-case search alike."""
+    new = xi if system.disturbance is None else Sum(system.disturbance, xi)
+    return eqx.tree_at(lambda s: s.disturbance, system, new, is_leaf=lambda node: node is None)
+
+
+def with_bias(system, bias):
+    """`system` with a constant disturbance `bias` added to its own (`add_disturbance`)."""
+    return add_disturbance(system, ConstantBias(bias))

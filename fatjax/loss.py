@@ -55,6 +55,7 @@ from ._checks import check_finite, check_int, check_nonnegative, check_positive,
 from ._options import SolveOptions
 from ._simulate import simulate
 from .controller import AbstractController, Feedback
+from .disturbances import with_bias
 from .systems import AbstractSystem
 
 __all__ = ["OBJECTIVES", "OBJECTIVE_OPTIONS", "Cost", "MemberCost", "Objective", "log_error"]
@@ -203,15 +204,6 @@ class _Costed(AbstractController):
         return Feedback(u=feedback.u, ustar=feedback.ustar, xdot=feedback.xdot, zdot=(feedback.zdot, rate))
 
 
-class _Bias(eqx.Module):
-    """A constant disturbance `xi(t, x) = value` (eq. 1), one per batch member."""
-
-    value: Float[Array, " m"]
-
-    def __call__(self, t, x):
-        return self.value
-
-
 class MemberCost(eqx.Module):
     """One member's cost and what it is made of. Batched members carry a leading axis.
 
@@ -288,10 +280,9 @@ class Objective(eqx.Module):
         self.n_points, self.options = n_points, options
 
     def member(self, controller: AbstractController, x0, bias=None) -> MemberCost:
-        """The cost of one rollout from `x0`, under a constant disturbance `bias` if given."""
-        system = self.system
-        if bias is not None:
-            system = eqx.tree_at(lambda s: s.disturbance, system, _Bias(bias), is_leaf=lambda v: v is None)
+        """The cost of one rollout from `x0`, with a constant disturbance `bias`, if given,
+        added to the plant's own (as a study's `RandomBias` adds it)."""
+        system = self.system if bias is None else with_bias(self.system, bias)
         rollout = simulate(
             system,
             _Costed(controller, self.cost),

@@ -8,6 +8,9 @@ use the key; the grid and user arrays use the index.
 A perturbation maps `(key, system) -> system`: a random disturbance `xi` (eq. 1) or a
 scaled plant parameter (the ball's radius). Both only ever see one member at a time, so
 under `vmap` they give a batch of plants.
+
+A *batch source* (`box_batches`) is what tuning draws from: `key -> x0s`, a whole batch
+from one key, a fresh one each step if asked.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._checks import check_finite, check_int, check_nonnegative, concrete
-from .disturbances import ConstantBias, Sinusoid, Sum
+from .disturbances import Sinusoid, add_disturbance, with_bias
 from .systems import AbstractSystem
 
 __all__ = [
@@ -35,6 +38,7 @@ __all__ = [
     "RandomBias",
     "RandomSinusoid",
     "ScaleParameter",
+    "box_batches",
     "default_box",
 ]
 
@@ -246,12 +250,6 @@ class AbstractPerturbation(eqx.Module):
         """Raise `ValueError` if this perturbation does not fit `system`."""
 
 
-def _add_disturbance(system: AbstractSystem, xi) -> AbstractSystem:
-    """`system` with `xi` added to whatever disturbance it already has."""
-    new = xi if system.disturbance is None else Sum(system.disturbance, xi)
-    return eqx.tree_at(lambda s: s.disturbance, system, new, is_leaf=lambda node: node is None)
-
-
 def _bound(name: str, value, system: AbstractSystem) -> None:
     check_nonnegative(name, value)
     if np.shape(value) not in ((), (system.state_dim,)):
@@ -277,7 +275,7 @@ class RandomBias(AbstractPerturbation):
         return {"bias": jax.random.uniform(key, bound.shape, dtype, -bound, bound)}
 
     def __call__(self, key, system):
-        return _add_disturbance(system, ConstantBias(self.parameters(key, system)["bias"]))
+        return with_bias(system, self.parameters(key, system)["bias"])
 
 
 class RandomSinusoid(AbstractPerturbation):
@@ -301,7 +299,7 @@ class RandomSinusoid(AbstractPerturbation):
         return {"phase": jax.random.uniform(key, (system.state_dim,), dtype, 0.0, 2 * jnp.pi)}
 
     def __call__(self, key, system):
-        return _add_disturbance(system, Sinusoid(self.amplitude, self.frequency, self.parameters(key, system)["phase"]))
+        return add_disturbance(system, Sinusoid(self.amplitude, self.frequency, self.parameters(key, system)["phase"]))
 
 
 class ScaleParameter(AbstractPerturbation):
@@ -332,3 +330,27 @@ class ScaleParameter(AbstractPerturbation):
     def __call__(self, key, system):
         factor = self.parameters(key, system)[f"scale_{self.name}"]
         return eqx.tree_at(lambda s: getattr(s, self.name), system, getattr(system, self.name) * factor)
+
+
+def box_batches(low, high, size: int, bias: float = 0.0):
+    """A batch source for `fatjax.tune.tune`: `key -> x0s`, `size` initial states drawn
+    uniformly from the box `[low, high]`; with `bias > 0`, `key -> (x0s, biases)`, each
+    member also getting a constant disturbance drawn uniformly from `[-bias, bias]^m`
+    (added to the plant's own, as `RandomBias` adds it in a study)."""
+    low, high = (np.asarray(v, dtype=float) for v in (low, high))
+    if low.ndim != 1 or low.shape != high.shape or not np.all(low <= high):
+        raise ValueError(
+            f"low and high must be 1-d, of one shape, with low <= high; got {low.tolist()} and {high.tolist()}"
+        )
+    check_int("size", size, minimum=1)
+    check_nonnegative("bias", bias)
+
+    def sample(key):
+        dtype = jnp.result_type(float)
+        state_key, bias_key = jax.random.split(key)
+        x0s = jax.random.uniform(state_key, (size,) + low.shape, dtype, low, high)
+        if bias == 0:
+            return x0s
+        return x0s, jax.random.uniform(bias_key, x0s.shape, dtype, -bias, bias)
+
+    return sample

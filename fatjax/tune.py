@@ -32,7 +32,7 @@ import json
 import os
 import sys
 import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 import equinox as eqx
@@ -46,43 +46,44 @@ from . import statistics
 from ._checks import as_key, check_int, check_nonnegative, check_positive
 from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
 from .constraints import Tunable
-from .controller import AbstractController, FATController
+from .controller import (
+    AbstractController,
+    FATController,
+    check_tunable_names,
+    smooth,
+    tunable_table,
+    with_values,
+)
 from .loss import Objective
-from .robust import AbstractRobust, make_robust
 from .systems import AbstractSystem
 
 __all__ = [
     "TUNABLE",
+    "AbstractCallback",
+    "Checkpoint",
+    "EarlyStopping",
+    "TuningRun",
     "Restart",
     "TuneResult",
-    "box_sampler",
     "constrain",
     "evaluate",
     "load_params",
     "read_params",
     "save_params",
-    "smooth",
     "tunable_values",
     "tunable",
     "tune",
     "unconstrain",
-    "with_robust",
-    "with_values",
 ]
 
 _FORMAT = "fatjax-params"
 
 
-# The controllers `tune` knows: each declares its parameters (and how they are
-# constrained) as its class's `tunables` table; a new one is a class and an entry here.
-_CONTROLLERS: tuple[type[AbstractController], ...] = (FATController, ProjectedFeedback, PolarUnicycle, SamsonChained)
-TUNABLE = {cls.__name__: tuple(cls.tunables) for cls in _CONTROLLERS}
-
-
-def _fields(controller) -> Mapping[str, Tunable]:
-    if not isinstance(controller, _CONTROLLERS):
-        raise TypeError(f"controller must be one of fatjax's {', '.join(TUNABLE)}, got {controller!r}")
-    return type(controller).tunables
+# fatjax's controllers and what each can tune (the CLI's help lists them). Any controller
+# whose class declares a `tunables` table can be tuned; nothing else needs registering.
+TUNABLE = {
+    cls.__name__: tuple(cls.tunables) for cls in (FATController, ProjectedFeedback, PolarUnicycle, SamsonChained)
+}
 
 
 def tunable(controller: AbstractController) -> tuple[str, ...]:
@@ -90,31 +91,9 @@ def tunable(controller: AbstractController) -> tuple[str, ...]:
     of the gain class it has: `k` for a `ConstantGain`, `a, b, rate` for an `ExponentialGain`)."""
     return tuple(
         name
-        for name, field in _fields(controller).items()
+        for name, field in tunable_table(controller).items()
         if field.gain is None or isinstance(controller.gain, field.gain)
     )
-
-
-def _check_names(controller, names) -> tuple[str, ...]:
-    fields = _fields(controller)
-    if isinstance(names, str):
-        names = tuple(n.strip() for n in names.split(",") if n.strip())
-    names = tuple(names)
-    known = ", ".join(fields)
-    if not names:
-        raise ValueError(f"names must name at least one of {known}")
-    for name in names:
-        if name not in fields:
-            raise ValueError(f"cannot tune {name!r}: the parameters of {type(controller).__name__} are {known}")
-        gain = fields[name].gain
-        if gain is not None and not isinstance(controller.gain, gain):
-            raise ValueError(
-                f"{name!r} is a parameter of {gain.__name__}, but the "
-                f"controller's gain is {type(controller.gain).__name__}"
-            )
-    if len(set(names)) != len(names):
-        raise ValueError(f"names must not repeat, got {list(names)}")
-    return names
 
 
 def _shape(field: Tunable, controller, system: AbstractSystem) -> tuple[int, ...]:
@@ -129,8 +108,8 @@ def tunable_values(controller: AbstractController, system: AbstractSystem, names
     """The current values of the named parameters: per-state ones broadcast to `(m,)`,
     scalar ones `()`, `W` `(m, m)`, `dhat0` `(N + 1, m)`, with `None` fields filled in
     (`W = I`, `dhat0 = 0`)."""
-    names = _check_names(controller, names)
-    fields, dtype = _fields(controller), jnp.result_type(float)
+    names = check_tunable_names(controller, names)
+    fields, dtype = tunable_table(controller), jnp.result_type(float)
     values = {}
     for name in names:
         field = fields[name]
@@ -147,7 +126,7 @@ def tunable_values(controller: AbstractController, system: AbstractSystem, names
 def unconstrain(values: Mapping[str, jax.Array], controller: AbstractController) -> dict[str, jax.Array]:
     """The unconstrained parameters that `constrain` maps back to `values` (parameters of
     `controller`, whose class says how each is constrained)."""
-    fields = _fields(controller)
+    fields = tunable_table(controller)
     return {name: fields[name].constraint.unconstrain(value) for name, value in values.items()}
 
 
@@ -156,58 +135,8 @@ def constrain(
 ) -> dict[str, jax.Array]:
     """Parameter values of `controller` from unconstrained `theta`; `start` (the values
     tuning began from) says where the structural zeros of `a`, `b`, `delta` are."""
-    fields = _fields(controller)
+    fields = tunable_table(controller)
     return {name: fields[name].constraint.constrain(value, start.get(name)) for name, value in theta.items()}
-
-
-def with_values(controller: AbstractController, values: Mapping[str, Any]) -> AbstractController:
-    """`controller` with the named parameters replaced (by `eqx.tree_at`; no recompile)."""
-    names = _check_names(controller, tuple(values))
-    fields = [_fields(controller)[name].get for name in names]
-    replace = [jnp.asarray(values[name]) for name in names]
-    return eqx.tree_at(lambda c: [get(c) for get in fields], controller, replace, is_leaf=lambda v: v is None)
-
-
-def with_robust(controller: FATController, robust: AbstractRobust | str) -> FATController:
-    """`controller` with the robust term replaced: by a `fatjax.AbstractRobust`, or by the
-    shape named (`"sign"`, `"saturation"`, `"tanh"`) with the current term's `width`."""
-    if not isinstance(controller, FATController):
-        raise TypeError(f"only a FATController has a robust term to reshape, got {type(controller).__name__}")
-    if isinstance(robust, str):
-        robust = make_robust(robust, controller.robust.width)
-    return dataclasses.replace(controller, robust=robust)
-
-
-def smooth(controller: AbstractController) -> AbstractController:
-    """`controller` with the FAT sign robust term (eq. 15) replaced by `tanh` of the same
-    width: a boundary-layer version whose gradient is informative. Other controllers,
-    and FAT with `saturation` or `tanh`, are returned as they are."""
-    if isinstance(controller, FATController) and controller.robust.smooth() is not controller.robust:
-        return with_robust(controller, controller.robust.smooth())
-    return controller
-
-
-def box_sampler(low, high, size: int, bias: float = 0.0) -> Callable:
-    """A batch source for `tune`: `key -> x0s`, `size` initial states drawn uniformly from
-    the box `[low, high]`; with `bias > 0`, `key -> (x0s, biases)`, where each member also
-    gets a constant disturbance drawn uniformly from `[-bias, bias]^m`."""
-    low, high = (np.asarray(v, dtype=float) for v in (low, high))
-    if low.ndim != 1 or low.shape != high.shape or not np.all(low <= high):
-        raise ValueError(
-            f"low and high must be 1-d, of one shape, with low <= high; got {low.tolist()} and {high.tolist()}"
-        )
-    check_int("size", size, minimum=1)
-    check_nonnegative("bias", bias)
-
-    def sample(key):
-        dtype = jnp.result_type(float)
-        state_key, bias_key = jax.random.split(key)
-        x0s = jax.random.uniform(state_key, (size,) + low.shape, dtype, low, high)
-        if bias == 0:
-            return x0s
-        return x0s, jax.random.uniform(bias_key, x0s.shape, dtype, -bias, bias)
-
-    return sample
 
 
 def _split_batch(batch):
@@ -225,39 +154,36 @@ def _batch_cost(objective, controller, x0s, biases):
 
 @functools.lru_cache(maxsize=64)
 def _optimizer(optimizer, learning_rate: float, clip: float | None) -> optax.GradientTransformation:
-    """The optimiser a run steps with. Cached: it is a static argument of the compiled
+    """The optimiser a run steps with: `optimizer` (default Adam) after clipping to global
+    norm `clip`, the whole skipping any step whose gradient is not finite (parameters and
+    state unchanged; a failed member's gradient is masked already, so this is the rare
+    step where even that was not enough). Cached: it is a static argument of the compiled
     step, so an equal request must give the same object or every `tune` call recompiles."""
     optimizer = optax.adam(learning_rate) if optimizer is None else optimizer
-    return optimizer if clip is None else optax.chain(optax.clip_by_global_norm(clip), optimizer)
+    if clip is not None:
+        optimizer = optax.chain(optax.clip_by_global_norm(clip), optimizer)
+    return optax.apply_if_finite(optimizer, max_consecutive_errors=_NEVER)
+
+
+# `apply_if_finite` applies an update after this many non-finite ones in a row: never.
+_NEVER = 2**31 - 1
 
 
 def _step(theta, opt_state, start, controller, objective, optimizer, x0s, biases):
-    """One optimiser step: `value_and_grad` of the batch loss, then the optax update.
-    A step whose loss or gradient is still not finite (a failed member's gradient is
-    already masked) leaves parameters and optimiser state unchanged."""
+    """One optimiser step: `value_and_grad` of the batch loss, then the optax update
+    (which skips a step whose gradient is not finite: `_optimizer`)."""
 
     def parameterise(theta):
         return with_values(controller, constrain(theta, start, controller))
 
     (value, members), grads = objective.value_and_grad(parameterise, theta, x0s, biases)
-    finite = jnp.isfinite(value) & jnp.all(jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
     # optax mixes int32 step counts with float scalars (Adam's bias correction), which
     # strict dtype promotion rejects; the user's promotion setting governs everything
     # else, only the optimiser's own arithmetic runs under standard promotion.
     with jax.numpy_dtype_promotion("standard"):
-        updates, new_state = optimizer.update(grads, opt_state, theta)
-        new_theta = optax.apply_updates(theta, updates)
-
-    def keep(new, old):
-        return jnp.where(finite, new, old)
-
-    return (
-        jax.tree.map(keep, new_theta, theta),
-        jax.tree.map(keep, new_state, opt_state),
-        value,
-        jnp.sum(members.failed),
-        finite,
-    )
+        updates, opt_state = optimizer.update(grads, opt_state, theta)
+        theta = optax.apply_updates(theta, updates)
+    return theta, opt_state, value, jnp.sum(members.failed), opt_state.last_finite
 
 
 @eqx.filter_jit
@@ -350,20 +276,125 @@ def _row(tree, r):
     return jax.tree.map(lambda leaf: leaf[r], tree)
 
 
-def _check_tune_arguments(objective, steps, learning_rate, clip, min_delta, patience, optimizer, restarts, spread):
+def _check_tune_arguments(objective, steps, learning_rate, clip, optimizer, restarts, spread, callbacks) -> None:
     if not isinstance(objective, Objective):
         raise TypeError(f"objective must be a fatjax.loss.Objective, got {objective!r}")
     check_int("steps", steps, minimum=1)
     check_positive("learning_rate", learning_rate)
     if clip is not None:
         check_positive("clip", clip)
-    check_nonnegative("min_delta", min_delta)
-    if patience is not None:
-        check_int("patience", patience, minimum=1)
     if optimizer is not None and not isinstance(optimizer, optax.GradientTransformation):
         raise TypeError(f"optimizer must be an optax.GradientTransformation, got {optimizer!r}")
     check_int("restarts", restarts, minimum=1)
     check_positive("spread", spread)
+    for callback in callbacks:
+        if not isinstance(callback, AbstractCallback):
+            raise TypeError(f"callbacks must be fatjax.tune callbacks (Checkpoint, EarlyStopping), got {callback!r}")
+
+
+@dataclasses.dataclass
+class TuningRun:
+    """Where a tuning run is: what its callbacks read after every step (and a resuming
+    checkpoint sets before the first). Arrays have the restarts as a leading axis."""
+
+    theta: Any  # the unconstrained parameters the next step starts from
+    best_theta: Any  # each restart's best so far
+    best_loss: np.ndarray  # (R,) each restart's best batch loss (inf before its first)
+    best_step: np.ndarray  # (R,)
+    history: list[list[float]]  # each step's batch loss, per restart
+    failed: list[list[int]]  # each step's failed members, per restart
+    start: dict  # the values tuning began from (their structural zeros stay)
+    controller: AbstractController  # the controller tuned (its structure, smooth shape)
+    names: tuple[str, ...]
+
+    @property
+    def step(self) -> int:
+        """Steps taken so far (those of a resumed run counted)."""
+        return len(self.history)
+
+    @property
+    def restarts(self) -> int:
+        return int(self.best_loss.size)
+
+    def values(self, r: int) -> dict[str, np.ndarray]:
+        """Restart `r`'s best parameter values, by name in the order tuned."""
+        values = constrain(_row(self.best_theta, r), self.start, self.controller)
+        return _host({name: values[name] for name in self.names})
+
+    def record(self, theta, loss: np.ndarray, failed: np.ndarray) -> np.ndarray:
+        """One step's losses (of `theta`, the parameters it started from); returns which
+        restarts it took to a new best."""
+        self.history.append(loss.tolist())
+        self.failed.append(failed.tolist())
+        better = loss < self.best_loss
+        if better.any():
+            self.best_theta = jax.tree.map(
+                lambda b, t: jnp.where(jnp.reshape(better, (-1,) + (1,) * (t.ndim - 1)), t, b), self.best_theta, theta
+            )
+            self.best_loss = np.where(better, loss, self.best_loss)
+            self.best_step = np.where(better, self.step - 1, self.best_step)
+        return better
+
+
+class AbstractCallback:
+    """Called by `tune` around its steps: `start(run)` before the first (it may set the
+    run's state: a resume), `after_step(run, better)` after each, with the restarts the
+    step took to a new best; `True` from `after_step` ends the run."""
+
+    def start(self, run: TuningRun) -> None:
+        pass
+
+    def after_step(self, run: TuningRun, better: np.ndarray) -> bool:
+        return False
+
+
+class EarlyStopping(AbstractCallback):
+    """Stop after `patience` steps in which no restart improved its best loss by a
+    relative `min_delta`."""
+
+    def __init__(self, patience: int, min_delta: float = 1e-4):
+        check_int("patience", patience, minimum=1)
+        check_nonnegative("min_delta", min_delta)
+        self.patience, self.min_delta = patience, min_delta
+
+    def start(self, run):
+        self._best, self._since = run.best_loss.copy(), 0
+
+    def after_step(self, run, better):
+        loss = np.asarray(run.history[-1])
+        with np.errstate(invalid="ignore"):  # inf - inf before a first finite loss: not an improvement
+            improved = loss < self._best - self.min_delta * np.abs(self._best)
+        self._best = np.minimum(self._best, loss)
+        self._since = 0 if improved.any() else self._since + 1
+        return self._since >= self.patience
+
+
+class Checkpoint(AbstractCallback):
+    """Keep every restart's best values and history in the JSON file `path`, rewritten
+    (atomically) whenever a best improves, so that an interrupted run keeps its best
+    values; its `params` are the best restart's, loadable with `load_params`. With
+    `resume=True` a run starts every restart from its values and history there (the
+    optimiser's own state, e.g. Adam's moments, starts afresh)."""
+
+    def __init__(self, path: str | os.PathLike, *, resume: bool = False):
+        if not isinstance(resume, bool):
+            raise TypeError(f"resume must be True or False, got {resume!r}")
+        self.path, self.resume = path, resume
+
+    def start(self, run):
+        if not (self.resume and os.path.exists(self.path)):
+            return
+        theta, history, failed = _resumed(self.path, run.names, run.restarts, run.start, run.controller)
+        past = np.asarray(history, dtype=float).reshape(len(history), run.restarts)
+        run.theta = run.best_theta = theta
+        run.history, run.failed = history, failed
+        run.best_loss = past.min(axis=0) if history else np.full(run.restarts, np.inf)
+        run.best_step = past.argmin(axis=0) if history else np.zeros(run.restarts, dtype=int)
+
+    def after_step(self, run, better):
+        if better.any():
+            _save_checkpoint(self.path, run)
+        return False
 
 
 def _resumed(checkpoint, names, restarts: int, start, controller):
@@ -396,6 +427,34 @@ def _resumed(checkpoint, names, restarts: int, start, controller):
     return theta, np.asarray(histories, dtype=float).T.tolist(), np.asarray(failed, dtype=int).T.tolist()
 
 
+def _save_checkpoint(path, run: TuningRun) -> None:
+    """Every restart's best values and history; `params` (what `load_params` reads) are
+    those of the restart with the lowest best loss."""
+    histories = np.asarray(run.history, dtype=float).reshape(run.step, run.restarts)
+    failures = np.asarray(run.failed, dtype=int).reshape(run.step, run.restarts)
+    entries = [
+        {
+            "params": {name: value.tolist() for name, value in run.values(r).items()},
+            "step": int(run.best_step[r]),
+            "loss": float(run.best_loss[r]),
+            "loss_history": histories[:, r].tolist(),
+            "failed_history": failures[:, r].tolist(),
+        }
+        for r in range(run.restarts)
+    ]
+    lead = int(np.argmin(run.best_loss))
+    save_params(
+        path,
+        entries[lead]["params"],
+        controller=type(run.controller).__name__,
+        step=entries[lead]["step"],
+        loss=entries[lead]["loss"],
+        loss_history=entries[lead]["loss_history"],
+        failed_history=entries[lead]["failed_history"],
+        restarts=entries,
+    )
+
+
 def tune(
     objective: Objective,
     controller: AbstractController,
@@ -410,18 +469,15 @@ def tune(
     restarts: int = 1,
     spread: float = 0.5,
     validation=None,
-    patience: int | None = None,
-    min_delta: float = 1e-4,
-    checkpoint: str | os.PathLike | None = None,
-    resume: bool = False,
+    callbacks=(),
     progress: bool = True,
 ) -> TuneResult:
     """Tune the parameters `names` (of `tunable(controller)`) of `controller` to lower `objective`.
 
     - `batch`: the initial states, shape `(B, m)`, or a pair `(x0s, biases)` (constant
-      disturbances, shape `(B, m)`), used at every step; or a function `key -> batch`
-      (e.g. `box_sampler`) called with `fold_in(batch_key, step)` for a fresh batch each
-      step (keep its shape fixed: a new shape recompiles).
+      disturbances, shape `(B, m)`, added to the plant's own), used at every step; or a
+      function `key -> batch` (e.g. `fatjax.box_batches`) called with `fold_in(batch_key,
+      step)` for a fresh batch each step (keep its shape fixed: a new shape recompiles).
     - `key`: a `jax.random.key` (default `key(0)`), split into the fresh batches' key and
       the restarts' perturbations.
     - `restarts`: optimisations run side by side, vmapped in one compiled program over one
@@ -431,24 +487,21 @@ def tune(
       restart with the lowest loss on `validation` (a batch as `batch` is, of other
       starts), or without one, on the first training batch.
     - `optimizer`: any `optax.GradientTransformation` (default `optax.adam(learning_rate)`),
-      after gradient clipping to global norm `clip` (None: no clipping).
-    - `patience`: stop after this many steps in which no restart improved its best loss
-      by a relative `min_delta` (None: run all `steps`).
-    - `checkpoint`: a JSON file rewritten (atomically) whenever a best loss improves, so
-      that an interrupted run keeps its best values (its `params` are the best restart's,
-      loadable with `load_params`); `resume=True` starts every restart from its values
-      and loss history there (the optimiser's own state, e.g. Adam's moments, restarts).
+      after gradient clipping to global norm `clip` (None: no clipping), skipping a step
+      whose gradient is not finite.
+    - `callbacks`: `EarlyStopping(patience, min_delta)`, `Checkpoint(path, resume=...)`, or
+      your own `AbstractCallback`s, called after every step (any may end the run).
     - `progress`: a progress bar on stderr, with each restart's best loss.
 
-    The sign robust term is tuned as `tanh` (see `smooth`). With a fixed batch
+    The sign robust term is tuned as `tanh` (see `fatjax.smooth`). With a fixed batch
     `final_loss` is the winner's best loss in `loss_history`; with fresh batches both
-    `initial_loss` and `final_loss` are measured on the first batch.
+    `initial_loss` and `final_loss` are measured on the first batch. Raises
+    `TypeError`/`ValueError` naming the argument, before anything compiles.
     """
-    _check_tune_arguments(objective, steps, learning_rate, clip, min_delta, patience, optimizer, restarts, spread)
-    names = _check_names(controller, names)
+    callbacks = tuple(callbacks)
+    _check_tune_arguments(objective, steps, learning_rate, clip, optimizer, restarts, spread, callbacks)
+    names = check_tunable_names(controller, names)
     optimizer = _optimizer(optimizer, float(learning_rate), None if clip is None else float(clip))
-    if resume and checkpoint is None:
-        raise ValueError("resume=True needs a checkpoint file")
     key = jax.random.key(0) if key is None else as_key(key)
     controller = smooth(controller)
     controller.check(objective.system)
@@ -459,87 +512,95 @@ def tune(
     def batch_at(step):
         return _split_batch(batch(jax.random.fold_in(batch_key, step)) if fresh else batch)
 
-    def controllers(theta):
-        """A stack of controllers (restarts as a leading axis) from stacked parameters."""
-        return eqx.filter_vmap(lambda t: with_values(controller, constrain(t, start, controller)))(theta)
-
     start = tunable_values(controller, objective.system, names)
-    theta, history, failed = _starts(unconstrain(start, controller), restart_key, restarts, spread), [], []
-    if resume and os.path.exists(checkpoint):
-        theta, history, failed = _resumed(checkpoint, names, restarts, start, controller)
-    first = len(history)
-    opt_state = jax.vmap(optimizer.init)(theta)
-    mesh = _mesh(restarts)
-    past = np.asarray(history, dtype=float).reshape(first, restarts)
-    best_loss = past.min(axis=0) if first else np.full(restarts, np.inf)
-    best_step = past.argmin(axis=0) if first else np.zeros(restarts, dtype=int)
-    best_theta, skipped = theta, np.zeros(restarts, dtype=int)
-    since_best, stopped = 0, False
-    bar = _progress(range(first, steps), progress)
-    for step in bar:
-        x0s, biases = batch_at(step)
-        new_theta, opt_state, loss, n_failed, finite = _steps(
-            theta, opt_state, start, controller, objective, optimizer, x0s, biases, mesh
-        )
-        loss, n_failed, finite = np.asarray(loss, dtype=float), np.asarray(n_failed), np.asarray(finite)
-        history.append(loss.tolist())
-        failed.append(n_failed.tolist())
-        skipped += ~finite
-        better = loss < best_loss
-        with np.errstate(invalid="ignore"):  # inf - inf before a first finite loss: not an improvement
-            improved = better & (loss < best_loss - min_delta * np.abs(best_loss))
-        if better.any():
-            best_theta = jax.tree.map(
-                lambda b, t: jnp.where(jnp.reshape(better, (-1,) + (1,) * (t.ndim - 1)), t, b), best_theta, theta
-            )
-            best_loss, best_step = np.where(better, loss, best_loss), np.where(better, step, best_step)
-            if checkpoint is not None:
-                _save_checkpoint(checkpoint, best_theta, best_loss, best_step, history, failed, start, controller)
-        since_best = 0 if improved.any() else since_best + 1
-        theta = new_theta
-        if hasattr(bar, "set_postfix"):
-            best = ", ".join(f"{value:.4g}" for value in best_loss)
-            bar.set_postfix(loss=f"{loss.min():.4g}", best=f"[{best}]", failed=int(n_failed.sum()))
-        if patience is not None and since_best >= patience:
-            stopped = True
-            break
-    if hasattr(bar, "close"):
-        bar.close()
-
-    stack = controllers(best_theta)
-    if validation is not None:
-        scores = np.asarray(_restart_costs(objective, stack, *validation), dtype=float)
-    elif fresh:
-        scores = np.asarray(_restart_costs(objective, stack, *batch_at(0)), dtype=float)
-    else:
-        scores = best_loss
+    theta = _starts(unconstrain(start, controller), restart_key, restarts, spread)
+    run = TuningRun(
+        theta=theta,
+        best_theta=theta,
+        best_loss=np.full(restarts, np.inf),
+        best_step=np.zeros(restarts, dtype=int),
+        history=[],
+        failed=[],
+        start=start,
+        controller=controller,
+        names=names,
+    )
+    for callback in callbacks:
+        callback.start(run)
+    resumed = run.step
+    stopped, skipped = _train(run, steps, optimizer, objective, batch_at, callbacks, progress)
+    first_batch = batch_at(0) if fresh else None
+    scores = _scores(run, objective, validation, first_batch)
     winner = int(np.argmin(np.where(np.isnan(scores), np.inf, scores)))
     if progress and restarts > 1:
         label = "validation" if validation is not None else "training"
         listed = ", ".join(f"{value:.4g}" for value in scores)
         print(f"tune: {label} loss per restart [{listed}]: restart {winner} wins", file=sys.stderr)
+    return _result(run, winner, scores, skipped, stopped, validation is not None, objective, first_batch, resumed)
 
-    all_values = [_host(_ordered(constrain(_row(best_theta, r), start, controller), names)) for r in range(restarts)]
-    histories = np.asarray(history, dtype=float).reshape(-1, restarts)
-    failures = np.asarray(failed, dtype=int).reshape(-1, restarts)
+
+def _train(run: TuningRun, steps: int, optimizer, objective, batch_at, callbacks, progress: bool):
+    """The optimiser's steps from `run.step` to `steps` (or until a callback stops them):
+    `(stopped early, skipped steps per restart)`."""
+    opt_state = jax.vmap(optimizer.init)(run.theta)
+    mesh = _mesh(run.restarts)
+    skipped, stopped = np.zeros(run.restarts, dtype=int), False
+    bar = _progress(range(run.step, steps), progress)
+    for step in bar:
+        x0s, biases = batch_at(step)
+        theta, opt_state, loss, failed, finite = _steps(
+            run.theta, opt_state, run.start, run.controller, objective, optimizer, x0s, biases, mesh
+        )
+        loss, failed = np.asarray(loss, dtype=float), np.asarray(failed)
+        skipped += ~np.asarray(finite)
+        better = run.record(run.theta, loss, failed)
+        # Every callback sees every step (none is skipped because another asked to stop).
+        stops = [callback.after_step(run, better) for callback in callbacks]
+        run.theta = theta
+        if hasattr(bar, "set_postfix"):
+            best = ", ".join(f"{value:.4g}" for value in run.best_loss)
+            bar.set_postfix(loss=f"{loss.min():.4g}", best=f"[{best}]", failed=int(failed.sum()))
+        if any(stops):
+            stopped = True
+            break
+    if hasattr(bar, "close"):
+        bar.close()
+    return stopped, skipped
+
+
+def _scores(run: TuningRun, objective, validation, first_batch) -> np.ndarray:
+    """What each restart's best values are judged by: the loss on the validation batch, or
+    without one on the first (fresh) training batch, or its best loss on the fixed batch."""
+    if validation is None and first_batch is None:
+        return run.best_loss
+    stack = eqx.filter_vmap(lambda t: with_values(run.controller, constrain(t, run.start, run.controller)))(
+        run.best_theta
+    )
+    return np.asarray(_restart_costs(objective, stack, *(first_batch if validation is None else validation)), float)
+
+
+def _result(run, winner, scores, skipped, stopped, validated, objective, first_batch, resumed) -> TuneResult:
+    """The run packed as a `TuneResult`."""
+    histories = np.asarray(run.history, dtype=float).reshape(run.step, run.restarts)
+    failures = np.asarray(run.failed, dtype=int).reshape(run.step, run.restarts)
     runs = tuple(
         Restart(
-            values=all_values[r],
-            best_loss=float(best_loss[r]),
-            best_step=int(best_step[r]),
+            values=run.values(r),
+            best_loss=float(run.best_loss[r]),
+            best_step=int(run.best_step[r]),
             loss_history=histories[:, r].tolist(),
             failed_history=failures[:, r].tolist(),
             skipped_steps=int(skipped[r]),
             score=float(scores[r]),
         )
-        for r in range(restarts)
+        for r in range(run.restarts)
     )
-    best = with_values(controller, all_values[winner])
-    if fresh:
-        x0s, biases = batch_at(0)
+    best = with_values(run.controller, runs[winner].values)
+    if first_batch is not None:
+        x0s, biases = first_batch
         initial_loss = (
-            float(_batch_cost(objective, with_values(controller, start), x0s, biases)[0])
-            if first
+            float(_batch_cost(objective, with_values(run.controller, run.start), x0s, biases)[0])
+            if resumed
             else runs[0].loss_history[0]
         )
         final_loss = float(_batch_cost(objective, best, x0s, biases)[0])
@@ -547,53 +608,18 @@ def tune(
         initial_loss, final_loss = runs[0].loss_history[0], runs[winner].best_loss
     return TuneResult(
         controller=best,
-        values=all_values[winner],
+        values=runs[winner].values,
         initial_loss=initial_loss,
         final_loss=final_loss,
         loss_history=runs[winner].loss_history,
         failed_history=runs[winner].failed_history,
         best_step=runs[winner].best_step,
-        steps=len(history),
+        steps=run.step,
         stopped_early=stopped,
         skipped_steps=runs[winner].skipped_steps,
         restarts=runs,
         winner=winner,
-        validated=validation is not None,
-    )
-
-
-def _ordered(values: Mapping[str, Any], names) -> dict[str, Any]:
-    """`values` in the caller's order of `names`, not sorted."""
-    return {name: values[name] for name in names}
-
-
-def _save_checkpoint(path, best_theta, best_loss, best_step, history, failed, start, controller) -> None:
-    """Every restart's best values and history; `params` (what `load_params` reads) are
-    those of the restart with the lowest best loss."""
-    histories = np.asarray(history, dtype=float).reshape(len(history), -1)
-    failures = np.asarray(failed, dtype=int).reshape(len(failed), -1)
-    entries = []
-    for r in range(best_loss.size):
-        values = _host(constrain(_row(best_theta, r), start, controller))
-        entries.append(
-            {
-                "params": {name: value.tolist() for name, value in values.items()},
-                "step": int(best_step[r]),
-                "loss": float(best_loss[r]),
-                "loss_history": histories[:, r].tolist(),
-                "failed_history": failures[:, r].tolist(),
-            }
-        )
-    lead = int(np.argmin(best_loss))
-    save_params(
-        path,
-        entries[lead]["params"],
-        controller=type(controller).__name__,
-        step=entries[lead]["step"],
-        loss=entries[lead]["loss"],
-        loss_history=entries[lead]["loss_history"],
-        failed_history=entries[lead]["failed_history"],
-        restarts=entries,
+        validated=validated,
     )
 
 
@@ -686,10 +712,10 @@ def load_params(path: str | os.PathLike, controller: AbstractController, system:
     if saved_for != type(controller).__name__:
         raise ValueError(f"{where!r} holds parameters of a {saved_for}, not of a {type(controller).__name__}")
     try:
-        _check_names(controller, tuple(values))
+        check_tunable_names(controller, tuple(values))
     except ValueError as error:
         raise ValueError(f"{where!r}: {error}") from None
-    fields = _fields(controller)
+    fields = tunable_table(controller)
     for name, value in values.items():
         field = fields[name]
         expected = _shape(field, controller, system)

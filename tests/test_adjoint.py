@@ -24,7 +24,7 @@ REFERENCE = fatjax.SolveOptions(adjoint=diffrax.RecursiveCheckpointAdjoint(check
 
 def _setup(name):
     setup = {"unicycle": fatjax.paper.unicycle, "rolling-ball": fatjax.paper.rolling_ball}[name](t1=3.0)
-    return setup.system, tuning.smooth(setup.controller)
+    return setup.system, fatjax.smooth(setup.controller)
 
 
 def _loss(system, controller, options, lockstep=False):
@@ -33,7 +33,7 @@ def _loss(system, controller, options, lockstep=False):
 
     def loss(params, x0):
         b, gamma = params
-        tuned = tuning.with_values(controller, {"b": b, "gamma": gamma})
+        tuned = fatjax.with_values(controller, {"b": b, "gamma": gamma})
         solve = fatjax.simulate_batch if lockstep else fatjax.simulate
         rollout = solve(system, tuned, x0, 3.0, n_points=31, options=options)
         weights = jnp.linspace(0.5, 1.5, rollout.xs.shape[-2])
@@ -105,11 +105,11 @@ def test_gradient_with_respect_to_the_initial_state():
 def _tuning(make, names):
     """`(system, theta, parameterise)` of `tune`'s parameters `names` of a paper setup."""
     setup = make(t1=3.0)
-    controller = tuning.smooth(setup.controller)
+    controller = fatjax.smooth(setup.controller)
     start = tuning.tunable_values(controller, setup.system, names)
 
     def parameterise(theta):
-        return tuning.with_values(controller, tuning.constrain(theta, start, controller))
+        return fatjax.with_values(controller, tuning.constrain(theta, start, controller))
 
     return setup.system, tuning.unconstrain(start, controller), parameterise
 
@@ -118,7 +118,7 @@ def test_objective_default_is_stored_steps_and_matches_diffrax():
     """The tuning objective's gradient (per member, masked, averaged) under its default
     adjoint equals diffrax's, members vmapped, at the CLI's batch cost."""
     system, theta, parameterise = _tuning(fatjax.paper.rolling_ball, "b,rate,gamma")
-    x0s = tuning.box_sampler(*fatjax.default_box(system), 6)(jax.random.PRNGKey(1))
+    x0s = fatjax.box_batches(*fatjax.default_box(system), 6)(jax.random.PRNGKey(1))
     default = Objective(system, Cost(1.0, 0.01, 10.0), 3.0)
     assert isinstance(default.options.adjoint, fatjax.StoredStepsAdjoint)
     reference = Objective(system, Cost(1.0, 0.01, 10.0), 3.0, options=REFERENCE)

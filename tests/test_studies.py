@@ -3,7 +3,9 @@ a Monte-Carlo batch for each (plant, controller) pair the zoo offers, and gradie
 tuning of the FAT controller on each of the zoo's plants (the baselines' own parameters are
 tuned in test_tune)."""
 
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -66,3 +68,38 @@ def test_tuning_lowers_the_cost_on_every_plant(plant):
     )
     result = tuning.tune(objective, setup.controller, "k,gamma", x0s, steps=4, learning_rate=0.05, progress=False)
     assert np.isfinite(result.final_loss) and result.final_loss < result.initial_loss
+
+
+def test_a_bias_means_the_same_closed_loop_in_tuning_studies_and_the_worst_case_search():
+    """A constant bias is *added* to the plant's own disturbance everywhere: the loss a
+    tuning run minimises, a study's `RandomBias` member and the worst-case search's rollout
+    under the same bias end in the same state (and not in that of the bias alone)."""
+    from fatjax._worst_case import _rollout
+
+    setup = fatjax.paper.unicycle(t1=2.0)
+    system = eqx.tree_at(
+        lambda s: s.disturbance, setup.system, fatjax.Sinusoid(0.3, 0.5), is_leaf=lambda node: node is None
+    )
+    options = fatjax.SolveOptions(rtol=1e-10, atol=1e-12, max_steps=20_000)
+    x0s = jnp.array([[1.0, -0.5, 0.3], [-2.0, 1.0, -1.0]])
+    study = fatjax.montecarlo(
+        system,
+        setup.controller,
+        fatjax.InitialStates(x0s),
+        key=jax.random.key(4),
+        t1=2.0,
+        perturbations=(fatjax.RandomBias(0.2),),
+        options=options,
+        lockstep=False,
+        progress=False,
+    )
+    biases = np.stack([study.perturbation[f"bias_{name}"] for name in system.state_names], axis=1)
+    assert np.all(np.abs(biases) > 0)
+    objective = Objective(system, Cost(), 2.0, options=options)
+    for x0, bias, final in zip(x0s, jnp.asarray(biases), study.final_state):
+        tuned = objective.member(setup.controller, x0, bias).final_state
+        searched = _rollout(system, setup.controller, x0, bias, 2.0, 2, options).final_state
+        np.testing.assert_allclose(tuned, final, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(searched, final, rtol=1e-7, atol=1e-9)
+        alone = Objective(setup.system, Cost(), 2.0, options=options).member(setup.controller, x0, bias).final_state
+        assert np.max(np.abs(np.asarray(alone) - final)) > 1e-3  # the plant's own disturbance matters

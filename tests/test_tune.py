@@ -58,7 +58,7 @@ def _differentiable(kind):
     start = tuning.tunable_values(controller, system, NAMES)
 
     def parameterise(theta):
-        return tuning.with_values(controller, tuning.constrain(theta, start, controller))
+        return fatjax.with_values(controller, tuning.constrain(theta, start, controller))
 
     def batch(theta, x0s):
         return jnp.mean(jax.vmap(lambda x0: objective.member(parameterise(theta), x0).total)(x0s))
@@ -138,7 +138,7 @@ def test_forward_mode_gives_the_reverse_gradient(smooth):
     start = tuning.tunable_values(controller, system, NAMES)
 
     def parameterise(theta):
-        return tuning.with_values(controller, tuning.constrain(theta, start, controller))
+        return fatjax.with_values(controller, tuning.constrain(theta, start, controller))
 
     (loss, _), gradient = eqx.filter_jit(lambda t, x: forward.value_and_grad(parameterise, t, x))(theta, X0S)
     (reference_loss, _), reference = smooth["value_and_grad"](theta, X0S)
@@ -218,7 +218,7 @@ def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
         CountingBasis(fatjax.Polynomial(1)), fatjax.paper.unicycle_gain(), robust=fatjax.Sign()
     )
     objective = Objective(system, Cost(1.0, 0.01, 10.0), 1.5, n_points=5, options=fatjax.SolveOptions(max_steps=500))
-    sampler = tuning.box_sampler([-2.0, -2.0, -1.0], [2.0, 2.0, 1.0], 4)
+    sampler = fatjax.box_batches([-2.0, -2.0, -1.0], [2.0, 2.0, 1.0], 4)
     optimizer = optax.adam(0.1)
     checkpoint = tmp_path / "best.json"
     # A fresh batch each step: the losses are of different batches, so both ends are
@@ -239,7 +239,7 @@ def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
         steps=8,
         optimizer=optimizer,
         clip=None,
-        checkpoint=checkpoint,
+        callbacks=[tuning.Checkpoint(checkpoint)],
         progress=False,
     )
     assert CountingBasis.traces[0] == traced
@@ -261,8 +261,7 @@ def test_tune_lowers_the_loss_checkpoints_resumes_and_compiles_once(tmp_path):
         steps=11,
         optimizer=optimizer,
         clip=None,
-        checkpoint=checkpoint,
-        resume=True,
+        callbacks=[tuning.Checkpoint(checkpoint, resume=True)],
         progress=False,
     )
     assert CountingBasis.traces[0] == traced
@@ -284,7 +283,7 @@ def _restart_setup():
     system = fatjax.Unicycle()
     controller = fatjax.FATController(CountingBasis(fatjax.Polynomial(1)), fatjax.paper.unicycle_gain())
     objective = Objective(system, Cost(1.0, 0.01, 10.0), 1.0, n_points=3, options=fatjax.SolveOptions(max_steps=500))
-    sampler = tuning.box_sampler([-2.0, -2.0, -1.0], [2.0, 2.0, 1.0], 4)
+    sampler = fatjax.box_batches([-2.0, -2.0, -1.0], [2.0, 2.0, 1.0], 4)
     return objective, controller, sampler(jax.random.key(0)), sampler(jax.random.key(1))
 
 
@@ -301,7 +300,7 @@ def test_restarts_run_side_by_side_in_one_program_and_the_validation_batch_picks
         restarts=3,
         validation=validation,
         **options,
-        checkpoint=tmp_path / "c.json",
+        callbacks=[tuning.Checkpoint(tmp_path / "c.json")],
     )
     # One more trace for the three restarts' step, not three; and the validation costs.
     assert CountingBasis.traces[0] - traced <= 2
@@ -312,7 +311,7 @@ def test_restarts_run_side_by_side_in_one_program_and_the_validation_batch_picks
     assert len(set(starts)) == 3  # the others start from perturbations
     # The winner is the restart with the lowest loss on the validation batch, computed here alone.
     scores = [
-        float(objective(tuning.with_values(several.controller, run.values), *tuning._split_batch(validation))[0])
+        float(objective(fatjax.with_values(several.controller, run.values), *tuning._split_batch(validation))[0])
         for run in several.restarts
     ]
     np.testing.assert_allclose([run.score for run in several.restarts], scores, rtol=1e-9)
@@ -332,8 +331,7 @@ def test_restarts_run_side_by_side_in_one_program_and_the_validation_batch_picks
             batch,
             restarts=2,
             **options,
-            checkpoint=tmp_path / "c.json",
-            resume=True,
+            callbacks=[tuning.Checkpoint(tmp_path / "c.json", resume=True)],
         )
     resumed = tuning.tune(
         objective,
@@ -343,11 +341,31 @@ def test_restarts_run_side_by_side_in_one_program_and_the_validation_batch_picks
         restarts=3,
         validation=validation,
         **(options | {"steps": 6}),
-        checkpoint=tmp_path / "c.json",
-        resume=True,
+        callbacks=[tuning.Checkpoint(tmp_path / "c.json", resume=True)],
     )
     for before, after in zip(several.restarts, resumed.restarts):
         assert after.loss_history[:4] == before.loss_history and len(after.loss_history) == 6
+
+
+def test_early_stopping_is_a_callback_and_callbacks_are_checked():
+    objective, controller, batch, _ = _restart_setup()
+    # A learning rate so small that no step improves the loss by a relative 10 %: stops
+    # after `patience` steps without one.
+    result = tuning.tune(
+        objective,
+        controller,
+        "a",
+        batch,
+        steps=20,
+        learning_rate=1e-6,
+        callbacks=[tuning.EarlyStopping(3, min_delta=0.1)],
+        progress=False,
+    )
+    assert result.stopped_early and result.steps == 3
+    with pytest.raises(TypeError, match="callbacks must be fatjax.tune callbacks"):
+        tuning.tune(objective, controller, "a", batch, steps=1, callbacks=[print], progress=False)
+    with pytest.raises(ValueError, match="patience"):
+        tuning.EarlyStopping(0)
 
 
 @pytest.mark.parametrize("options, name", [(dict(restarts=0), "restarts"), (dict(spread=0.0), "spread")])
@@ -403,7 +421,7 @@ def test_baseline_gradient_matches_central_differences_and_tune_lowers_the_loss(
     theta = tuning.unconstrain(start, controller)
 
     def parameterise(theta):
-        return tuning.with_values(controller, tuning.constrain(theta, start, controller))
+        return fatjax.with_values(controller, tuning.constrain(theta, start, controller))
 
     batch = jax.jit(lambda theta: objective(parameterise(theta), x0s)[0])
     (loss, members), gradient = eqx.filter_jit(objective.value_and_grad)(parameterise, theta, x0s)
@@ -438,7 +456,7 @@ def test_tunable_names_fit_the_controller():
     assert tuning.tunable(fatjax.ProjectedFeedback(2.0)) == ("k",)
     assert tuning.tunable(fatjax.SamsonChained()) == ("k1", "rate", "excitation", "frequency")
     assert set(tuning.TUNABLE) == {"FATController", "ProjectedFeedback", "PolarUnicycle", "SamsonChained"}
-    with pytest.raises(TypeError, match="controller must be one of fatjax's FATController"):
+    with pytest.raises(TypeError, match="controller must be a fatjax controller with tunable parameters"):
         tuning.tunable(object())
 
 
@@ -485,8 +503,8 @@ def test_baseline_params_save_load_and_the_cli(tmp_path, capsys):
     assert main(["simulate", "unicycle", "--t1", "0.5", "--params", str(out)]) == 2
     assert "holds parameters of a PolarUnicycle" in capsys.readouterr().err
     with pytest.raises(TypeError, match="only a FATController has a robust term"):
-        tuning.with_robust(polar, "sign")
-    assert tuning.smooth(polar) is polar
+        fatjax.with_robust(polar, "sign")
+    assert fatjax.smooth(polar) is polar
 
 
 def test_evaluate_counts_failures_as_not_converged():

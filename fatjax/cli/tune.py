@@ -49,9 +49,9 @@ import jax
 import numpy as np
 
 from .. import tune as tuning
-from ..controller import FATController
+from ..controller import FATController, with_robust, with_values
 from ..loss import OBJECTIVE_OPTIONS, OBJECTIVES, Cost, Objective
-from ..samplers import default_box
+from ..samplers import box_batches, default_box
 from ._common import (
     UsageError,
     add_setup_arguments,
@@ -214,12 +214,12 @@ def run(args):
     )
     objective = Objective(setup.system, cost, args.t1, options=OBJECTIVE_OPTIONS.replace(max_steps=args.max_steps))
     low, high = default_box(setup.system)
-    sampler = tuning.box_sampler(low, high, args.batch, args.bias)
+    sampler = box_batches(low, high, args.batch, args.bias)
     # The one place --seed becomes keys: training, validation and held-out starts from
     # keys of their own (never a start in two of them), and the restarts' perturbations.
     train_key, validation_key, heldout_key, restart_key = jax.random.split(jax.random.key(args.seed), 4)
-    validation = tuning.box_sampler(low, high, args.validation, args.bias)(validation_key)
-    heldout = tuning.box_sampler(low, high, args.heldout, args.bias)(heldout_key)
+    validation = box_batches(low, high, args.validation, args.bias)(validation_key)
+    heldout = box_batches(low, high, args.heldout, args.bias)(heldout_key)
     start = time.perf_counter()
     result = tuning.tune(
         objective,
@@ -233,9 +233,8 @@ def run(args):
         restarts=args.restarts,
         spread=args.spread,
         validation=validation if args.restarts > 1 else None,
-        patience=args.patience,
-        checkpoint=args.checkpoint,
-        resume=args.resume,
+        callbacks=[tuning.EarlyStopping(args.patience)]
+        + ([tuning.Checkpoint(args.checkpoint, resume=args.resume)] if args.checkpoint else []),
         progress=not (args.quiet or args.json),
     )
     tune_seconds = time.perf_counter() - start
@@ -250,14 +249,14 @@ def run(args):
             "best_step": run.best_step,
             "skipped_steps": run.skipped_steps,
             "validation": _summary(
-                tuning.evaluate(objective, tuning.with_values(result.controller, run.values), validation, tol=args.tol)
+                tuning.evaluate(objective, with_values(result.controller, run.values), validation, tol=args.tol)
             ),
         }
         for run in result.restarts
     ]
     if isinstance(result.controller, FATController):  # tuned as tanh: also with the exact sign term
         evaluations["tuned_sign"] = tuning.evaluate(
-            objective, tuning.with_robust(result.controller, "sign"), heldout, tol=args.tol
+            objective, with_robust(result.controller, "sign"), heldout, tol=args.tol
         )
     info = {
         "system": args.system,

@@ -1,0 +1,122 @@
+"""How a study runs, as objects: where (`Execution`), how its members are solved
+(`Lockstep`, `Independent`), and when it stops (`FixedSize`, `UntilInterval`).
+
+They are passed the way diffrax passes `SaveAt` and its adjoints: one object per concern,
+so that a study's signature names each concern once and a new choice is a new class, not
+a new keyword. `montecarlo`, `compare` and the command line take them.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import os
+from collections.abc import Sequence
+
+from . import statistics
+from ._checks import check_int
+from ._options import SolveOptions
+
+__all__ = [
+    "AbstractSolving",
+    "AbstractStoppingRule",
+    "Execution",
+    "FixedSize",
+    "Independent",
+    "Lockstep",
+    "UntilInterval",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class Execution:
+    """Where and how a study's chunks run; none of it changes a result.
+
+    - `chunk_size`: members per device per compiled step (rounded up to a multiple of 8;
+      in lockstep, the group solved together: part of the study's configuration then).
+    - `devices`: the devices a chunk is split over (default `jax.local_devices()`).
+    - `out`: a folder each finished chunk is written to, and a study found there resumed
+      (a different configuration there is refused; a damaged chunk computed again).
+    - `progress`: a progress bar on stderr.
+    """
+
+    chunk_size: int = 1024
+    devices: Sequence | None = None
+    out: str | os.PathLike | None = None
+    progress: bool = True
+
+    def __post_init__(self):
+        check_int("chunk_size", self.chunk_size, minimum=1)
+        if not isinstance(self.progress, bool):
+            raise TypeError(f"progress must be True or False, got {self.progress!r}")
+        if self.devices is not None and not list(self.devices):
+            raise ValueError("devices must name at least one device")
+
+
+@dataclasses.dataclass(frozen=True)
+class AbstractSolving(abc.ABC):
+    """How a study's members are solved. `retry`: `SolveOptions` that the members whose
+    solve failed are solved again with (e.g. `SolveOptions(diffrax.Kvaerno5(),
+    max_steps=200_000)`), or None."""
+
+    retry: SolveOptions | None = None
+    lockstep: bool = dataclasses.field(init=False, default=False)
+
+    def __post_init__(self):
+        if self.retry is not None and not isinstance(self.retry, SolveOptions):
+            raise TypeError(f"retry must be a fatjax.SolveOptions, got {self.retry!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Lockstep(AbstractSolving):
+    """Each device's share of a chunk solved as one ODE with one step size, every member's
+    own error controlled (`fatjax.simulate_batch`): the solver's bookkeeping is paid once
+    a step for the group (faster on a CPU). A member's numbers then depend, within the
+    tolerance, on its group-mates, so on `Execution.chunk_size`, but not on the device or
+    process count. A group whose solve fails is solved again member by member, so that
+    every failure is its own."""
+
+    lockstep: bool = dataclasses.field(init=False, default=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class Independent(AbstractSolving):
+    """Each member solved on its own (`vmap` of `fatjax.simulate`): bitwise independent of
+    the chunk size and the device count."""
+
+
+class AbstractStoppingRule(abc.ABC):
+    """When a study has enough members: asked at every look (each `chunk_size` members)
+    with the counts of its first `members` members, in order: how many converged, how
+    many were solved successfully. Member `i` depends on the key and `i` alone, so a study
+    stopped at `m` members is the fixed-size study of `m`."""
+
+    @abc.abstractmethod
+    def stop(self, converged: int, successful: int, members: int) -> bool:
+        """Whether the study may stop with these counts."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FixedSize(AbstractStoppingRule):
+    """Run all `n` members (the default)."""
+
+    def stop(self, converged, successful, members):
+        return False
+
+
+@dataclasses.dataclass(frozen=True)
+class UntilInterval(AbstractStoppingRule):
+    """A sequential study: stop once the 95 % Wilson interval of the converged fraction
+    (over the successful members) has half-width at most `half_width`; `n` is the cap."""
+
+    half_width: float
+
+    def __post_init__(self):
+        if not (isinstance(self.half_width, (int, float)) and 0 < self.half_width < 0.5):
+            raise ValueError(
+                f"half_width (the 95 % interval's half-width to stop at) must lie in (0, 0.5), got {self.half_width!r}"
+            )
+
+    def stop(self, converged, successful, members):
+        low, high = statistics.wilson_interval(converged, successful)
+        return (high - low) / 2 <= self.half_width
