@@ -204,12 +204,10 @@ def run_setup(name: str, quick: bool, smoke: bool) -> dict:
             n,
             key=jax.random.key(0),
             t1=t1,
-            chunk_size=min(n, 512),
             n_points=N_POINTS,
             options=MONTECARLO_OPTIONS.replace(rtol=RTOL, atol=ATOL),
-            devices=devices,
-            lockstep=lockstep,
-            progress=False,
+            solving=fatjax.Lockstep() if lockstep else fatjax.Independent(),
+            execution=fatjax.Execution(chunk_size=min(n, 512), devices=devices, progress=False),
         )
 
     device_sets = {f"{len(jax.local_devices())} devices": jax.local_devices()}

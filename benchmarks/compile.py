@@ -98,12 +98,16 @@ def montecarlo_compile(counter: CompileCounter, smoke: bool) -> dict:
     key = jax.random.key(0)
     system, controller, _, t1 = fatjax.paper.unicycle()
     with counter:
-        first = fatjax.montecarlo(system, controller, None, n, key=key, t1=t1, chunk_size=chunk, progress=False)
+        first = fatjax.montecarlo(
+            system, controller, None, n, key=key, t1=t1, execution=fatjax.Execution(chunk_size=chunk, progress=False)
+        )
     one = counter.summary()
     system, controller, _, t1 = _new_unicycle_values()
     key = jax.random.key(1)
     with counter:
-        second = fatjax.montecarlo(system, controller, None, n, key=key, t1=t1, chunk_size=chunk, progress=False)
+        second = fatjax.montecarlo(
+            system, controller, None, n, key=key, t1=t1, execution=fatjax.Execution(chunk_size=chunk, progress=False)
+        )
     two = counter.summary()
     return {
         "chunk": first.chunk_size,

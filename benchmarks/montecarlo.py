@@ -97,12 +97,10 @@ def run(quick: bool = False) -> dict:
             n,
             key=jax.random.key(0),
             t1=t1,
-            chunk_size=chunk,
             n_points=n_points,
             options=MONTECARLO_OPTIONS.replace(rtol=rtol, atol=atol),
-            devices=devices,
-            lockstep=lockstep,
-            progress=False,
+            solving=fatjax.Lockstep() if lockstep else fatjax.Independent(),
+            execution=fatjax.Execution(chunk_size=chunk, devices=devices, progress=False),
         )
 
     device_sets = {"1 device": jax.local_devices()[:1]}

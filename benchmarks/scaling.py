@@ -56,9 +56,7 @@ def _montecarlo(name: str, n: int, chunk: int, repeats: int, devices) -> dict:
             n=n,
             key=jax.random.key(0),
             t1=t1,
-            chunk_size=min(n, chunk),
-            progress=False,
-            devices=devices,
+            execution=fatjax.Execution(chunk_size=min(n, chunk), devices=devices, progress=False),
         )
 
     # Studies of more than 2048 members run once: every chunk after the first is steady
@@ -119,9 +117,8 @@ def lockstep_groups(quick: bool, smoke: bool) -> list[dict]:
             n=members,
             key=jax.random.key(0),
             t1=t1,
-            chunk_size=group,
-            lockstep=lockstep,
-            progress=False,
+            solving=fatjax.Lockstep() if lockstep else fatjax.Independent(),
+            execution=fatjax.Execution(chunk_size=group, progress=False),
         )
         study(min(n, 2 * group * len(devices)))  # compiles the chunk
         result = study(n)

@@ -2,7 +2,7 @@
 
     python benchmarks/sequential_coverage.py [--quick] [--smoke] [--out DIR]
 
-A sequential study (`fatjax.montecarlo(..., until_ci=H)`) adds members in looks of
+A sequential study (`fatjax.montecarlo(..., stop=fatjax.UntilInterval(H))`) adds members in looks of
 `chunk_size` until the converged fraction's Wilson interval has half-width <= H. Looking
 repeatedly can lower the final interval's coverage below its nominal 95 %. This script
 measures by how much, by simulating the same stopping rule on Bernoulli(p) members (the

@@ -49,6 +49,15 @@ _NAMES = {
         "default_box",
     ),
     "_options": ("SolveOptions",),
+    "_settings": (
+        "AbstractSolving",
+        "AbstractStoppingRule",
+        "Execution",
+        "FixedSize",
+        "Independent",
+        "Lockstep",
+        "UntilInterval",
+    ),
     "_results": ("RESULTS", "result_name"),
     "robust": ("ROBUST_NAMES", "AbstractRobust", "Saturation", "Sign", "Tanh", "make_robust"),
     "_simulate": ("Rollout", "closed_loop", "simulate", "simulate_batch"),
@@ -94,6 +103,15 @@ if TYPE_CHECKING:  # what static tools see: the eager imports the table above st
     from ._montecarlo import MonteCarloResult, montecarlo
     from ._options import SolveOptions
     from ._results import RESULTS, result_name
+    from ._settings import (
+        AbstractSolving,
+        AbstractStoppingRule,
+        Execution,
+        FixedSize,
+        Independent,
+        Lockstep,
+        UntilInterval,
+    )
     from ._simulate import Rollout, closed_loop, simulate, simulate_batch
     from ._worst_case import WorstCaseResult, worst_case
     from .analysis import Accessibility, accessibility, accessibility_rank, bracket_words, lie_bracket

@@ -15,6 +15,7 @@ counted in `failed`, and is kept out of every other statistic.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 from collections.abc import Mapping
@@ -28,6 +29,7 @@ from . import statistics
 from ._checks import check_finite
 from ._montecarlo import MonteCarloResult, montecarlo
 from ._options import SolveOptions
+from ._settings import AbstractSolving, Execution
 from .controller import AbstractController
 from .samplers import InitialStates
 from .systems import AbstractSystem
@@ -85,19 +87,20 @@ def compare(
     tol: float = 1e-2,
     n_points: int = 201,
     options: SolveOptions | None = None,
-    lockstep: bool = True,
-    chunk_size: int = 1024,
-    out: str | os.PathLike | None = None,
-    progress: bool = False,
+    solving: AbstractSolving | None = None,
+    execution: Execution | None = None,
 ) -> dict[str, Summary]:
     """Simulate each of `controllers` on `system` from every row of `x0s` over `[0, t1]`.
 
     Returns `{name: Summary}` in the order given: one `fatjax.montecarlo` study per
     controller over the rows of `x0s` (`options`, default `COMPARE_OPTIONS`; `n_points`,
-    `lockstep`, `chunk_size`, `progress` go to it), and with `out=DIR` controller
-    `name`'s study is kept in (and resumed from) `DIR/name`. Every controller is checked
-    against `system` before anything runs.
+    `solving` go to it), run as `execution` says (default: no progress bar), and with
+    `execution.out=DIR` controller `name`'s study is kept in (and resumed from)
+    `DIR/name`. Every controller is checked against `system` before anything runs.
     """
+    execution = Execution(progress=False) if execution is None else execution
+    if not isinstance(execution, Execution):
+        raise TypeError(f"execution must be a fatjax.Execution, got {execution!r}")
     if not isinstance(system, AbstractSystem):
         raise TypeError(f"system must be a fatjax system (e.g. fatjax.Unicycle()), got {system!r}")
     if not isinstance(controllers, Mapping) or not controllers:
@@ -122,11 +125,15 @@ def compare(
         tol=tol,
         n_points=n_points,
         options=COMPARE_OPTIONS if options is None else options,
-        lockstep=lockstep,
-        chunk_size=chunk_size,
-        progress=progress,
+        solving=solving,
     )
+    out = execution.out
     return {
-        name: summarize(study(controller, out=None if out is None else os.path.join(out, str(name))))
+        name: summarize(
+            study(
+                controller,
+                execution=dataclasses.replace(execution, out=None if out is None else os.path.join(out, str(name))),
+            )
+        )
         for name, controller in controllers.items()
     }

@@ -31,7 +31,7 @@ import time
 import warnings
 import zipfile
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 import equinox as eqx
 import jax
@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["Engine", "Records", "StudyFolderWarning", "fingerprint"]
+__all__ = ["Engine", "Fallback", "Records", "Study", "StudyFolderWarning", "fingerprint"]
 
 _AXIS = "batch"
 # Lanes per device come in multiples of this. With whole SIMD vectors, no member lands in
@@ -220,6 +220,26 @@ def _chunks(todo: np.ndarray, chunk: int, lanes: int):
         yield indices, valid
 
 
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """What the engine runs: a member function `members(problem, key, indices) -> {name:
+    per-member array}`, the problem it reads (a pytree: its arrays go to the devices, the
+    rest is static) and the study's root key."""
+
+    members: Callable
+    problem: Any
+    key: Any
+
+
+class Fallback(Protocol):
+    """A chunk that comes back `needed(arrays)` (e.g. a lockstep group whose solve failed)
+    is run again as `study`, compiled only when first needed."""
+
+    study: Study
+
+    def needed(self, arrays: dict) -> bool: ...
+
+
 # Chunk programs, traced and compiled, so that a second study of the same structure (a
 # benchmark repeat, a retry) does not trace or compile again. Keyed by everything that
 # shapes the program.
@@ -238,69 +258,60 @@ class _Program:
 
 class Engine:
     """Runs a study's member function over `n` members in chunks (see the module
-    docstring). `config` is the study's configuration as plain data: its hash names
-    the study in `out` and in every chunk file."""
+    docstring). `config` is the study's configuration as plain data: its hash names the
+    study in `execution.out` and in every chunk file. `per_device` members go to each
+    device in a chunk, in blocks of `lanes`."""
 
     def __init__(
-        self,
-        n: int,
-        *,
-        config: dict,
-        chunk_size: int,
-        devices=None,
-        out: str | os.PathLike | None = None,
-        progress: bool = True,
-        label: str = "study",
-        lanes: int = LANE_MULTIPLE,
+        self, n: int, *, config: dict, execution, per_device: int, label: str = "study", lanes: int = LANE_MULTIPLE
     ):
-        devices = list(jax.local_devices() if devices is None else devices)
-        if not devices:
-            raise ValueError("devices must name at least one device")
-        if jax.process_count() > 1 and out is None:
+        devices = list(jax.local_devices() if execution.devices is None else execution.devices)
+        if jax.process_count() > 1 and execution.out is None:
             raise ValueError("a multi-process (jax.distributed) study needs out=DIR on a folder every process shares")
-        self.n, self.devices, self.progress, self.label = n, devices, progress, label
-        # A study smaller than a chunk runs in one chunk of its own size, not padded to chunk_size.
+        self.n, self.devices, self.progress, self.label = n, devices, execution.progress, label
+        # A study smaller than a chunk runs in one chunk of its own size, not padded to a chunk.
         self.lanes = lanes
-        self.chunk = chunk_length(min(chunk_size, n), len(devices), lanes)
+        self.chunk = chunk_length(min(per_device * len(devices), n), len(devices), lanes)
         self.mesh = Mesh(np.asarray(devices), (_AXIS,))
         self.config = config
         self.config_hash = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+        out = execution.out
         self.store = None if out is None else Store(os.fspath(out), config, self.config_hash)
         self.compile_seconds = 0.0  # spent compiling this engine's programs (none when cached)
 
-    def records(self, members: Callable, problem, key) -> Records:
-        """Empty records of the shapes `members` produces (nan, -1 for integers)."""
+    def records(self, study: Study) -> Records:
+        """Empty records of the shapes `study`'s members produce (nan, -1 for integers)."""
         fill = lambda dtype: False if dtype.kind == "b" else -1 if dtype.kind in "iu" else np.nan
         return Records(
             members={
                 name: np.full((self.n, *shape), fill(dtype), dtype)
-                for name, (shape, dtype) in self._shapes(members, problem, key).items()
+                for name, (shape, dtype) in self._shapes(study).items()
             },
             done=np.zeros(self.n, dtype=bool),
         )
 
-    def _shapes(self, members, problem, key) -> dict[str, tuple[tuple, np.dtype]]:
-        """Per-member shape and dtype of each array `members` returns, read off the traced
+    def _shapes(self, study: Study) -> dict[str, tuple[tuple, np.dtype]]:
+        """Per-member shape and dtype of each array the members return, read off the traced
         chunk program (tracing a diffrax solve takes about a second: the study traces it
         once, for its shapes and, if any member is left to run, its compile)."""
-        shapes = self._program(members, problem, key, self.chunk).out_info
+        shapes = self._program(study, self.chunk).out_info
         return {name: (s.shape[1:], np.dtype(s.dtype)) for name, s in shapes.items()}
 
-    def load(self, stage: str, members: Callable, problem, key, records: Records) -> None:
-        """Put the chunks of `stage` found in `out` into `records`."""
+    def load(self, stage: str, study: Study, records: Records) -> None:
+        """Put the chunks of `stage` found in the study folder into `records`."""
         if self.store is None:
             return
-        for chunk in self.store.load(stage, self._shapes(members, problem, key), self.n):
+        for chunk in self.store.load(stage, self._shapes(study), self.n):
             # With several processes a process reads back its own chunks too.
             if not records.done[chunk["indices"]].all():
                 records.put(chunk)
 
-    def _program(self, members: Callable, problem, key, chunk: int) -> _Program:
-        """The chunk program of `members` on `problem`: traced here, compiled when first run."""
-        mesh = self.mesh
-        dynamic, static = eqx.partition(problem, eqx.is_array)
+    def _program(self, study: Study, chunk: int) -> _Program:
+        """The chunk program of `study`: traced here, compiled when first run."""
+        mesh, members = self.mesh, study.members
+        dynamic, static = eqx.partition(study.problem, eqx.is_array)
         leaves, treedef = jax.tree_util.tree_flatten(dynamic)
-        signature = (members, static, treedef, tuple((x.shape, x.dtype) for x in leaves), key.dtype, chunk, mesh)
+        signature = (members, static, treedef, tuple((x.shape, x.dtype) for x in leaves), study.key.dtype, chunk, mesh)
         if signature in _COMPILED:
             return _COMPILED[signature]
 
@@ -319,29 +330,32 @@ class Engine:
         replicated, batched = NamedSharding(mesh, PartitionSpec()), NamedSharding(mesh, PartitionSpec(_AXIS))
         start = time.perf_counter()
         index = jax.ShapeDtypeStruct((chunk,), jnp.result_type(int))
-        traced = jax.jit(run, in_shardings=(replicated, replicated, batched)).trace(dynamic, key, index)
+        traced = jax.jit(run, in_shardings=(replicated, replicated, batched)).trace(dynamic, study.key, index)
         _COMPILED[signature] = _Program(traced.out_info, traced, time.perf_counter() - start)
         return _COMPILED[signature]
 
-    def _compiled(self, members: Callable, problem, key, chunk: int):
-        """`run(dynamic, key, indices)`, running one chunk; the time spent tracing and
-        compiling it, if it was not yet, is added to `compile_seconds`."""
-        program = self._program(members, problem, key, chunk)
+    def _launcher(self, study: Study, chunk: int):
+        """`launch(indices) -> arrays` (asynchronous) running a chunk of `study`; the time
+        spent tracing and compiling its program, if it was not yet, goes to `compile_seconds`."""
+        program = self._program(study, chunk)
         if program.compiled is None:
             start = time.perf_counter()
             program.compiled, program.traced = program.traced.lower().compile(), None
             self.compile_seconds += program.trace_seconds + time.perf_counter() - start
-        return program.compiled
+        compiled = program.compiled
+        replicated = NamedSharding(self.mesh, PartitionSpec())
+        batched = NamedSharding(self.mesh, PartitionSpec(_AXIS))
+        dynamic, key = jax.device_put((eqx.filter(study.problem, eqx.is_array), study.key), replicated)
+        index_dtype = jnp.result_type(int)
+        return lambda indices: compiled(dynamic, key, jax.device_put(indices.astype(index_dtype), batched))
 
     def run(
         self,
         stage: str,
-        members: Callable,
-        problem,
-        key,
+        study: Study,
         records: Records,
         *,
-        fallback: tuple[Callable, object] | None = None,
+        fallback: Fallback | None = None,
         stop: Callable[[Records, int], bool] | None = None,
         looks: int | None = None,
         shrink: bool = False,
@@ -349,9 +363,7 @@ class Engine:
         """Run every member of `records` not yet done, chunk by chunk, saving each chunk as
         it finishes. Returns `(computed, stopped_at)`.
 
-        - `fallback=(needs, problem2)`: a finished chunk whose arrays satisfy `needs`
-          (e.g. a lockstep chunk that failed as a whole) is run again with `problem2`
-          (compiled only when first needed).
+        - `fallback`: a finished chunk it says is `needed` is run again as its `study`.
         - `stop(records, m)`: checked on the first `m` members at every `m` multiple of
           `looks` (and at `n`), in order; the first `m` it accepts ends the stage, and
           is returned as `stopped_at`. Members past it may have run; they are not used.
@@ -366,30 +378,19 @@ class Engine:
         if stop is not None and processes > 1:
             raise ValueError("a sequential study (a stopping rule) runs in one process")
         chunk = min(self.chunk, chunk_length(todo.size, len(self.devices), self.lanes)) if shrink else self.chunk
-        compiled = self._compiled(members, problem, key, chunk)
-        replicated = NamedSharding(self.mesh, PartitionSpec())
-        batched = NamedSharding(self.mesh, PartitionSpec(_AXIS))
-        dynamic, key = jax.device_put((eqx.filter(problem, eqx.is_array), key), replicated)
-        if processes > 1:
-            from jax.experimental import multihost_utils
-
-            # Every process has read `out` before any writes to it, so all split the same `todo`.
-            multihost_utils.sync_global_devices(f"fatjax-{self.label}-{stage}-start")
+        launch = self._launcher(study, chunk)
+        self._barrier(f"{stage}-start")  # every process has read the folder before any writes to it
         mine = [part for number, part in enumerate(_chunks(todo, chunk, self.lanes)) if number % processes == me]
-        index_dtype = jnp.result_type(int)
+        bar = _progress(total=int(sum(v.sum() for _, v in mine)), desc=f"{self.label} {stage}", enabled=self.progress)
+        again = None  # the fallback's launcher, made when first needed
         computed, checked = 0, 0
 
-        def launch(program, arrays, indices):
-            return program(arrays, key, jax.device_put(indices.astype(index_dtype), batched))
-
-        def finish(pending):
-            nonlocal computed
-            launched, indices, valid = pending
+        def finish(launched, indices, valid):
+            nonlocal again, computed
             arrays = {name: np.asarray(value)[valid] for name, value in launched.items()}
-            if fallback is not None and fallback[0](arrays):
-                program = self._compiled(members, fallback[1], key, chunk)
-                again = launch(program, jax.device_put(eqx.filter(fallback[1], eqx.is_array), replicated), indices)
-                arrays = {name: np.asarray(value)[valid] for name, value in again.items()}
+            if fallback is not None and fallback.needed(arrays):
+                again = again or self._launcher(fallback.study, chunk)
+                arrays = {name: np.asarray(value)[valid] for name, value in again(indices).items()}
             arrays["indices"] = indices[valid]
             records.put(arrays)
             if self.store is not None:
@@ -397,32 +398,35 @@ class Engine:
             computed += int(valid.sum())
             bar.update(int(valid.sum()))
 
-        bar = _progress(total=int(sum(v.sum() for _, v in mine)), desc=f"{self.label} {stage}", enabled=self.progress)
         try:
             pending = None
             for indices, valid in mine:
                 # Dispatch the next chunk before fetching the last, so the host's work
                 # (copies, file writes) overlaps the device's.
-                launched = launch(compiled, dynamic, indices)
+                launched = launch(indices)
                 if pending is not None:
-                    finish(pending)
-                    stopped = self._stopped(records, stop, looks, checked)
-                    checked = records.prefix()
+                    finish(*pending)
+                    stopped, checked = self._stopped(records, stop, looks, checked), records.prefix()
                     if stopped is not None:
                         break
                 pending = (launched, indices, valid)
             else:
                 if pending is not None:
-                    finish(pending)
+                    finish(*pending)
                     stopped = self._stopped(records, stop, looks, checked)
         finally:
             bar.close()
         if processes > 1:
+            self._barrier(f"{stage}-end")
+            self.load(stage, study, records)
+        return computed, stopped
+
+    def _barrier(self, name: str) -> None:
+        """All processes of a `jax.distributed` study meet here (nothing with one)."""
+        if jax.process_count() > 1:
             from jax.experimental import multihost_utils
 
-            multihost_utils.sync_global_devices(f"fatjax-{self.label}-{stage}-end")
-            self.load(stage, members, problem, key, records)
-        return computed, stopped
+            multihost_utils.sync_global_devices(f"fatjax-{self.label}-{name}")
 
     def _stopped(self, records: Records, stop, looks, checked: int) -> int | None:
         """The first look `m` in `(checked, prefix]` that `stop` accepts, or None."""

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 import time
 from typing import Any
 
@@ -29,9 +28,10 @@ import numpy as np
 
 from . import statistics
 from ._checks import as_key, check_int, check_positive
-from ._engine import LANE_MULTIPLE, Engine, chunk_length, fingerprint
+from ._engine import LANE_MULTIPLE, Engine, Study, chunk_length, fingerprint
 from ._options import SolveOptions
 from ._results import RESULTS, result_code, result_name
+from ._settings import AbstractSolving, AbstractStoppingRule, Execution, FixedSize, Lockstep, UntilInterval
 from ._simulate import simulate, simulate_batch
 from .controller import AbstractController
 from .samplers import AbstractPerturbation, AbstractSampler, Box
@@ -161,10 +161,15 @@ def _members(problem: _Problem, key, indices):
     return jax.vmap(_member, in_axes=(None, None, 0))(problem, key, indices)
 
 
-def _lockstep_failed(arrays: dict) -> bool:
+@dataclasses.dataclass(frozen=True)
+class _SolveAlone:
     """A lockstep chunk shares one solve: if it failed, its members are solved again one
-    by one, so that each failure is its own, as without lockstep."""
-    return bool(np.any(arrays["result"] != _SUCCESS))
+    by one (`study`), so that each failure is its own, as without lockstep."""
+
+    study: Study
+
+    def needed(self, arrays: dict) -> bool:
+        return bool(np.any(arrays["result"] != _SUCCESS))
 
 
 class MonteCarloResult(eqx.Module):
@@ -339,8 +344,9 @@ class MonteCarloResult(eqx.Module):
         return columns
 
 
-def _checked(system, controller, sampler, n, perturbations, options, retry, until_ci):
-    """The eager checks; returns `(sampler, n, perturbations, options)`."""
+def _checked(system, controller, sampler, n, perturbations, options, solving, stop, execution):
+    """The eager checks; returns `(sampler, n, perturbations, options, solving, stop, execution)`
+    with the defaults filled in."""
     if not isinstance(system, AbstractSystem):
         raise TypeError(f"system must be a fatjax system (e.g. fatjax.Unicycle()), got {system!r}")
     if not isinstance(controller, AbstractController):
@@ -362,12 +368,24 @@ def _checked(system, controller, sampler, n, perturbations, options, retry, unti
     check_int("n", n, minimum=1)
     if sampler.size is not None and n > sampler.size:
         raise ValueError(f"n = {n} exceeds the {sampler.size} members {type(sampler).__name__} has")
-    for name, value in (("options", options), ("retry", retry)):
-        if value is not None and not isinstance(value, SolveOptions):
-            raise TypeError(f"{name} must be a fatjax.SolveOptions, got {value!r}")
-    if until_ci is not None and not (isinstance(until_ci, (int, float)) and 0 < until_ci < 0.5):
-        raise ValueError(f"until_ci (the 95 % interval's half-width to stop at) must lie in (0, 0.5), got {until_ci!r}")
-    return sampler, n, perturbations, MONTECARLO_OPTIONS if options is None else options
+    if options is not None and not isinstance(options, SolveOptions):
+        raise TypeError(f"options must be a fatjax.SolveOptions, got {options!r}")
+    for name, value, kind, example in (
+        ("solving", solving, AbstractSolving, "fatjax.Lockstep() or fatjax.Independent()"),
+        ("stop", stop, AbstractStoppingRule, "fatjax.FixedSize() or fatjax.UntilInterval(0.01)"),
+        ("execution", execution, Execution, "fatjax.Execution(chunk_size=..., out=...)"),
+    ):
+        if value is not None and not isinstance(value, kind):
+            raise TypeError(f"{name} must be {example}, got {value!r}")
+    return (
+        sampler,
+        n,
+        perturbations,
+        MONTECARLO_OPTIONS if options is None else options,
+        Lockstep() if solving is None else solving,
+        FixedSize() if stop is None else stop,
+        Execution() if execution is None else execution,
+    )
 
 
 def montecarlo(
@@ -382,13 +400,9 @@ def montecarlo(
     n_points: int = 101,
     perturbations=(),
     options: SolveOptions | None = None,
-    retry: SolveOptions | None = None,
-    lockstep: bool = True,
-    until_ci: float | None = None,
-    chunk_size: int = 1024,
-    devices=None,
-    out: str | os.PathLike | None = None,
-    progress: bool = True,
+    solving: AbstractSolving | None = None,
+    stop: AbstractStoppingRule | None = None,
+    execution: Execution | None = None,
 ) -> MonteCarloResult:
     """Simulate the closed loop of `system` under `controller` for `n` members.
 
@@ -400,122 +414,135 @@ def montecarlo(
     - Trajectories are saved at `n_points` evenly spaced times over `[0, t1]` (the grid of
       the settling time, the peaks and the convergence curve) and reduced on device.
     - `options` (`fatjax.SolveOptions`; default `MONTECARLO_OPTIONS`, `simulate`'s with
-      20,000 steps). `retry=SolveOptions(...)` re-runs the failed members only (e.g.
-      `SolveOptions(diffrax.Kvaerno5(), max_steps=200_000)`).
-    - `lockstep=True` (the default) solves each group of `chunk_size` consecutive
-      members (rounded up to a multiple of 8; fewer for a smaller study) as one ODE with
-      one step size (`simulate_batch`); each device solves a group at a time. A member's
-      numbers then depend, within the tolerance, on its group-mates, so on `chunk_size`
-      (part of the study's configuration), but not on the device or process count.
-      `lockstep=False` solves every member on its own (`vmap`): bitwise independent of
-      `chunk_size` too, and about 1.3x the CPU time on the paper's unicycle.
-    - `until_ci=H`: a sequential study. Members are added until the 95 % Wilson
-      interval of the converged fraction has half-width at most `H` (looks after every
-      `chunk_size` members), `n` being the cap; the result holds the members used, and
-      equals the fixed-size study of that size.
-    - `chunk_size`: members per device per compiled step (rounded up to a multiple of
-      8); `devices` defaults to `jax.local_devices()`.
-    - `out=DIR` writes every finished chunk to `DIR` and resumes a study found there; a
-      different configuration in `DIR` raises `ValueError`; a damaged chunk file is
-      reported (`StudyFolderWarning`) and computed again.
-    - `progress=False` hides the progress bar (stderr).
+      20,000 steps).
+    - `solving`: `fatjax.Lockstep()` (the default: each device's share of a chunk solved as
+      one ODE, one step size; numbers within the tolerance of one-by-one solves, depending
+      on `execution.chunk_size` but not on devices or processes; about 1.3x the throughput
+      of one-by-one solves on the paper's unicycle) or `fatjax.Independent()` (each member
+      alone; bitwise independent of the chunk size). Either takes `retry=SolveOptions(...)`
+      to solve the failed members again (e.g. `SolveOptions(diffrax.Kvaerno5(),
+      max_steps=200_000)`).
+    - `stop`: `fatjax.FixedSize()` (the default: all `n`) or `fatjax.UntilInterval(H)`, a
+      sequential study adding members until the converged fraction's 95 % Wilson interval
+      has half-width at most `H` (looking after every chunk, `n` being the cap); the result
+      holds the members used, and equals the fixed-size study of that size.
+    - `execution`: `fatjax.Execution(chunk_size=1024, devices=None, out=None,
+      progress=True)`: members per device per compiled step, the devices, a study folder
+      that each chunk is written to and resumed from, the progress bar.
+
+    Raises `TypeError`/`ValueError` naming the argument, before anything compiles.
     """
-    sampler, n, perturbations, options = _checked(
-        system, controller, sampler, n, perturbations, options, retry, until_ci
+    sampler, n, perturbations, options, solving, stop, execution = _checked(
+        system, controller, sampler, n, perturbations, options, solving, stop, execution
     )
     check_positive("t1", t1)
     check_positive("tol", tol)
-    check_int("chunk_size", chunk_size, minimum=1)
     check_int("n_points", n_points, minimum=2)
-    if not isinstance(lockstep, bool):
-        raise TypeError(f"lockstep must be True or False, got {lockstep!r}")
     key = as_key(key)
-    # Whole SIMD vectors per group, whatever the device count (see fatjax._engine).
-    group = chunk_length(min(chunk_size, n), 1)
     start = time.perf_counter()
-    dtype = jnp.result_type(float)
-    t1 = float(t1)
-    ts = np.linspace(0.0, t1, n_points)
+    # Whole SIMD vectors per group, whatever the device count (see fatjax._engine).
+    group = chunk_length(min(execution.chunk_size, n), 1)
     problem = _Problem(
         system=system,
         controller=controller,
         sampler=sampler,
         perturbations=perturbations,
-        t1=jnp.asarray(t1, dtype),
-        ts=jnp.asarray(ts, dtype),
-        tol=jnp.asarray(tol, dtype),
+        t1=jnp.asarray(float(t1), jnp.result_type(float)),
+        ts=jnp.asarray(np.linspace(0.0, float(t1), n_points), jnp.result_type(float)),
+        tol=jnp.asarray(tol, jnp.result_type(float)),
         options=options,
-        lockstep=lockstep,
+        lockstep=solving.lockstep,
     )
-    retry_problem = None if retry is None else dataclasses.replace(problem, options=retry, lockstep=False)
-    config = {
-        "format": _FORMAT,
-        "n": n,
-        "t1": t1,
-        "tol": float(tol),
-        "n_points": n_points,
-        **options.describe(),
-        "lockstep": lockstep,
-        "lockstep_group": group if lockstep else None,
-        "dtype": str(np.dtype(dtype)),
-        "retry": None if retry is None else retry.describe(),
-        "state_names": list(system.state_names),
-        "problem": fingerprint((problem, retry_problem)),
-        "key": fingerprint(key),
-    }
+    retry = None if solving.retry is None else dataclasses.replace(problem, options=solving.retry, lockstep=False)
+    # As given, not as stored in the float type (the configuration hash must not move with it).
+    given = {"t1": float(t1), "tol": float(tol), "n_points": n_points}
+    config = _config(problem, retry, key, n, group, given)
     engine = Engine(
         n,
         config=config,
+        execution=execution,
         # A device's share of a chunk is one group (in lockstep, solved as one).
-        chunk_size=group * len(jax.local_devices() if devices is None else list(devices)),
-        devices=devices,
-        out=out,
-        progress=progress,
+        per_device=group,
         label="montecarlo",
-        lanes=group if lockstep else LANE_MULTIPLE,
+        lanes=group if solving.lockstep else LANE_MULTIPLE,
     )
-    records = engine.records(_members, problem, key)
-    engine.load("chunk", _members, problem, key, records)
+    members, retried, computed = _run(engine, problem, retry, key, stop, group, given["tol"])
+    return _packed(problem, key, members, retried, engine, config, computed, time.perf_counter() - start, stop)
 
-    def precise_enough(records, m):
+
+def _config(problem: _Problem, retry: _Problem | None, key, n: int, group: int, given: dict) -> dict:
+    """The study's configuration as plain data: its hash names the study folder."""
+    return {
+        "format": _FORMAT,
+        "n": n,
+        **given,
+        **problem.options.describe(),
+        "lockstep": problem.lockstep,
+        "lockstep_group": group if problem.lockstep else None,
+        "dtype": str(np.dtype(problem.t1.dtype)),
+        "retry": None if retry is None else retry.options.describe(),
+        "state_names": list(problem.system.state_names),
+        "problem": fingerprint((problem, retry)),
+        "key": fingerprint(key),
+    }
+
+
+def _run(engine: Engine, problem: _Problem, retry: _Problem | None, key, stop, group: int, tol: float):
+    """The study's members: `(records of the members used, which were retried, how many
+    were computed by this call)`."""
+    study = Study(_members, problem, key)
+    records = engine.records(study)
+    engine.load("chunk", study, records)
+    system = problem.system
+
+    def enough(records, m):
         done = records.members
         ok = done["result"][:m] == _SUCCESS
         final = statistics.final_error(done["final_state"][:m][ok], system.state_units)
-        low, high = statistics.wilson_interval(int(np.sum(np.max(final, axis=1) < tol)), int(ok.sum()))
-        return (high - low) / 2 <= until_ci
+        return stop.stop(int(np.sum(np.max(final, axis=1) < float(problem.tol))), int(ok.sum()), m)
 
-    fallback = (_lockstep_failed, dataclasses.replace(problem, lockstep=False)) if lockstep else None
-    stop = None if until_ci is None else precise_enough
-    computed, stopped = engine.run("chunk", _members, problem, key, records, fallback=fallback, stop=stop, looks=group)
-    used = n if stopped is None else stopped
+    fallback = (
+        _SolveAlone(Study(_members, dataclasses.replace(problem, lockstep=False), key)) if problem.lockstep else None
+    )
+    computed, stopped = engine.run(
+        "chunk", study, records, fallback=fallback, stop=None if isinstance(stop, FixedSize) else enough, looks=group
+    )
+    used = engine.n if stopped is None else stopped
     members = {name: value[:used] for name, value in records.members.items()}
     retried = np.zeros(used, dtype=bool)
-    if retry_problem is not None:
+    if retry is not None:
         retried = members["result"] != _SUCCESS
         # A fresh set of records for the retried members: their new values replace the old ones.
-        again = dataclasses.replace(records.copy(), done=np.ones(n, dtype=bool))
+        again = dataclasses.replace(records.copy(), done=np.ones(engine.n, dtype=bool))
         again.done[:used] = ~retried
-        engine.load("retry", _members, retry_problem, key, again)
-        count, _ = engine.run("retry", _members, retry_problem, key, again, shrink=True)
+        study = Study(_members, retry, key)
+        engine.load("retry", study, again)
+        count, _ = engine.run("retry", study, again, shrink=True)
         computed += count
         members = {name: value[:used] for name, value in again.members.items()}
+    return members, retried, computed
+
+
+def _packed(problem, key, members, retried, engine, config, computed, seconds, stop) -> MonteCarloResult:
+    """The members' records as a `MonteCarloResult`."""
     within_tol = members.pop("within_tol")
+    system = problem.system
     return MonteCarloResult(
         **members,
         retried=retried,
-        ts=ts,
+        ts=np.linspace(0.0, config["t1"], config["n_points"]),
         within_tol_count=np.sum(within_tol & (members["result"] == _SUCCESS)[:, None], axis=0),
         state_names=tuple(system.state_names),
         state_units=tuple(system.state_units),
-        tol=float(tol),
-        t1=t1,
+        tol=config["tol"],
+        t1=config["t1"],
         devices=len(engine.devices),
         chunk_size=engine.chunk,
-        seconds=time.perf_counter() - start,
+        seconds=seconds,
         compile_seconds=engine.compile_seconds,
         computed=int(computed),
         config=config,
         config_hash=engine.config_hash,
-        until_ci=until_ci,
-        perturbation=_perturbation_columns(problem, key, used),
+        until_ci=stop.half_width if isinstance(stop, UntilInterval) else None,
+        perturbation=_perturbation_columns(problem, key, members["result"].shape[0]),
     )

@@ -48,7 +48,14 @@ def paper_figures(out: str) -> list[str]:
 def region_of_attraction(out: str, shape=(41, 41)) -> str:
     setup = fatjax.paper.unicycle()
     grid = fatjax.Grid(np.array([0.0, 0.0, np.pi]), (-5.0, -5.0), (5.0, 5.0), shape=shape)
-    study = fatjax.montecarlo(setup.system, setup.controller, grid, key=jax.random.key(0), t1=setup.t1, progress=False)
+    study = fatjax.montecarlo(
+        setup.system,
+        setup.controller,
+        grid,
+        key=jax.random.key(0),
+        t1=setup.t1,
+        execution=fatjax.Execution(progress=False),
+    )
     figure, axis = plt.subplots(figsize=(6.4, 5.2), constrained_layout=True)
     fatjax.plot.region_of_attraction(study, shape=shape, ax=axis)
     axis.set_xlabel("x0 [m]")

@@ -13,7 +13,7 @@ import pytest
 
 import fatjax
 from fatjax import statistics
-from fatjax._engine import Engine, StudyFolderWarning
+from fatjax._engine import Engine, Study, StudyFolderWarning
 from fatjax._montecarlo import MEMBER_FIELDS
 
 from .test_montecarlo import T1, N, assert_same_study, study
@@ -176,10 +176,10 @@ def test_table_has_one_row_per_member_and_the_summary_fraction(reference):
     assert set(frame["result"]) == {"successful"}
 
 
-def test_bad_until_ci_is_refused(setup):
+def test_bad_stopping_rules_are_refused():
     for value in (0.0, 0.5, -1.0, "0.1"):
-        with pytest.raises(ValueError, match="until_ci"):
-            study(setup, until_ci=value)
+        with pytest.raises(ValueError, match="half_width"):
+            fatjax.UntilInterval(value)
 
 
 def test_key_draws_differ_from_index_zero(reference):
@@ -196,11 +196,12 @@ def test_a_study_traces_its_chunk_program_once():
         traces.append(indices.shape)
         return {"value": problem * indices.astype(problem.dtype)}
 
-    problem, key = jnp.asarray(2.0), jax.random.key(0)
-    engine = Engine(40, config={"test": "one trace"}, chunk_size=16, devices=jax.local_devices()[:1], progress=False)
-    records = engine.records(members, problem, key)
+    study = Study(members, jnp.asarray(2.0), jax.random.key(0))
+    execution = fatjax.Execution(devices=jax.local_devices()[:1], progress=False)
+    engine = Engine(40, config={"test": "one trace"}, execution=execution, per_device=16)
+    records = engine.records(study)
     assert records.members["value"].shape == (40,) and engine.compile_seconds == 0.0  # traced, not compiled
-    computed, stopped = engine.run("chunk", members, problem, key, records)
+    computed, stopped = engine.run("chunk", study, records)
     assert (computed, stopped) == (40, None) and engine.compile_seconds > 0.0
     assert traces == [(16,)]
     np.testing.assert_array_equal(records.members["value"], 2.0 * np.arange(40))

@@ -29,12 +29,22 @@ def setup():
     return fatjax.paper.unicycle(t1=T1)
 
 
-def study(setup, n=N, **options):
-    # One by one unless a test says otherwise: the mode whose numbers are bitwise
-    # independent of the chunk size too.
-    options = dict(key=jax.random.key(0), t1=T1, chunk_size=16, progress=False, lockstep=False) | options
+def study(setup, n=N, *, chunk_size=16, out=None, lockstep=False, retry=None, until_ci=None, **options):
+    """A study of `n` members of `setup`, the settings objects built from keywords: one by
+    one unless a test says otherwise (the mode whose numbers are bitwise independent of
+    the chunk size too)."""
+    options = dict(key=jax.random.key(0), t1=T1) | options
     sampler = options.pop("sampler", None)
-    return fatjax.montecarlo(setup.system, setup.controller, sampler, n, **options)
+    return fatjax.montecarlo(
+        setup.system,
+        setup.controller,
+        sampler,
+        n,
+        solving=(fatjax.Lockstep if lockstep else fatjax.Independent)(retry=retry),
+        stop=fatjax.FixedSize() if until_ci is None else fatjax.UntilInterval(until_ci),
+        execution=fatjax.Execution(chunk_size=chunk_size, out=out, progress=False),
+        **options,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -171,7 +181,8 @@ def slow_save(self, *args):
 store.save = slow_save
 setup = fatjax.paper.unicycle(t1={t1})
 result = fatjax.montecarlo(setup.system, setup.controller, None, {n}, key=jax.random.key(0), t1={t1},
-                           chunk_size=8, progress=False, lockstep=False, out=sys.argv[1])
+                           solving=fatjax.Independent(),
+                           execution=fatjax.Execution(chunk_size=8, progress=False, out=sys.argv[1]))
 """
 
 
@@ -207,7 +218,8 @@ jax.config.update("jax_enable_x64", True)
 import fatjax, numpy as np
 setup = fatjax.paper.unicycle(t1={t1})
 result = fatjax.montecarlo(setup.system, setup.controller, None, {n}, key=jax.random.key(0), t1={t1},
-                           chunk_size={chunk}, progress=False, lockstep={lockstep})
+                           solving=fatjax.Lockstep() if {lockstep} else fatjax.Independent(),
+                           execution=fatjax.Execution(chunk_size={chunk}, progress=False))
 np.savez(sys.argv[1], final_state=result.final_state, within_tol_count=result.within_tol_count,
          num_steps=result.num_steps, settling_time=result.settling_time)
 print(json.dumps({{"devices": result.devices, "summary": result.summary()["final_abs_quantiles"]}}))
@@ -286,16 +298,23 @@ def test_perturbed_rolling_ball_study_runs(tmp_path):
     t1 = 0.5
     setup = fatjax.paper.rolling_ball(t1=t1)
     perturbations = (fatjax.RandomBias(0.05), fatjax.ScaleParameter("radius", 0.1))
-    options = dict(key=jax.random.key(2), t1=t1, chunk_size=8, perturbations=perturbations, progress=False)
-    result = fatjax.montecarlo(setup.system, setup.controller, None, 8, **options)
+    options = dict(key=jax.random.key(2), t1=t1, perturbations=perturbations)
+    execution = fatjax.Execution(chunk_size=8, progress=False)
+    result = fatjax.montecarlo(setup.system, setup.controller, None, 8, **options, execution=execution)
     assert result.n_failed == 0 and set(result.final_abs_quantiles()) == set(setup.system.state_names)
     low, high = fatjax.default_box(setup.system)
     assert np.all(result.x0 >= low) and np.all(result.x0 <= high)
     # The plant draws are part of the configuration.
-    fatjax.montecarlo(setup.system, setup.controller, None, 8, **options, out=tmp_path)
+    execution = fatjax.Execution(chunk_size=8, progress=False, out=tmp_path)
+    fatjax.montecarlo(setup.system, setup.controller, None, 8, **options, execution=execution)
     with pytest.raises(ValueError, match="different configuration"):
         fatjax.montecarlo(
-            setup.system, setup.controller, None, 8, **options | {"perturbations": perturbations[:1]}, out=tmp_path
+            setup.system,
+            setup.controller,
+            None,
+            8,
+            **options | {"perturbations": perturbations[:1]},
+            execution=execution,
         )
 
 
@@ -311,6 +330,8 @@ def test_perturbed_rolling_ball_study_runs(tmp_path):
         (dict(chunk_size=0), ValueError, "chunk_size"),
         (dict(perturbations=(fatjax.ScaleParameter("radius"),)), ValueError, "radius"),
         (dict(retry="Kvaerno5"), TypeError, "retry"),
+        (dict(solving=True), TypeError, "solving"),
+        (dict(execution={"chunk_size": 8}), TypeError, "execution"),
     ],
 )
 def test_bad_arguments_are_refused_before_compiling(setup, options, error, match):
@@ -420,8 +441,10 @@ def test_table_lists_each_members_perturbation_parameters():
         fatjax.RandomBias(0.02),
     )
     key = jax.random.key(3)
-    options = dict(key=key, t1=t1, chunk_size=8, perturbations=perturbations, progress=False)
-    result = fatjax.montecarlo(setup.system, setup.controller, None, 12, **options)
+    options = dict(key=key, t1=t1, perturbations=perturbations)
+    result = fatjax.montecarlo(
+        setup.system, setup.controller, None, 12, **options, execution=fatjax.Execution(chunk_size=8, progress=False)
+    )
     table = result.table()
     names = setup.system.state_names
     extra = [

@@ -121,7 +121,12 @@ def study():
     setup = fatjax.paper.unicycle(t1=8.0)
     grid = fatjax.Grid(np.array([0.0, 0.0, np.pi]), (-2.0, -2.0), (2.0, 2.0), shape=(4, 4))
     return fatjax.montecarlo(
-        setup.system, setup.controller, grid, key=jax.random.key(0), t1=setup.t1, chunk_size=16, progress=False
+        setup.system,
+        setup.controller,
+        grid,
+        key=jax.random.key(0),
+        t1=setup.t1,
+        execution=fatjax.Execution(chunk_size=16, progress=False),
     )
 
 

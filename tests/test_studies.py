@@ -43,10 +43,9 @@ def test_montecarlo_runs_every_plant_and_controller(plant, name, lockstep):
         8,
         key=jax.random.key(0),
         t1=1.0,
-        chunk_size=8,
         n_points=11,
-        lockstep=lockstep,
-        progress=False,
+        solving=fatjax.Lockstep() if lockstep else fatjax.Independent(),
+        execution=fatjax.Execution(chunk_size=8, progress=False),
     )
     single = fatjax.simulate(setup.system, controller, result.x0[3], 1.0, n_points=11)
     assert result.n == 8 and result.n_failed == 0
@@ -90,8 +89,8 @@ def test_a_bias_means_the_same_closed_loop_in_tuning_studies_and_the_worst_case_
         t1=2.0,
         perturbations=(fatjax.RandomBias(0.2),),
         options=options,
-        lockstep=False,
-        progress=False,
+        solving=fatjax.Independent(),
+        execution=fatjax.Execution(progress=False),
     )
     biases = np.stack([study.perturbation[f"bias_{name}"] for name in system.state_names], axis=1)
     assert np.all(np.abs(biases) > 0)

@@ -84,11 +84,14 @@ def _applicable(setup, names):
 
 def run(args):
     from .._compare import QUANTILES, compare
+    from .._settings import Execution, Independent, Lockstep
 
     setup = setup_from_args(args)
     controllers = _applicable(setup, args.controllers)
     x0s = initial_states(setup.system, args.n, args.seed)
-    summaries = compare(setup.system, controllers, x0s, setup.t1, tol=args.tol, lockstep=args.lockstep, out=args.out)
+    solving = Lockstep() if args.lockstep else Independent()
+    execution = Execution(progress=False, out=args.out)
+    summaries = compare(setup.system, controllers, x0s, setup.t1, tol=args.tol, solving=solving, execution=execution)
     if args.json:
         print_json(
             {

@@ -235,7 +235,9 @@ def run(args):
 
     from .._montecarlo import MONTECARLO_OPTIONS, montecarlo
     from .._options import SolveOptions
+    from .._settings import Execution, FixedSize, Independent, Lockstep, UntilInterval
 
+    retry = SolveOptions(diffrax.Kvaerno5(), max_steps=10 * args.max_steps) if args.retry else None
     result = montecarlo(
         setup.system,
         setup.controller,
@@ -243,16 +245,13 @@ def run(args):
         args.n,
         key=jax.random.key(args.seed),
         t1=setup.t1,
-        chunk_size=args.chunk,
         tol=args.tol,
         n_points=args.n_points,
         perturbations=perturbations,
-        out=args.out,
         options=MONTECARLO_OPTIONS.replace(max_steps=args.max_steps),
-        retry=SolveOptions(diffrax.Kvaerno5(), max_steps=10 * args.max_steps) if args.retry else None,
-        lockstep=args.lockstep,
-        until_ci=args.until_ci,
-        progress=not args.json,
+        solving=(Lockstep if args.lockstep else Independent)(retry=retry),
+        stop=FixedSize() if args.until_ci is None else UntilInterval(args.until_ci),
+        execution=Execution(chunk_size=args.chunk, out=args.out, progress=not args.json),
     )
     info = {
         "system": args.system,
