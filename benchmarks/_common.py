@@ -12,7 +12,6 @@ import statistics
 import subprocess
 import sys
 import time
-import types
 
 import jax
 import numpy as np
@@ -160,21 +159,12 @@ def script_main(doc: str, run, print_table, filename: str, *, smoke: bool = True
 
 
 def draw_unicycle_x0s(n: int, seed: int = 0) -> np.ndarray:
-    """Members 0..n-1's initial states exactly as `fatjax.montecarlo(Unicycle(), ...,
-    key=jax.random.key(seed))` (and `fatjax montecarlo unicycle --seed S`) draws them with the
-    default sampler: montecarlo's own `_draw` (member `i` from `fold_in(key, i)`),
-    `Box.default`, in float64 (JAX's x64 must be on), so baselines run the same members."""
-    import importlib
-
+    """Members 0..n-1's initial states exactly as `fatjax montecarlo unicycle --seed S`
+    draws them (`fatjax.initial_states` of the default box), in float64 (JAX's x64 must be
+    on), so that baselines run the same members."""
     import fatjax
 
-    montecarlo_module = importlib.import_module("fatjax._montecarlo")
-    system = fatjax.Unicycle()
-    # _draw reads these three fields of montecarlo's _Problem.
-    problem = types.SimpleNamespace(sampler=fatjax.Box.default(system), system=system, perturbations=())
-    key = jax.random.key(seed)
-    draw = jax.jit(jax.vmap(lambda index: montecarlo_module._draw(problem, key, index)[0]))
-    return np.asarray(draw(jax.numpy.arange(n, dtype=jax.numpy.result_type(int))))
+    return np.asarray(fatjax.initial_states(fatjax.Box.default(fatjax.Unicycle()), jax.random.key(seed), n))
 
 
 def quantiles(values: np.ndarray, qs) -> dict[str, float]:

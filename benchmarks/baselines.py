@@ -47,7 +47,7 @@ import _common  # noqa: E402
 _common.use_cpu_cores()
 
 import fatjax  # noqa: E402
-from fatjax._montecarlo import MONTECARLO_OPTIONS  # noqa: E402
+from fatjax._options import MONTECARLO_OPTIONS  # noqa: E402
 
 T1, RTOL, ATOL, N_POINTS = 10.0, 1e-6, 1e-8, 101
 UNICYCLE_A, UNICYCLE_B = np.array([5.0, 5.0, 0.0]), np.array([0.0, 0.0, 1 / 50])

@@ -36,8 +36,10 @@ from jax.flatten_util import ravel_pytree  # noqa: E402
 
 import fatjax  # noqa: E402
 from fatjax import tune as tuning  # noqa: E402
-from fatjax.cli.tune import DEFAULT_T1, default_names  # noqa: E402
-from fatjax.loss import OBJECTIVE_OPTIONS, Cost, Objective  # noqa: E402
+from fatjax._defaults import TUNING_T1  # noqa: E402
+from fatjax._options import OBJECTIVE_OPTIONS  # noqa: E402
+from fatjax.cli.tune import default_names  # noqa: E402
+from fatjax.loss import Cost, Objective  # noqa: E402
 from fatjax.samplers import default_box  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -96,7 +98,7 @@ def _time_pair(forward: dict, gradient: dict, repeats: int) -> dict:
 
 
 def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
-    setup = make(t1=DEFAULT_T1)
+    setup = make(t1=TUNING_T1)
     controller = fatjax.smooth(setup.controller)
     names = default_names(name, "fat", controller)
     start = tuning.tunable_values(controller, setup.system, names)
@@ -106,7 +108,7 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
 
     def objective(adjoint=None):
         options = OBJECTIVE_OPTIONS if adjoint is None else OBJECTIVE_OPTIONS.replace(adjoint=adjoint)
-        return Objective(setup.system, cost, DEFAULT_T1, options=options)
+        return Objective(setup.system, cost, TUNING_T1, options=options)
 
     def parameterise(theta):
         return fatjax.with_values(controller, tuning.constrain(theta, start, controller))
@@ -127,7 +129,7 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
         "system": name,
         "tuned": names,
         "batch": batch,
-        "t1": DEFAULT_T1,
+        "t1": TUNING_T1,
         "loss": float(loss),
         "solver_steps_mean": float(np.mean(members.num_steps)),
         "solver_steps_max": int(np.max(members.num_steps)),

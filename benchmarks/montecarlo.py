@@ -75,7 +75,7 @@ def run(quick: bool = False) -> dict:
     from scipy.integrate import solve_ivp
 
     import fatjax
-    from fatjax._montecarlo import MONTECARLO_OPTIONS
+    from fatjax._options import MONTECARLO_OPTIONS
 
     _configure(None)
 

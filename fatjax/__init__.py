@@ -47,8 +47,9 @@ _NAMES = {
         "ScaleParameter",
         "box_batches",
         "default_box",
+        "initial_states",
     ),
-    "_options": ("SolveOptions",),
+    "_options": ("COMPARE_OPTIONS", "MONTECARLO_OPTIONS", "OBJECTIVE_OPTIONS", "SolveOptions"),
     "_settings": (
         "AbstractSolving",
         "AbstractStoppingRule",
@@ -101,7 +102,7 @@ if TYPE_CHECKING:  # what static tools see: the eager imports the table above st
     from . import loss, paper, statistics, tune, zoo
     from ._compare import Summary, compare, summarize
     from ._montecarlo import MonteCarloResult, montecarlo
-    from ._options import SolveOptions
+    from ._options import COMPARE_OPTIONS, MONTECARLO_OPTIONS, OBJECTIVE_OPTIONS, SolveOptions
     from ._results import RESULTS, result_name
     from ._settings import (
         AbstractSolving,
@@ -144,6 +145,7 @@ if TYPE_CHECKING:  # what static tools see: the eager imports the table above st
         ScaleParameter,
         box_batches,
         default_box,
+        initial_states,
     )
     from .solvers import Tsit5Unrolled
     from .systems import (

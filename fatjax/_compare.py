@@ -28,13 +28,13 @@ import numpy as np
 from . import statistics
 from ._checks import check_finite
 from ._montecarlo import MonteCarloResult, montecarlo
-from ._options import SolveOptions
+from ._options import COMPARE_OPTIONS, SolveOptions
 from ._settings import AbstractSolving, Execution
 from .controller import AbstractController
 from .samplers import InitialStates
 from .systems import AbstractSystem
 
-__all__ = ["COMPARE_OPTIONS", "QUANTILES", "Summary", "compare", "summarize"]
+__all__ = ["QUANTILES", "Summary", "compare", "summarize"]
 
 QUANTILES = (0.5, 0.9, 1.0)  # of the final error, over the members that did not fail
 
@@ -71,11 +71,6 @@ def summarize(result: MonteCarloResult) -> Summary:
         peak_input=median(result.peak_input, ok),
         steps=float(np.mean(result.num_steps)),
     )
-
-
-# A comparison saves more points than a study (settling time and peaks are read from
-# them) and allows a slow controller its steps: each controller gets simulate's budget.
-COMPARE_OPTIONS = SolveOptions()
 
 
 def compare(

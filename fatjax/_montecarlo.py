@@ -29,22 +29,18 @@ import numpy as np
 from . import statistics
 from ._checks import as_key, check_int, check_positive
 from ._engine import LANE_MULTIPLE, Engine, Study, chunk_length, fingerprint
-from ._options import SolveOptions
+from ._options import MONTECARLO_OPTIONS, SolveOptions
 from ._results import RESULTS, result_code, result_name
 from ._settings import AbstractSolving, AbstractStoppingRule, Execution, FixedSize, Lockstep, UntilInterval
 from ._simulate import simulate, simulate_batch
 from .controller import AbstractController
-from .samplers import AbstractPerturbation, AbstractSampler, Box
+from .samplers import AbstractPerturbation, AbstractSampler, Box, member_keys
 from .systems import AbstractSystem
 
-__all__ = ["MEMBER_FIELDS", "MONTECARLO_OPTIONS", "MonteCarloResult", "montecarlo"]
+__all__ = ["MEMBER_FIELDS", "MonteCarloResult", "montecarlo"]
 
 # What is kept of each member, in every chunk file and in `MonteCarloResult`.
 MEMBER_FIELDS = ("x0", "final_state", "result", "num_steps", "settling_time", "peak_input", "peak_dhat")
-# Under vmap a chunk runs as long as its slowest member: a lower step budget than
-# `simulate`'s keeps one stuck member from holding a chunk for long (it fails, is listed,
-# and `retry=` can run it again with more).
-MONTECARLO_OPTIONS = SolveOptions(max_steps=20_000)
 _FORMAT = 3  # chunk-file version, part of the configuration hash (3: typed results, per-member curves)
 _SUCCESS = int(result_code(RESULTS.successful))
 
@@ -65,7 +61,7 @@ class _Problem(eqx.Module):
 
 def _draw(problem: _Problem, key, index):
     """Member `index`'s initial state and (perturbed) plant, from its own key."""
-    x_key, plant_key = jax.random.split(jax.random.fold_in(key, index))
+    x_key, plant_key = member_keys(key, index)
     x0 = problem.sampler(x_key, index)
     system = problem.system
     for number, perturbation in enumerate(problem.perturbations):
@@ -75,7 +71,7 @@ def _draw(problem: _Problem, key, index):
 
 def _drawn_parameters(problem: _Problem, key, index) -> list[dict]:
     """What each perturbation of member `index` drew (`parameters`), by `_draw`'s keys."""
-    _, plant_key = jax.random.split(jax.random.fold_in(key, index))
+    _, plant_key = member_keys(key, index)
     system, drawn = problem.system, []
     for number, perturbation in enumerate(problem.perturbations):
         perturbation_key = jax.random.fold_in(plant_key, number)

@@ -15,11 +15,12 @@ import dataclasses
 import diffrax
 import equinox as eqx
 
+from . import _defaults
 from ._adjoint import StoredStepsAdjoint
 from ._checks import check_int, check_positive
 from .solvers import Tsit5Unrolled
 
-__all__ = ["SolveOptions"]
+__all__ = ["COMPARE_OPTIONS", "MONTECARLO_OPTIONS", "OBJECTIVE_OPTIONS", "SolveOptions"]
 
 
 class SolveOptions(eqx.Module):
@@ -53,7 +54,7 @@ class SolveOptions(eqx.Module):
         rtol: float | None = None,
         atol: float | None = None,
         dt0: float | None = None,
-        max_steps: int = 100_000,
+        max_steps: int = _defaults.MAX_STEPS,
     ):
         if solver is not None and not isinstance(solver, diffrax.AbstractSolver):
             raise TypeError(f"solver must be a diffrax solver (e.g. diffrax.Tsit5()), got {solver!r}")
@@ -70,7 +71,7 @@ class SolveOptions(eqx.Module):
         if stepsize_controller is not None and (rtol is not None or atol is not None):
             raise ValueError("give either stepsize_controller or rtol/atol (a PID controller's), not both")
         if stepsize_controller is None:
-            rtol, atol = 1e-6 if rtol is None else rtol, 1e-8 if atol is None else atol
+            rtol, atol = _defaults.RTOL if rtol is None else rtol, _defaults.ATOL if atol is None else atol
             check_positive("rtol", rtol)
             check_positive("atol", atol)
             stepsize_controller = diffrax.PIDController(rtol=float(rtol), atol=float(atol))
@@ -117,3 +118,16 @@ class SolveOptions(eqx.Module):
             "adjoint": type(self.adjoint).__name__,
             "max_steps": self.max_steps,
         }
+
+
+# The options each use starts from (every one a `replace` away from another choice).
+# A study's chunk runs as long as its slowest member: a lower step budget than `simulate`'s
+# keeps one stuck member from holding a chunk for long (it fails, is listed, and a retry
+# can run it again with more).
+MONTECARLO_OPTIONS = SolveOptions(max_steps=_defaults.STUDY_MAX_STEPS)
+# A comparison allows a slow controller its steps: simulate's budget.
+COMPARE_OPTIONS = SolveOptions()
+# A tuning batch's gradient waits for its slowest member, so a modest budget makes a stuck
+# member fail (and be penalised); the stored-steps adjoint is the cheaper reverse pass here
+# (benchmarks/gradients.py), its memory that budget's.
+OBJECTIVE_OPTIONS = SolveOptions(adjoint=StoredStepsAdjoint(), max_steps=_defaults.TUNING_MAX_STEPS)

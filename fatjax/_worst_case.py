@@ -54,8 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import as_key, check_finite, check_int, check_nonnegative, check_positive
-from ._montecarlo import MONTECARLO_OPTIONS
-from ._options import SolveOptions
+from ._options import MONTECARLO_OPTIONS, SolveOptions
 from ._simulate import Rollout, simulate
 from .controller import AbstractController
 from .disturbances import with_bias

@@ -15,6 +15,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from . import _defaults
 from ._checks import check_finite, check_int, check_positive
 
 __all__ = [
@@ -178,7 +179,7 @@ class GaussianBumps(AbstractBasis):
         return jnp.exp(-0.5 * z**2)
 
 
-BASIS_NAMES = ("polynomial", "legendre", "chebyshev", "fourier", "bumps")
+BASIS_NAMES = _defaults.BASIS_NAMES  # make_basis's names
 
 
 def make_basis(name: str, order: int, window=10.0) -> AbstractBasis:

@@ -50,27 +50,19 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._adjoint import StoredStepsAdjoint
 from ._checks import check_finite, check_int, check_nonnegative, check_positive, concrete
-from ._options import SolveOptions
+from ._options import OBJECTIVE_OPTIONS, SolveOptions
 from ._simulate import simulate
 from .controller import AbstractController, Feedback
 from .disturbances import with_bias
 from .systems import AbstractSystem
 
-__all__ = ["OBJECTIVES", "OBJECTIVE_OPTIONS", "Cost", "MemberCost", "Objective", "log_error"]
+__all__ = ["OBJECTIVES", "Cost", "MemberCost", "Objective", "log_error"]
 
 OBJECTIVES = ("running", "terminal", "converged")
 # What a failed member costs unless `failure_penalty` is given: more than any member that
 # finished (running), an error of 1 km (terminal), not converged (converged).
 _FAILURE_PENALTY = {"running": 1e4, "terminal": float(np.log(1e3)), "converged": 1.0}
-
-
-# A batch's gradient waits for its slowest member: a modest step budget makes a stuck
-# member fail (and be penalised) instead of stalling every step of the tuning. The
-# stored-steps adjoint is the cheaper reverse pass here (benchmarks/gradients.py); its
-# memory is that budget's.
-OBJECTIVE_OPTIONS = SolveOptions(adjoint=StoredStepsAdjoint(), max_steps=4096)
 
 
 def _as_float(value) -> Array:

@@ -13,17 +13,14 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from . import _defaults
 from ._checks import check_positive
 from .basis import AbstractBasis, Polynomial
 from .controller import AbstractController, FATController
 from .gains import ExponentialGain
 from .systems import AbstractSystem, RollingBall, Unicycle
 
-__all__ = ["Setup", "rolling_ball", "unicycle", "DEFAULT_ORDER", "DEFAULT_T1", "DEFAULT_RADIUS"]
-
-DEFAULT_ORDER = 2
-DEFAULT_T1 = 10.0
-DEFAULT_RADIUS = 1.0
+__all__ = ["Setup", "rolling_ball", "unicycle"]
 
 
 class Setup(NamedTuple):
@@ -51,9 +48,9 @@ def _controller(basis, order, gain, **options) -> FATController:
 
 def unicycle(
     *,
-    order: int = DEFAULT_ORDER,
+    order: int = _defaults.ORDER,
     basis: AbstractBasis | None = None,
-    t1: float = DEFAULT_T1,
+    t1: float = _defaults.T1,
     x0=(5.0, 5.0, jnp.pi),
     **options,
 ) -> Setup:
@@ -69,10 +66,10 @@ def unicycle(
 
 def rolling_ball(
     *,
-    order: int = DEFAULT_ORDER,
+    order: int = _defaults.ORDER,
     basis: AbstractBasis | None = None,
-    t1: float = DEFAULT_T1,
-    radius: float = DEFAULT_RADIUS,
+    t1: float = _defaults.T1,
+    radius: float = _defaults.RADIUS,
     x0=(1.0, 1.0, jnp.pi, jnp.pi, jnp.pi),
     **options,
 ) -> Setup:

@@ -19,11 +19,10 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from . import _defaults
 from ._checks import check_positive
 
 __all__ = ["ROBUST_NAMES", "AbstractRobust", "Saturation", "Sign", "Tanh", "make_robust"]
-
-DEFAULT_WIDTH = 0.05
 
 
 def _width(width) -> Array:
@@ -52,7 +51,7 @@ class Sign(AbstractRobust):
     width: Float[Array, "*m"]
     name: ClassVar[str] = "sign"
 
-    def __init__(self, width=DEFAULT_WIDTH):
+    def __init__(self, width=_defaults.WIDTH):
         self.width = _width(width)
 
     def __call__(self, x):
@@ -68,7 +67,7 @@ class Saturation(AbstractRobust):
     width: Float[Array, "*m"]
     name: ClassVar[str] = "saturation"
 
-    def __init__(self, width=DEFAULT_WIDTH):
+    def __init__(self, width=_defaults.WIDTH):
         self.width = _width(width)
 
     def __call__(self, x):
@@ -84,7 +83,7 @@ class Tanh(AbstractRobust):
     width: Float[Array, "*m"]
     name: ClassVar[str] = "tanh"
 
-    def __init__(self, width=DEFAULT_WIDTH):
+    def __init__(self, width=_defaults.WIDTH):
         self.width = _width(width)
 
     def __call__(self, x):
@@ -95,10 +94,10 @@ class Tanh(AbstractRobust):
 
 
 _BY_NAME = {cls.name: cls for cls in (Sign, Saturation, Tanh)}
-ROBUST_NAMES = tuple(_BY_NAME)
+ROBUST_NAMES = _defaults.ROBUST_NAMES  # the registry's names (tests/test_cli.py checks them)
 
 
-def make_robust(name: str, width=DEFAULT_WIDTH) -> AbstractRobust:
+def make_robust(name: str, width=_defaults.WIDTH) -> AbstractRobust:
     """The robust term called `name` (one of `ROBUST_NAMES`) with boundary layer `width`."""
     if name not in _BY_NAME:
         raise ValueError(f"robust must be one of {', '.join(ROBUST_NAMES)}; got {name!r}")

@@ -40,6 +40,8 @@ __all__ = [
     "ScaleParameter",
     "box_batches",
     "default_box",
+    "initial_states",
+    "member_keys",
 ]
 
 
@@ -330,6 +332,23 @@ class ScaleParameter(AbstractPerturbation):
     def __call__(self, key, system):
         factor = self.parameters(key, system)[f"scale_{self.name}"]
         return eqx.tree_at(lambda s: getattr(s, self.name), system, getattr(system, self.name) * factor)
+
+
+def member_keys(key, index):
+    """`(state key, plant key)` of study member `index`: both from `fold_in(key, index)`, so
+    that what a member draws depends on the study's key and its index alone."""
+    return jax.random.split(jax.random.fold_in(key, index))
+
+
+def initial_states(sampler: AbstractSampler, key, n: int):
+    """The initial states of members `0..n-1` exactly as `fatjax.montecarlo(system,
+    controller, sampler, key=key)` draws them (`member_keys`), shape `(n, m)`: to run the
+    same members elsewhere (a baseline, a benchmark)."""
+    if not isinstance(sampler, AbstractSampler):
+        raise TypeError(f"sampler must be a fatjax sampler (Box, Gaussian, Grid, InitialStates), got {sampler!r}")
+    check_int("n", n, minimum=1)
+    indices = jnp.arange(n, dtype=jnp.result_type(int))
+    return jax.jit(jax.vmap(lambda i: sampler(member_keys(key, i)[0], i)))(indices)
 
 
 def box_batches(low, high, size: int, bias: float = 0.0):

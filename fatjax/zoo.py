@@ -21,16 +21,17 @@ from typing import Any
 
 import jax.numpy as jnp
 
+from . import _defaults
 from ._checks import check_positive
 from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
 from .basis import AbstractBasis
 from .controller import AbstractController
-from .paper import DEFAULT_ORDER, DEFAULT_T1, Setup, _controller, rolling_ball, unicycle
+from .paper import Setup, _controller, rolling_ball, unicycle
 from .systems import AbstractSystem, BrockettIntegrator, ChainedForm, KinematicCar, UnicycleTrailer
 
 __all__ = ["CONTROLLER_NAMES", "SETUPS", "SYSTEM_NAMES", "brockett", "car", "chained", "controller", "trailer"]
 
-CONTROLLER_NAMES = ("fat", "plain", "polar", "samson")
+CONTROLLER_NAMES = _defaults.CONTROLLER_NAMES
 
 
 def _setup(
@@ -41,14 +42,14 @@ def _setup(
 
 
 def brockett(
-    *, order: int = DEFAULT_ORDER, basis=None, t1: float = DEFAULT_T1, x0=(1.0, 1.0, 1.0), gain=1.0, **options
+    *, order: int = _defaults.ORDER, basis=None, t1: float = _defaults.T1, x0=(1.0, 1.0, 1.0), gain=1.0, **options
 ) -> Setup:
     """Brockett's integrator (`fatjax.BrockettIntegrator`) from `x0 = (1, 1, 1)`."""
     return _setup(BrockettIntegrator(), x0, order=order, basis=basis, t1=t1, gain=gain, **options)
 
 
 def chained(
-    *, n: int = 4, order: int = DEFAULT_ORDER, basis=None, t1: float = DEFAULT_T1, x0=None, gain=1.0, **options
+    *, n: int = 4, order: int = _defaults.ORDER, basis=None, t1: float = _defaults.T1, x0=None, gain=1.0, **options
 ) -> Setup:
     """The `n`-state chained form (`fatjax.ChainedForm`), by default from a pure offset of
     the last state, `x0 = (0, ..., 0, 1)`: the direction only brackets of depth `n - 1` reach."""
@@ -60,9 +61,9 @@ def chained(
 def car(
     *,
     wheelbase=1.0,
-    order: int = DEFAULT_ORDER,
+    order: int = _defaults.ORDER,
     basis=None,
-    t1: float = DEFAULT_T1,
+    t1: float = _defaults.T1,
     x0=(2.0, 2.0, 0.0, 0.0),
     gain=1.0,
     **options,
@@ -75,9 +76,9 @@ def car(
 def trailer(
     *,
     length=1.0,
-    order: int = DEFAULT_ORDER,
+    order: int = _defaults.ORDER,
     basis=None,
-    t1: float = DEFAULT_T1,
+    t1: float = _defaults.T1,
     x0=(2.0, 2.0, 0.0, 0.0),
     gain=1.0,
     **options,
@@ -95,7 +96,7 @@ SETUPS: dict[str, Callable[..., Setup]] = {
     "car": car,
     "trailer": trailer,
 }
-SYSTEM_NAMES = tuple(sorted(SETUPS))
+SYSTEM_NAMES = _defaults.SYSTEM_NAMES  # the registry's names (tests/test_cli.py checks them)
 
 
 def controller(name: str, setup: Setup) -> AbstractController:

@@ -115,22 +115,43 @@ def test_lazy_package_names():
         fatjax.frobnicate  # noqa: B018
 
 
-def test_cli_names_mirror_the_library():
-    from fatjax import basis, paper, robust, zoo
+def test_the_shared_names_are_the_registries():
+    """The CLI and the library read one table of names (`fatjax._defaults`, which imports
+    nothing); each registry holds exactly its names."""
+    import inspect
+
+    from fatjax import _defaults, basis, paper, robust, zoo
+
+    assert tuple(sorted(zoo.SETUPS)) == _defaults.SYSTEM_NAMES
+    assert tuple(robust._BY_NAME) == _defaults.ROBUST_NAMES
+    for name in _defaults.BASIS_NAMES:
+        assert isinstance(basis.make_basis(name, 2), basis.AbstractBasis)
+    setup = zoo.SETUPS["unicycle"]()
+    assert {name for name in _defaults.CONTROLLER_NAMES if name != "samson"} == {
+        name for name in _defaults.CONTROLLER_NAMES if _applies_to_unicycle(zoo, name, setup)
+    }
+    defaults = inspect.signature(paper.rolling_ball).parameters
+    assert (defaults["order"].default, defaults["t1"].default, defaults["radius"].default) == (
+        _defaults.ORDER,
+        _defaults.T1,
+        _defaults.RADIUS,
+    )
+    for name in _defaults.SYSTEM_NAMES:
+        assert _common_setup(name) is zoo.SETUPS[name]
+
+
+def _applies_to_unicycle(zoo, name, setup) -> bool:
+    try:
+        zoo.controller(name, setup)
+    except ValueError:
+        return False
+    return True
+
+
+def _common_setup(name):
     from fatjax.cli import _common
 
-    assert _common.SYSTEM_NAMES == zoo.SYSTEM_NAMES  # the registry, zoo.SETUPS
-    assert _common.CONTROLLER_NAMES == zoo.CONTROLLER_NAMES
-    assert _common.BASIS_NAMES == basis.BASIS_NAMES
-    assert _common.ROBUST_NAMES == robust.ROBUST_NAMES
-    assert (_common.DEFAULT_ORDER, _common.DEFAULT_T1, _common.DEFAULT_RADIUS, _common.DEFAULT_WIDTH) == (
-        paper.DEFAULT_ORDER,
-        paper.DEFAULT_T1,
-        paper.DEFAULT_RADIUS,
-        robust.DEFAULT_WIDTH,
-    )
-    for name in _common.SYSTEM_NAMES:
-        assert _common.system_setup(name) is zoo.SETUPS[name]
+    return _common.system_setup(name)
 
 
 def test_use_cpu_cores_before_and_after_jax_starts():

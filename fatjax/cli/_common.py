@@ -3,7 +3,8 @@ among them, checked before any work), the plant/controller options every study t
 device and process options, starting JAX, and JSON output.
 
 Building the parser imports nothing heavy (no JAX, numpy or matplotlib): `fatjax --help`
-and bad options answer at once. The names below mirror the library's (tests check them)."""
+and bad options answer at once. The names and defaults are the library's own
+(`fatjax._defaults`, which imports nothing)."""
 
 from __future__ import annotations
 
@@ -14,16 +15,8 @@ import os
 import sys
 import tempfile
 
-# Mirrors of fatjax.paper / fatjax.zoo / fatjax.basis / fatjax.robust constants, so the
-# parser needs no JAX (tests/test_cli.py checks each against the library's).
-SYSTEM_NAMES = ("brockett", "car", "chained", "rolling-ball", "trailer", "unicycle")  # zoo.SETUPS
-ROBUST_NAMES = ("sign", "saturation", "tanh")
-DEFAULT_WIDTH = 0.05
-CONTROLLER_NAMES = ("fat", "plain", "polar", "samson")
-BASIS_NAMES = ("polynomial", "legendre", "chebyshev", "fourier", "bumps")
-DEFAULT_ORDER = 2
-DEFAULT_T1 = 10.0
-DEFAULT_RADIUS = 1.0
+from .. import _defaults
+from .._defaults import BASIS_NAMES, CONTROLLER_NAMES, ROBUST_NAMES, SYSTEM_NAMES
 
 
 class UsageError(Exception):
@@ -215,12 +208,12 @@ def add_setup_arguments(parser: argparse.ArgumentParser, *, x0: bool = True, con
             help="FAT or a baseline to compare with (default %(default)s)",
         )
     parser.add_argument(
-        "--order", type=nonnegative_int, default=DEFAULT_ORDER, help="basis order N (default %(default)s)"
+        "--order", type=nonnegative_int, default=_defaults.ORDER, help="basis order N (default %(default)s)"
     )
     parser.add_argument(
         "--basis", choices=BASIS_NAMES, default="polynomial", help="basis family (default %(default)s, the paper's t^i)"
     )
-    parser.add_argument("--t1", type=positive_float, default=DEFAULT_T1, help="final time in s (default %(default)s)")
+    parser.add_argument("--t1", type=positive_float, default=_defaults.T1, help="final time in s (default %(default)s)")
     if x0:
         parser.add_argument(
             "--x0", type=finite_float, nargs="+", metavar="V", help="initial state (default: the paper's)"
@@ -230,10 +223,10 @@ def add_setup_arguments(parser: argparse.ArgumentParser, *, x0: bool = True, con
     )
     parser.add_argument("--robust", choices=ROBUST_NAMES, default="sign", help="robust term's shape")
     parser.add_argument(
-        "--width", type=positive_float, default=DEFAULT_WIDTH, help="boundary-layer width for saturation/tanh"
+        "--width", type=positive_float, default=_defaults.WIDTH, help="boundary-layer width for saturation/tanh"
     )
     parser.add_argument(
-        "--radius", type=positive_float, help=f"ball radius R in m (rolling-ball only; default {DEFAULT_RADIUS})"
+        "--radius", type=positive_float, help=f"ball radius R in m (rolling-ball only; default {_defaults.RADIUS})"
     )
     parser.add_argument(
         "--params", metavar="FILE", help="controller parameters to use (JSON written by fatjax tune --out)"

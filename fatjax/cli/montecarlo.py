@@ -233,8 +233,8 @@ def run(args):
     import diffrax
     import jax
 
-    from .._montecarlo import MONTECARLO_OPTIONS, montecarlo
-    from .._options import SolveOptions
+    from .._montecarlo import montecarlo
+    from .._options import MONTECARLO_OPTIONS, SolveOptions
     from .._settings import Execution, FixedSize, Independent, Lockstep, UntilInterval
 
     retry = SolveOptions(diffrax.Kvaerno5(), max_steps=10 * args.max_steps) if args.retry else None

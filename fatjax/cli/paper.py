@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import os
 
-from ._common import DEFAULT_ORDER, DEFAULT_RADIUS, DEFAULT_T1, nonnegative_int, output_dir, positive_float, print_json
+from .. import _defaults
+from ._common import nonnegative_int, output_dir, positive_float, print_json
 
 TOLERANCE = 1e-2  # |x_j(t1)| below this counts as "converged"
 
@@ -15,11 +16,11 @@ def add_parser(subparsers):
         "--out", type=output_dir, default="fatjax-paper", help="folder for the figures (default %(default)s)"
     )
     parser.add_argument(
-        "--order", type=nonnegative_int, default=DEFAULT_ORDER, help="polynomial order N (default %(default)s)"
+        "--order", type=nonnegative_int, default=_defaults.ORDER, help="polynomial order N (default %(default)s)"
     )
-    parser.add_argument("--t1", type=positive_float, default=DEFAULT_T1, help="final time in s (default %(default)s)")
+    parser.add_argument("--t1", type=positive_float, default=_defaults.T1, help="final time in s (default %(default)s)")
     parser.add_argument(
-        "--radius", type=positive_float, default=DEFAULT_RADIUS, help="ball radius R (default %(default)s)"
+        "--radius", type=positive_float, default=_defaults.RADIUS, help="ball radius R (default %(default)s)"
     )
     parser.add_argument("--json", action="store_true", help="print the claims as one JSON object")
 

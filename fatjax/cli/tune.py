@@ -48,9 +48,11 @@ import time
 import jax
 import numpy as np
 
+from .. import _defaults
 from .. import tune as tuning
+from .._options import OBJECTIVE_OPTIONS
 from ..controller import FATController, with_robust, with_values
-from ..loss import OBJECTIVE_OPTIONS, OBJECTIVES, Cost, Objective
+from ..loss import OBJECTIVES, Cost, Objective
 from ..samplers import box_batches, default_box
 from ._common import (
     UsageError,
@@ -63,10 +65,6 @@ from ._common import (
     setup_from_args,
 )
 
-DEFAULT_T1 = 5.0
-# One restart in three reached >= 95 % held out on the README's command (12 of 36 tried):
-# all of 8 miss about one time in 25, all of 4 one time in 5 (README, "Gain tuning").
-DEFAULT_RESTARTS = 8
 # What of the paper's exponential gains to tune; the other setups have a constant K.
 PAPER_GAINS = {"unicycle": "a,b", "rolling-ball": "b,rate"}
 # FAT with an objective that measures the final error: also the initial estimates dhat(0),
@@ -90,7 +88,7 @@ def add_parser(subparsers):
     add_setup_arguments(parser, x0=False)
     # One start is one device's program, so `start_jax` makes one device for it; restarts
     # are split over a device per core.
-    parser.set_defaults(t1=DEFAULT_T1, devices=lambda args: 1 if args.restarts == 1 else None)
+    parser.set_defaults(t1=_defaults.TUNING_T1, devices=lambda args: 1 if args.restarts == 1 else None)
     parser.add_argument(
         "--tune",
         metavar="NAMES",
@@ -118,7 +116,7 @@ def add_parser(subparsers):
     parser.add_argument(
         "--restarts",
         type=positive_int,
-        default=DEFAULT_RESTARTS,
+        default=_defaults.TUNING_RESTARTS,
         help="optimisations side by side, from the starting values and perturbations of them; "
         "the winner is chosen on a validation batch (default %(default)s)",
     )

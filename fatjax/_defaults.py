@@ -1,0 +1,33 @@
+"""Every name and default the library and the command line share, in one module that
+imports nothing: the CLI builds its parser from it without JAX (`fatjax --help` answers at
+once), and the library's registries and signatures read the same values, so that the two
+cannot drift. Where a default was chosen by measurement, the README's defaults table says
+how."""
+
+# Names: what each registry holds (tests/test_cli.py checks every registry against its names).
+SYSTEM_NAMES = ("brockett", "car", "chained", "rolling-ball", "trailer", "unicycle")  # fatjax.zoo.SETUPS
+CONTROLLER_NAMES = ("fat", "plain", "polar", "samson")  # fatjax.zoo.controller
+BASIS_NAMES = ("polynomial", "legendre", "chebyshev", "fourier", "bumps")  # fatjax.make_basis
+ROBUST_NAMES = ("sign", "saturation", "tanh")  # fatjax.make_robust
+
+# The setups: what the paper leaves open.
+ORDER = 2  # the basis order N: the smallest at which both paper setups come close to the origin
+T1 = 10.0  # s: by then every state of the paper's setups has stopped moving
+RADIUS = 1.0  # m: the rolling ball's, not given in the paper
+WIDTH = 0.05  # the smooth robust terms' boundary layer
+
+# Solving: tolerances, and the step budgets of a single rollout and of the batched uses, where
+# a batch waits for its slowest member (a stuck one fails instead of holding the batch).
+RTOL, ATOL = 1e-6, 1e-8
+MAX_STEPS = 100_000  # fatjax.simulate
+STUDY_MAX_STEPS = 20_000  # fatjax.montecarlo, fatjax.worst_case
+TUNING_MAX_STEPS = 4096  # fatjax.loss.Objective (its memory, with the stored-steps adjoint)
+
+# Studies: members a device solves together (in lockstep, one group).
+CHUNK_SIZE = 1024
+
+# Tuning: the horizon (past it the e^t gains make the loop stiff) and the restarts (one
+# restart in three reached >= 95 % held out on the README's tuning command, 12 of 36 tried:
+# all of 8 miss about one time in 25, all of 4 one time in 5).
+TUNING_T1 = 5.0
+TUNING_RESTARTS = 8
