@@ -175,7 +175,7 @@ def quantiles(values: np.ndarray, qs) -> dict[str, float]:
 
 
 def unicycle_statistics(final_state, successful, num_steps, tol: float = 1e-2, converged=None) -> dict:
-    """What `MonteCarloResult.summary()` (`fatjax montecarlo --json`) says about unicycle
+    """What `fatjax.statistics.summary(result)` (`fatjax montecarlo --json`) says about unicycle
     members solved elsewhere: counts, the converged fraction (`max_j |error_j(x(t1))| < tol`,
     the heading wrapped into [-pi, pi) as `AbstractSystem.error` does; `converged` if the
     solver computed it), quantiles of `|error_j(x(t1))|` and of the steps over successful members."""

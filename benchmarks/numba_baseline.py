@@ -300,7 +300,7 @@ def cache_state() -> dict:
 
 
 def statistics(out: dict, tol: float = TOL) -> dict:
-    """What `MonteCarloResult.summary()` says about these members (see `_common.unicycle_statistics`)."""
+    """What `fatjax.statistics.summary(result)` says about these members (see `_common.unicycle_statistics`)."""
     return _shared().unicycle_statistics(out["final_state"], out["successful"], out["num_steps"], tol, out["converged"])
 
 

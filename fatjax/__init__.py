@@ -78,7 +78,7 @@ _NAMES = {
     ),
     "_worst_case": ("WorstCaseResult", "worst_case"),
 }
-_MODULES = ("loss", "paper", "statistics", "tune", "zoo")  # public as modules: fatjax.paper.unicycle(), ...
+_MODULES = ("export", "loss", "paper", "statistics", "tune", "zoo")  # public as modules: fatjax.paper.unicycle(), ...
 _WHERE = {name: module for module, names in _NAMES.items() for name in names}
 __all__ = sorted([*_WHERE, *_MODULES])
 
@@ -99,7 +99,7 @@ def __dir__():
 
 
 if TYPE_CHECKING:  # what static tools see: the eager imports the table above stands for
-    from . import loss, paper, statistics, tune, zoo
+    from . import export, loss, paper, statistics, tune, zoo
     from ._compare import Summary, compare, summarize
     from ._montecarlo import MonteCarloResult, montecarlo
     from ._options import COMPARE_OPTIONS, MONTECARLO_OPTIONS, OBJECTIVE_OPTIONS, SolveOptions

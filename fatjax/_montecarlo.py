@@ -30,7 +30,7 @@ from . import statistics
 from ._checks import as_key, check_int, check_positive
 from ._engine import LANE_MULTIPLE, Engine, Study, chunk_length, fingerprint
 from ._options import MONTECARLO_OPTIONS, SolveOptions
-from ._results import RESULTS, result_code, result_name
+from ._results import RESULTS, result_code
 from ._settings import AbstractSolving, AbstractStoppingRule, Execution, FixedSize, Lockstep, UntilInterval
 from ._simulate import simulate, simulate_batch
 from .controller import AbstractController
@@ -276,68 +276,6 @@ class MonteCarloResult(eqx.Module):
     def throughput(self) -> float:
         """Members simulated per second of this call's wall time (compile included)."""
         return self.computed / self.seconds if self.seconds > 0 else float("nan")
-
-    def summary(self) -> dict:
-        """The study's facts as plain numbers (what `fatjax montecarlo --json` prints)."""
-        codes, counts = np.unique(self.result[~self.successful], return_counts=True)
-        ok = self.successful
-        return {
-            "n": self.n,
-            "n_failed": self.n_failed,
-            "failed_fraction_ci95": list(self.failed_fraction_ci95),
-            "failed_indices": self.failed_indices.tolist(),
-            "failures": {result_name(code): int(count) for code, count in zip(codes, counts, strict=True)},
-            "n_retried": int(np.sum(self.retried)),
-            "n_converged": int(np.sum(self.converged)),
-            "converged_fraction": self.converged_fraction,
-            "converged_fraction_ci95": list(self.converged_fraction_ci95),
-            "until_ci": self.until_ci,
-            "tol": self.tol,
-            "t1": self.t1,
-            "state_names": list(self.state_names),
-            "final_abs_quantiles": self.final_abs_quantiles(),
-            "settling_time_quantiles": self.settling_time_quantiles(),
-            "settled_fraction": statistics.fraction_of_successful(np.isfinite(self.settling_time), ok),
-            "num_steps_quantiles": statistics.quantiles(self.num_steps[ok], (0.5, 0.99, 1.0)),
-            "peak_input_quantiles": statistics.quantiles(self.peak_input[ok], (0.5, 0.99, 1.0)),
-            "devices": self.devices,
-            "chunk_size": self.chunk_size,
-            "computed": self.computed,
-            "seconds": self.seconds,
-            "compile_seconds": self.compile_seconds,
-            "throughput_traj_per_s": self.throughput,
-            "config_hash": self.config_hash,
-        }
-
-    def to_pandas(self):
-        """One row per member: index, `x0` and final state per named state, final error,
-        converged, settling time, peak input and `dhat`, steps, result name, retried, and
-        the member's perturbation parameters if the study has perturbations (`bias_x`, ...).
-        (Needs pandas: `pip install "fatjax[tables]"`.)"""
-        try:
-            import pandas as pd
-        except ImportError:
-            raise ImportError('to_pandas needs pandas: pip install "fatjax[tables]"') from None
-        return pd.DataFrame(self.table())
-
-    def table(self) -> dict[str, np.ndarray]:
-        """The per-member table of `to_pandas`, as columns of plain numpy arrays."""
-        columns = {"index": np.arange(self.n)}
-        columns |= {f"x0_{name}": self.x0[:, j] for j, name in enumerate(self.state_names)}
-        columns |= {f"final_{name}": self.final_state[:, j] for j, name in enumerate(self.state_names)}
-        with np.errstate(invalid="ignore"):
-            columns["final_error"] = np.where(self.successful, np.max(self.final_error, axis=1), np.nan)
-        columns |= {
-            "converged": self.converged,
-            "settling_time": self.settling_time,
-            "peak_input": self.peak_input,
-            "peak_dhat": self.peak_dhat,
-            "num_steps": self.num_steps,
-            "result": np.array([result_name(code) for code in self.result], dtype=object),
-            "retried": self.retried,
-        }
-        columns |= self.perturbation
-        return columns
 
 
 def _checked(system, controller, sampler, n, perturbations, options, solving, stop, execution):

@@ -84,3 +84,41 @@ def wilson_interval(successes: int, trials: int, z: float = Z95) -> tuple[float,
     return (0.0 if successes == 0 else max(0.0, centre - half)), (
         1.0 if successes == trials else min(1.0, centre + half)
     )
+
+
+def summary(result) -> dict:
+    """A `fatjax.MonteCarloResult`'s facts as plain numbers (what `fatjax montecarlo --json`
+    prints): counts, failures by kind, the converged fraction with its 95 % Wilson interval,
+    quantiles of the final error per state, of the settling time, steps and peak input, and
+    how the study ran."""
+    from ._results import result_name
+
+    codes, counts = np.unique(result.result[~result.successful], return_counts=True)
+    ok = result.successful
+    return {
+        "n": result.n,
+        "n_failed": result.n_failed,
+        "failed_fraction_ci95": list(result.failed_fraction_ci95),
+        "failed_indices": result.failed_indices.tolist(),
+        "failures": {result_name(code): int(count) for code, count in zip(codes, counts, strict=True)},
+        "n_retried": int(np.sum(result.retried)),
+        "n_converged": int(np.sum(result.converged)),
+        "converged_fraction": result.converged_fraction,
+        "converged_fraction_ci95": list(result.converged_fraction_ci95),
+        "until_ci": result.until_ci,
+        "tol": result.tol,
+        "t1": result.t1,
+        "state_names": list(result.state_names),
+        "final_abs_quantiles": result.final_abs_quantiles(),
+        "settling_time_quantiles": result.settling_time_quantiles(),
+        "settled_fraction": fraction_of_successful(np.isfinite(result.settling_time), ok),
+        "num_steps_quantiles": quantiles(result.num_steps[ok], (0.5, 0.99, 1.0)),
+        "peak_input_quantiles": quantiles(result.peak_input[ok], (0.5, 0.99, 1.0)),
+        "devices": result.devices,
+        "chunk_size": result.chunk_size,
+        "computed": result.computed,
+        "seconds": result.seconds,
+        "compile_seconds": result.compile_seconds,
+        "throughput_traj_per_s": result.throughput,
+        "config_hash": result.config_hash,
+    }

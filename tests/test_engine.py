@@ -98,7 +98,7 @@ def test_sequential_study_is_the_fixed_study_of_its_size(setup, tmp_path):
     for name in MEMBER_FIELDS:
         np.testing.assert_array_equal(getattr(sequential, name), getattr(fixed, name), err_msg=name)
     assert sequential.converged_fraction_ci95 == fixed.converged_fraction_ci95
-    assert sequential.summary()["n"] == sequential.n
+    assert fatjax.statistics.summary(sequential)["n"] == sequential.n
     # Resumed from its folder, it stops at the same size without computing anything.
     again = study(setup, n=400, chunk_size=32, tol=0.5, until_ci=0.05, out=tmp_path)
     assert again.n == sequential.n and again.computed == 0
@@ -155,7 +155,7 @@ def test_quantiles_have_one_spelling():
 
 
 def test_summary_carries_the_intervals(reference):
-    summary = json.loads(json.dumps(reference.summary()))
+    summary = json.loads(json.dumps(fatjax.statistics.summary(reference)))
     k, n = summary["n_converged"], summary["n"] - summary["n_failed"]
     assert summary["converged_fraction_ci95"] == list(statistics.wilson_interval(k, n))
     assert summary["failed_fraction_ci95"] == list(statistics.wilson_interval(summary["n_failed"], summary["n"]))
@@ -168,7 +168,7 @@ def test_summary_carries_the_intervals(reference):
 
 def test_table_has_one_row_per_member_and_the_summary_fraction(reference):
     pandas = pytest.importorskip("pandas")
-    frame = reference.to_pandas()
+    frame = fatjax.export.to_pandas(reference)
     assert isinstance(frame, pandas.DataFrame) and len(frame) == reference.n
     np.testing.assert_array_equal(frame["index"], np.arange(reference.n))
     np.testing.assert_array_equal(frame["x0_theta"], reference.x0[:, 2])

@@ -56,7 +56,7 @@ def assert_same_study(a, b):
     for name in MEMBER_FIELDS:
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     np.testing.assert_array_equal(a.within_tol_count, b.within_tol_count)
-    sa, sb = a.summary(), b.summary()
+    sa, sb = fatjax.statistics.summary(a), fatjax.statistics.summary(b)
     for name in (
         "n",
         "n_failed",
@@ -69,7 +69,7 @@ def assert_same_study(a, b):
 
 
 def test_summary_is_complete_and_plausible(reference, setup):
-    s = reference.summary()
+    s = fatjax.statistics.summary(reference)
     assert s["n"] == N and s["n_failed"] == 0 and s["devices"] == len(jax.local_devices())
     assert set(s["final_abs_quantiles"]) == set(setup.system.state_names)
     for q in s["final_abs_quantiles"].values():
@@ -117,7 +117,7 @@ def test_failed_members_are_counted_apart_and_retried(setup, reference):
     expected_failed = np.flatnonzero(reference.num_steps > limit)
     assert 0 < limited.n_failed < N
     np.testing.assert_array_equal(limited.failed_indices, expected_failed)
-    assert set(limited.summary()["failures"]) == {"max_steps_reached"}
+    assert set(fatjax.statistics.summary(limited)["failures"]) == {"max_steps_reached"}
     # The statistics are those of the members that succeeded, untouched by the failed.
     ok = reference.num_steps <= limit
     final = np.abs(reference.final_state[ok])
@@ -222,7 +222,7 @@ result = fatjax.montecarlo(setup.system, setup.controller, None, {n}, key=jax.ra
                            execution=fatjax.Execution(chunk_size={chunk}, progress=False))
 np.savez(sys.argv[1], final_state=result.final_state, within_tol_count=result.within_tol_count,
          num_steps=result.num_steps, settling_time=result.settling_time)
-print(json.dumps({{"devices": result.devices, "summary": result.summary()["final_abs_quantiles"]}}))
+print(json.dumps({{"devices": result.devices, "summary": fatjax.statistics.summary(result)["final_abs_quantiles"]}}))
 """
 
 
@@ -445,7 +445,7 @@ def test_table_lists_each_members_perturbation_parameters():
     result = fatjax.montecarlo(
         setup.system, setup.controller, None, 12, **options, execution=fatjax.Execution(chunk_size=8, progress=False)
     )
-    table = result.table()
+    table = fatjax.export.table(result)
     names = setup.system.state_names
     extra = [
         *(f"bias1_{name}" for name in names),
@@ -453,7 +453,7 @@ def test_table_lists_each_members_perturbation_parameters():
         "scale_radius",
         *(f"bias2_{name}" for name in names),
     ]
-    assert list(table)[-len(extra) :] == extra and list(result.to_pandas().columns) == list(table)
+    assert list(table)[-len(extra) :] == extra and list(fatjax.export.to_pandas(result).columns) == list(table)
     assert all(table[column].shape == (12,) for column in extra)
     # What each member's plant actually got, from montecarlo's own `_draw`.
     problem = types.SimpleNamespace(
@@ -471,7 +471,7 @@ def test_table_lists_each_members_perturbation_parameters():
         np.testing.assert_allclose(table["scale_radius"][index] * setup.system.radius, plant.radius, rtol=1e-15)
     # No perturbations, no extra columns.
     plain = fatjax.montecarlo(setup.system, setup.controller, None, 8, **options | {"perturbations": ()})
-    assert plain.perturbation == {} and list(plain.table())[-1] == "retried"
+    assert plain.perturbation == {} and list(fatjax.export.table(plain))[-1] == "retried"
 
 
 def test_cli_table_csv_has_the_perturbation_columns(capsys, tmp_path):

@@ -236,6 +236,8 @@ def run(args):
     from .._montecarlo import montecarlo
     from .._options import MONTECARLO_OPTIONS, SolveOptions
     from .._settings import Execution, FixedSize, Independent, Lockstep, UntilInterval
+    from ..export import write_table
+    from ..statistics import summary
 
     retry = SolveOptions(diffrax.Kvaerno5(), max_steps=10 * args.max_steps) if args.retry else None
     result = montecarlo(
@@ -261,7 +263,7 @@ def run(args):
         "basis": args.basis,
         "delta": args.delta,
     }
-    info |= result.summary()
+    info |= summary(result)
     info["cap"] = args.n  # with --until-ci, "n" is the members used
     info["lockstep"] = args.lockstep
     if args.table and jax.process_index() == 0:  # one writer when several processes share the study
@@ -277,35 +279,3 @@ def run(args):
     else:
         print(_table(info))
     return 0
-
-
-def write_table(result, path: str) -> None:
-    """`result.table()` to `path`: `.csv` with the standard library (booleans as 1/0, a
-    missing number, such as a failed member's final error, as an empty field, `inf` as
-    inf), `.parquet` through pandas and pyarrow."""
-    import csv
-    import os
-
-    import numpy as np
-
-    columns = result.table()
-    if os.path.splitext(path)[1].lower() == ".parquet":
-        import pandas as pd
-
-        pd.DataFrame(columns).to_parquet(path, index=False)
-        return
-
-    def cell(value):
-        if isinstance(value, (bool, np.bool_)):
-            return int(value)
-        if isinstance(value, (float, np.floating)):
-            return "" if np.isnan(value) else repr(float(value))
-        if isinstance(value, np.integer):
-            return int(value)
-        return value
-
-    with open(path, "w", newline="") as file:
-        writer = csv.writer(file)
-        writer.writerow(columns)
-        for row in zip(*columns.values(), strict=True):
-            writer.writerow([cell(value) for value in row])

@@ -1,0 +1,73 @@
+"""A Monte-Carlo study's members as a table: columns of numpy arrays, a pandas frame, or a
+file (CSV, Parquet). One row per member: index, `x0` and final state per named state,
+final error, converged, settling time, peak input and `dhat`, steps, result name, retried,
+and each perturbation's drawn parameters (`bias_x`, ...; numbered, `bias1_x`, when a kind
+appears twice)."""
+
+from __future__ import annotations
+
+import csv
+import os
+
+import numpy as np
+
+__all__ = ["table", "to_pandas", "write_table"]
+
+
+def table(result) -> dict[str, np.ndarray]:
+    """A `fatjax.MonteCarloResult`'s members as columns of plain numpy arrays (the module
+    docstring lists them)."""
+    from ._results import result_name
+
+    columns = {"index": np.arange(result.n)}
+    columns |= {f"x0_{name}": result.x0[:, j] for j, name in enumerate(result.state_names)}
+    columns |= {f"final_{name}": result.final_state[:, j] for j, name in enumerate(result.state_names)}
+    with np.errstate(invalid="ignore"):
+        columns["final_error"] = np.where(result.successful, np.max(result.final_error, axis=1), np.nan)
+    columns |= {
+        "converged": result.converged,
+        "settling_time": result.settling_time,
+        "peak_input": result.peak_input,
+        "peak_dhat": result.peak_dhat,
+        "num_steps": result.num_steps,
+        "result": np.array([result_name(code) for code in result.result], dtype=object),
+        "retried": result.retried,
+    }
+    columns |= result.perturbation
+    return columns
+
+
+def to_pandas(result):
+    """`table(result)` as a pandas DataFrame (`pip install "fatjax[tables]"`)."""
+    try:
+        import pandas as pd
+    except ImportError:
+        raise ImportError('to_pandas needs pandas: pip install "fatjax[tables]"') from None
+    return pd.DataFrame(table(result))
+
+
+def write_table(result, path: str) -> None:
+    """`table(result)` to `path`: `.csv` with the standard library (booleans as 1/0, a
+    missing number, such as a failed member's final error, as an empty field, `inf` as
+    inf), `.parquet` through pandas and pyarrow (`pip install "fatjax[tables]"`)."""
+    columns = table(result)
+    if os.path.splitext(path)[1].lower() == ".parquet":
+        import pandas as pd
+
+        pd.DataFrame(columns).to_parquet(path, index=False)
+        return
+
+    def cell(value):
+        if isinstance(value, (bool, np.bool_)):
+            return int(value)
+        if isinstance(value, (float, np.floating)):
+            return "" if np.isnan(value) else repr(float(value))
+        if isinstance(value, np.integer):
+            return int(value)
+        return value
+
+    with open(path, "w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(columns)
+        for row in zip(*columns.values(), strict=True):
+            writer.writerow([cell(value) for value in row])
