@@ -351,8 +351,8 @@ def montecarlo(
       20,000 steps).
     - `solving`: `fatjax.Lockstep()` (the default: each device's share of a chunk solved as
       one ODE, one step size; numbers within the tolerance of one-by-one solves, depending
-      on `execution.chunk_size` but not on devices or processes; about 1.3x the throughput
-      of one-by-one solves on the paper's unicycle) or `fatjax.Independent()` (each member
+      on `execution.chunk_size` but not on devices or processes; its throughput against
+      one-by-one solves is measured in benchmarks/README.md, section 1) or `fatjax.Independent()` (each member
       alone; bitwise independent of the chunk size). Either takes `retry=SolveOptions(...)`
       to solve the failed members again (e.g. `SolveOptions(diffrax.Kvaerno5(),
       max_steps=200_000)`).

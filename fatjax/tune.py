@@ -658,7 +658,6 @@ def evaluate(objective: Objective, controller: AbstractController, batch, *, tol
         "members": int(failed.size),
         "failed": int(failed.sum()),
         # Sample quantiles, not interpolated ones: failed members are inf.
-        # (Keyed "0.5", ..., as this JSON always was.)
         "final_error_quantiles": dict(zip(map(str, qs), statistics.quantiles(errors, qs).values(), strict=True)),
         "peak_input": {"median": float(np.median(peak)), "max": float(np.max(peak))} if peak.size else None,
         "final_errors": errors.tolist(),

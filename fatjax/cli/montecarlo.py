@@ -37,6 +37,15 @@ def half_width(text: str) -> float:
 def add_parser(subparsers):
     parser = subparsers.add_parser("montecarlo", help="a Monte-Carlo stability study over many initial conditions")
     add_setup_arguments(parser, x0=False)
+    _add_size_arguments(parser)
+    _add_solving_arguments(parser)
+    _add_sampling_arguments(parser)
+    _add_output_arguments(parser)
+    add_machine_arguments(parser)
+
+
+def _add_size_arguments(parser):
+    """How many members, from which seed, in which chunks, judged against which tolerance."""
     parser.add_argument(
         "--n",
         type=positive_int,
@@ -57,6 +66,10 @@ def add_parser(subparsers):
     parser.add_argument(
         "--tol", type=positive_float, default=1e-2, help="converged means max_j |x_j(t1)| < tol (default %(default)s)"
     )
+
+
+def _add_solving_arguments(parser):
+    """How each member is solved: the save grid, the step budget, lockstep, the retry."""
     parser.add_argument(
         "--n-points",
         type=positive_int,
@@ -74,11 +87,16 @@ def add_parser(subparsers):
         action=argparse.BooleanOptionalAction,
         default=True,
         help="--lockstep (the default): solve each group of --chunk members as one ODE with one step size, "
-        "~1.6x faster; a member's numbers then depend on --chunk within the solver's tolerance, "
+        "the solver's bookkeeping paid once a step for the group; a member's numbers then depend on --chunk within "
+        "the solver's tolerance, "
         "not on the device count. --no-lockstep: solve each member on its own, "
         "bitwise independent of --chunk and of the devices",
     )
     parser.add_argument("--retry", action="store_true", help="re-run failed members with Kvaerno5 and 10x --max-steps")
+
+
+def _add_sampling_arguments(parser):
+    """Where the members start, and what perturbs their plants."""
     parser.add_argument(
         "--sampler",
         choices=SAMPLERS,
@@ -119,6 +137,10 @@ def add_parser(subparsers):
         metavar="S",
         help="rolling-ball: scale the radius by a factor uniform in [1-S, 1+S]",
     )
+
+
+def _add_output_arguments(parser):
+    """Where the study goes: its folder, a figure, a table, JSON."""
     parser.add_argument(
         "--out",
         type=output_dir,
@@ -137,7 +159,6 @@ def add_parser(subparsers):
         'and pyarrow: pip install "fatjax[tables]")',
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object (and no progress bar)")
-    add_machine_arguments(parser)
 
 
 def _sampler(args, setup):

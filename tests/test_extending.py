@@ -1,0 +1,60 @@
+"""What CONTRIBUTING.md shows: a new stopping rule and a new study, each one class or one
+function in the user's own file, with no other module touched."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import fatjax
+from fatjax._engine import Engine, Study
+
+T1 = 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class EnoughConverged(fatjax.AbstractStoppingRule):
+    """Stop once `count` members have converged: one class is a new stopping rule."""
+
+    count: int
+
+    def stop(self, converged, successful, members):
+        return converged >= self.count
+
+
+def test_a_new_stopping_rule():
+    setup = fatjax.paper.unicycle(t1=T1)
+    execution = fatjax.Execution(chunk_size=8, progress=False)
+    common = dict(key=jax.random.key(0), t1=T1, tol=0.5, solving=fatjax.Independent(), execution=execution)
+    stopped = fatjax.montecarlo(setup.system, setup.controller, None, 64, stop=EnoughConverged(3), **common)
+    fixed = fatjax.montecarlo(setup.system, setup.controller, None, 64, **common)
+    converged = np.cumsum(fixed.converged)
+    first = 8 * int(np.ceil((np.argmax(converged >= 3) + 1) / 8))  # the first look (every 8) with 3
+    assert stopped.n == first < 64
+    np.testing.assert_array_equal(stopped.final_state, fixed.final_state[:first])
+
+
+def _final_heading(problem, key, indices):
+    """A new study is a member function: member `i` from `fold_in(key, i)`, reduced on device."""
+    system, controller, t1 = problem
+
+    def member(index):
+        theta0 = jax.random.uniform(jax.random.fold_in(key, index), (), minval=-jnp.pi, maxval=jnp.pi)
+        rollout = fatjax.simulate(system, controller, jnp.array([1.0, 1.0, theta0]), t1, n_points=2)
+        return {"theta0": theta0, "theta1": rollout.final_state[2]}
+
+    return jax.vmap(member)(indices)
+
+
+def test_a_new_study():
+    setup = fatjax.paper.unicycle(t1=T1)
+    study = Study(_final_heading, (setup.system, setup.controller, jnp.asarray(T1)), jax.random.key(1))
+    engine = Engine(20, config={"study": "final heading"}, execution=fatjax.Execution(progress=False), per_device=8)
+    records = engine.records(study)
+    computed, _ = engine.run("chunk", study, records)
+    assert computed == 20 and records.done.all()
+    theta0, theta1 = records.members["theta0"], records.members["theta1"]
+    # The heading loop is closed on itself (notebook 6): theta(t1) / theta0 is one number.
+    ratio = theta1 / theta0
+    assert np.ptp(ratio) < 1e-5 * np.max(np.abs(ratio))
