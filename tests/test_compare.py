@@ -78,15 +78,12 @@ def test_compare_runs_each_controller_on_the_same_states(tmp_path):
     x0s = np.array([[1.0, 1.0, 0.5], [-1.0, 0.5, 2.0], [0.5, -2.0, -1.0]])
     controllers = {"fat": setup.controller, "polar": fatjax.PolarUnicycle()}
     # One by one (not in lockstep): each member is then exactly its own rollout.
-    summaries = fatjax.compare(
-        system,
-        controllers,
-        x0s,
-        2.0,
-        n_points=21,
-        solving=fatjax.Independent(),
-        execution=fatjax.Execution(out=tmp_path),
-    )
+    def run():
+        return fatjax.compare(
+            system, controllers, x0s, 2.0, n_points=21, solving=fatjax.Independent(), execution=fatjax.Execution(out=tmp_path)
+        )
+
+    summaries = run()
     assert list(summaries) == ["fat", "polar"] and all(s.count == 3 and s.failed == 0 for s in summaries.values())
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fat", "polar"]  # one resumable study each
     # Each member is the rollout simulate gives for its own start.
@@ -98,15 +95,7 @@ def test_compare_runs_each_controller_on_the_same_states(tmp_path):
             summaries[name].final_error, np.quantile(errors, QUANTILES, method="inverted_cdf"), rtol=1e-6
         )
     # Run again on the same folder: everything is read back, the same numbers come out.
-    again = fatjax.compare(
-        system,
-        controllers,
-        x0s,
-        2.0,
-        n_points=21,
-        solving=fatjax.Independent(),
-        execution=fatjax.Execution(out=tmp_path),
-    )
+    again = run()
     for name in controllers:
         np.testing.assert_equal(again[name], summaries[name])  # nan (nobody settled) equals nan here
 

@@ -289,19 +289,13 @@ def _restart_setup():
 
 def test_restarts_run_side_by_side_in_one_program_and_the_validation_batch_picks_the_winner(tmp_path):
     objective, controller, batch, validation = _restart_setup()
-    options = dict(steps=4, learning_rate=0.1, clip=None, key=jax.random.key(3), progress=False)
-    single = tuning.tune(objective, controller, "a,b,gamma", batch, **options)
-    traced = CountingBasis.traces[0]
-    several = tuning.tune(
-        objective,
-        controller,
-        "a,b,gamma",
-        batch,
-        restarts=3,
-        validation=validation,
-        **options,
-        callbacks=[tuning.Checkpoint(tmp_path / "c.json")],
+    tune = functools.partial(
+        tuning.tune, objective, controller, "a,b,gamma", batch, learning_rate=0.1, clip=None, key=jax.random.key(3)
     )
+    checkpoint, resume = tuning.Checkpoint(tmp_path / "c.json"), tuning.Checkpoint(tmp_path / "c.json", resume=True)
+    single = tune(steps=4, progress=False)
+    traced = CountingBasis.traces[0]
+    several = tune(steps=4, restarts=3, validation=validation, callbacks=[checkpoint], progress=False)
     # One more trace for the three restarts' step, not three; and the validation costs.
     assert CountingBasis.traces[0] - traced <= 2
     assert len(several.restarts) == 3 and several.validated
@@ -324,25 +318,8 @@ def test_restarts_run_side_by_side_in_one_program_and_the_validation_batch_picks
     assert meta["loss"] == min(run.best_loss for run in several.restarts)
     # Resuming with another number of restarts is refused, naming both.
     with pytest.raises(ValueError, match="holds 3 restarts, not the 2 asked for"):
-        tuning.tune(
-            objective,
-            controller,
-            "a,b,gamma",
-            batch,
-            restarts=2,
-            **options,
-            callbacks=[tuning.Checkpoint(tmp_path / "c.json", resume=True)],
-        )
-    resumed = tuning.tune(
-        objective,
-        controller,
-        "a,b,gamma",
-        batch,
-        restarts=3,
-        validation=validation,
-        **(options | {"steps": 6}),
-        callbacks=[tuning.Checkpoint(tmp_path / "c.json", resume=True)],
-    )
+        tune(steps=4, restarts=2, callbacks=[resume], progress=False)
+    resumed = tune(steps=6, restarts=3, validation=validation, callbacks=[resume], progress=False)
     for before, after in zip(several.restarts, resumed.restarts):
         assert after.loss_history[:4] == before.loss_history and len(after.loss_history) == 6
 
