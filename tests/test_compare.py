@@ -77,11 +77,11 @@ def test_compare_runs_each_controller_on_the_same_states(tmp_path):
     setup = fatjax.paper.unicycle(order=1, t1=2.0)
     x0s = np.array([[1.0, 1.0, 0.5], [-1.0, 0.5, 2.0], [0.5, -2.0, -1.0]])
     controllers = {"fat": setup.controller, "polar": fatjax.PolarUnicycle()}
+
     # One by one (not in lockstep): each member is then exactly its own rollout.
     def run():
-        return fatjax.compare(
-            system, controllers, x0s, 2.0, n_points=21, solving=fatjax.Independent(), execution=fatjax.Execution(out=tmp_path)
-        )
+        solving, execution = fatjax.Independent(), fatjax.Execution(out=tmp_path)
+        return fatjax.compare(system, controllers, x0s, 2.0, n_points=21, solving=solving, execution=execution)
 
     summaries = run()
     assert list(summaries) == ["fat", "polar"] and all(s.count == 3 and s.failed == 0 for s in summaries.values())
