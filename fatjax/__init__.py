@@ -62,7 +62,7 @@ _NAMES = {
     "_results": ("RESULTS", "result_name"),
     "robust": ("ROBUST_NAMES", "AbstractRobust", "Saturation", "Sign", "Tanh", "make_robust"),
     "_simulate": ("Rollout", "closed_loop", "simulate", "simulate_batch"),
-    "solvers": ("Tsit5Unrolled",),
+    "solvers": ("Tsit5Unrolled", "Unrolled"),
     "systems": (
         "AbstractSystem",
         "BrockettIntegrator",
@@ -147,7 +147,7 @@ if TYPE_CHECKING:  # what static tools see: the eager imports the table above st
         default_box,
         initial_states,
     )
-    from .solvers import Tsit5Unrolled
+    from .solvers import Tsit5Unrolled, Unrolled
     from .systems import (
         AbstractSystem,
         BrockettIntegrator,

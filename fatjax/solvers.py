@@ -1,23 +1,24 @@
-"""`Tsit5Unrolled`: diffrax's `Tsit5`, with its seven stages written out as one
-straight-line step.
+"""`Unrolled(method)`: one of diffrax's first-same-as-last explicit Runge-Kutta methods
+(`Tsit5`, `Dopri5`, `Dopri8`, `Bosh3`) with its stages written out as one straight-line
+step; `Tsit5Unrolled()` is `Unrolled(diffrax.Tsit5())`, the default solver.
 
 diffrax's Runge-Kutta solvers evaluate their stages in an inner loop over a `k` buffer
 (dynamic slices in and out), which keeps XLA from fusing the vector field with the stage
 sums. For a small closed loop under `vmap` that loop structure, not the arithmetic, is
 most of a step's cost (benchmarks/README.md, "Where the time goes"). This solver runs the
-same tableau (`diffrax.Tsit5.tableau`), the same error estimate and first-same-as-last
-reuse, and hands diffrax the same dense output (`diffrax.Tsit5.interpolation_cls`), so a
-PID controller takes the same steps and the solutions agree to rounding; the tests check
-both against `diffrax.Tsit5`.
+method's own tableau, error estimate and first-same-as-last reuse, and hands diffrax the
+method's own dense output (`method.interpolation_cls`), so a PID controller takes the same
+steps and the solutions agree to rounding; the tests check both against the method.
 
-Use it like any diffrax solver: `fatjax.SolveOptions(fatjax.Tsit5Unrolled())`. It is
-`SolveOptions`'s default solver: 2-3x faster under `vmap` (Monte-Carlo, tuning, batches).
-One unbatched rollout with a dense save grid is the exception (501 saved points: 7.1
-against 3.6 ms on the unicycle; the README's solver section), where `diffrax.Tsit5()` is
-quicker. It takes every term `diffrax.Tsit5` takes (`ODETerm`, `MultiTerm`, a CDE's or an
-SDE's `ControlTerm`) and, like it, reuses the last stage on each (the field does not
-depend on the control), unless the term flags its field as expensive (a backsolve adjoint
-of an SDE or CDE); tests/test_solver_contract.py holds it to `diffrax.Tsit5` on each.
+Use it like any diffrax solver: `fatjax.SolveOptions(fatjax.Unrolled(diffrax.Dopri8()))`.
+`Tsit5Unrolled()` is `SolveOptions`'s default solver: 2-3x faster under `vmap`
+(Monte-Carlo, tuning, batches). One unbatched rollout with a dense save grid is the
+exception (501 saved points: 7.1 against 3.6 ms on the unicycle; the README's solver
+section), where `diffrax.Tsit5()` is quicker. It takes every term its method takes
+(`ODETerm`, `MultiTerm`, a CDE's or an SDE's `ControlTerm`) and, like it, reuses the last
+stage on each (the field does not depend on the control), unless the term flags its field
+as expensive (a backsolve adjoint of an SDE or CDE); tests/test_solver_contract.py holds it
+to `diffrax.Tsit5` on each, and tests/test_solvers.py to every method it takes.
 """
 
 from __future__ import annotations
@@ -27,13 +28,11 @@ import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Tsit5Unrolled"]
+__all__ = ["METHODS", "Tsit5Unrolled", "Unrolled"]
 
-_TABLEAU = diffrax.Tsit5.tableau
-# Python floats: weakly typed, so float32 states stay float32 under strict promotion.
-_A = tuple(tuple(float(a) for a in row) for row in _TABLEAU.a_lower)
-_B_ERROR = tuple(float(b) for b in _TABLEAU.b_error)
-_C = tuple(float(c) for c in _TABLEAU.c)
+# diffrax's explicit methods whose last stage is taken at the solution (first same as last,
+# and solution as last stage): what the unrolled step relies on.
+METHODS = (diffrax.Tsit5, diffrax.Dopri5, diffrax.Dopri8, diffrax.Bosh3)
 
 
 def _weighted_sum(coefficients, ks):
@@ -41,15 +40,32 @@ def _weighted_sum(coefficients, ks):
     return jax.tree.map(lambda *stages: sum(c * k for c, k in zip(coefficients, stages) if c != 0.0), *ks)
 
 
-class Tsit5Unrolled(diffrax.AbstractAdaptiveSolver):
-    """Tsitouras' 5(4) method, as `diffrax.Tsit5`, with the stages unrolled (see the
-    module docstring). Same order, error estimate, steps and dense output."""
+class Unrolled(diffrax.AbstractAdaptiveSolver):
+    """`method` (one of `METHODS`: `diffrax.Tsit5()`, `Dopri5()`, `Dopri8()`, `Bosh3()`)
+    with its stages unrolled (see the module docstring): the same order, error estimate,
+    steps and dense output."""
 
+    method: diffrax.AbstractERK
     term_structure = diffrax.AbstractTerm
-    interpolation_cls = diffrax.Tsit5.interpolation_cls
+
+    def __check_init__(self):
+        if not isinstance(self.method, METHODS):
+            names = ", ".join(f"diffrax.{cls.__name__}()" for cls in METHODS)
+            raise TypeError(f"method must be one of {names} (first same as last), got {self.method!r}")
+
+    @property
+    def interpolation_cls(self):  # the method's own dense output
+        return self.method.interpolation_cls
 
     def order(self, terms):
-        return 5
+        return self.method.order(terms)
+
+    def _coefficients(self):
+        """The tableau as Python floats: weakly typed, so float32 states stay float32 under
+        strict promotion."""
+        tableau = self.method.tableau
+        a = tuple(tuple(float(x) for x in row) for row in tableau.a_lower)
+        return a, tuple(float(b) for b in tableau.b_error), tuple(float(c) for c in tableau.c)
 
     def init(self, terms, t0, t1, y0, args):
         if terms.is_vf_expensive(t0, t1, y0, args):
@@ -57,7 +73,7 @@ class Tsit5Unrolled(diffrax.AbstractAdaptiveSolver):
         # The first stage, evaluated here rather than in the first step: the solver state
         # at any step's start is then the field there, a function of that step's start
         # alone, which lets `fatjax.StoredStepsAdjoint` rebuild it and carry its
-        # cotangent from step to step. (diffrax's Tsit5 defers it behind a flag and a
+        # cotangent from step to step. (diffrax's solvers defer it behind a flag and a
         # `cond`, whose transpose was close to half of a ball step's backward pass with
         # respect to its parameters.)
         return terms.vf(t0, y0, args)
@@ -66,6 +82,7 @@ class Tsit5Unrolled(diffrax.AbstractAdaptiveSolver):
         return terms.vf(t0, y0, args)
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        a_lower, b_error, c_stages = self._coefficients()
         control = terms.contr(t0, t1)
         dt = t1 - t0
         # A term flags its field as expensive when it is cheaper to contract it with the
@@ -83,17 +100,22 @@ class Tsit5Unrolled(diffrax.AbstractAdaptiveSolver):
             ks = [terms.prod(f, control)]
         else:
             ks = [terms.vf_prod(t0, y0, args, control)]
-        for c, a in zip(_C, _A):
+        for c, a in zip(c_stages, a_lower):
             y = jax.tree.map(jnp.add, y0, _weighted_sum(a, ks))
             if fsal:
                 f = terms.vf(t0 + c * dt, y, args)
                 ks.append(terms.prod(f, control))
             else:
                 ks.append(terms.vf_prod(t0 + c * dt, y, args, control))
-        # Tsit5's last row of `a` is its solution weights (`b_sol`, whose seventh is 0):
-        # the last stage, f, was taken at the solution, which is what makes it FSAL.
+        # The last row of `a` is the solution weights (`b_sol`, whose last is 0): the last
+        # stage, f, was taken at the solution, which is what makes the method FSAL.
         y1 = y
-        y_error = _weighted_sum(_B_ERROR, ks)
+        y_error = _weighted_sum(b_error, ks)
         dense_info = dict(y0=y0, y1=y1, k=jax.tree.map(lambda *k: jnp.stack(k), *ks))
         new_state = f if fsal else None
         return y1, y_error, dense_info, new_state, diffrax.RESULTS.successful
+
+
+def Tsit5Unrolled() -> Unrolled:  # noqa: N802 - named as the solver it makes, as diffrax names its solvers
+    """Tsitouras' 5(4) method, as `diffrax.Tsit5`, with its stages unrolled: the default solver."""
+    return Unrolled(diffrax.Tsit5())

@@ -1,5 +1,5 @@
-"""`Tsit5Unrolled` against `diffrax.Tsit5`: the same steps, solution, dense output and
-gradients; a closed form; float32; the lockstep batch solve."""
+"""`Unrolled` against diffrax's own methods: the same steps, solution, dense output and
+gradients; a closed form; float32; the lockstep batch solve; every method it takes."""
 
 import diffrax
 import jax
@@ -10,12 +10,37 @@ import pytest
 import fatjax
 
 
-def test_it_is_the_default_and_tsit5s_tableau_is_fsal():
-    assert isinstance(fatjax.SolveOptions().solver, fatjax.Tsit5Unrolled)
-    tableau = diffrax.Tsit5.tableau
-    # What the unrolled step relies on: the last stage is taken at the solution.
-    np.testing.assert_array_equal(tableau.a_lower[-1], tableau.b_sol[:-1])
-    assert tableau.b_sol[-1] == 0
+def test_it_is_the_default_and_every_method_it_takes_is_fsal():
+    solver = fatjax.SolveOptions().solver
+    assert isinstance(solver, fatjax.Unrolled) and isinstance(solver.method, diffrax.Tsit5)
+    for method in fatjax.solvers.METHODS:
+        tableau = method.tableau
+        # What the unrolled step relies on: the last stage is taken at the solution.
+        np.testing.assert_array_equal(tableau.a_lower[-1], tableau.b_sol[:-1])
+        assert tableau.b_sol[-1] == 0
+    with pytest.raises(TypeError, match="method must be one of"):
+        fatjax.Unrolled(diffrax.Heun())
+
+
+@pytest.mark.parametrize("method", [diffrax.Dopri5, diffrax.Dopri8, diffrax.Bosh3], ids=lambda m: m.__name__)
+def test_every_method_unrolled_takes_its_steps_and_dense_output(method):
+    """The other methods, held to diffrax's own on the paper's unicycle (in lockstep too):
+    the same accepted steps, the saved points (dense output) to rounding."""
+    setup = fatjax.paper.unicycle(t1=3.0)
+    x0s = jax.random.uniform(jax.random.key(1), (4, 3), minval=-3.0, maxval=3.0)
+
+    def run(solver, batch):
+        options = fatjax.SolveOptions(solver)
+        if batch:
+            return fatjax.simulate_batch(setup.system, setup.controller, x0s, 3.0, n_points=31, options=options)
+        return jax.vmap(
+            lambda x0: fatjax.simulate(setup.system, setup.controller, x0, 3.0, n_points=31, options=options)
+        )(x0s)
+
+    for batch in (False, True):
+        unrolled, reference = run(fatjax.Unrolled(method()), batch), run(method(), batch)
+        np.testing.assert_array_equal(unrolled.num_steps, reference.num_steps)
+        np.testing.assert_allclose(unrolled.xs, reference.xs, rtol=1e-9, atol=1e-10)
 
 
 def test_closed_form_and_dense_output():
