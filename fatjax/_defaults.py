@@ -9,6 +9,7 @@ SYSTEM_NAMES = ("brockett", "car", "chained", "rolling-ball", "trailer", "unicyc
 CONTROLLER_NAMES = ("fat", "plain", "polar", "samson")  # fatjax.zoo.controller
 BASIS_NAMES = ("polynomial", "legendre", "chebyshev", "fourier", "bumps")  # fatjax.make_basis
 ROBUST_NAMES = ("sign", "saturation", "tanh")  # fatjax.make_robust
+SOLVER_NAMES = ("tsit5", "dopri5", "dopri8", "bosh3")  # fatjax.solvers.make_solver: each unrolled
 
 # The setups: what the paper leaves open.
 ORDER = 2  # the basis order N: the smallest at which both paper setups come close to the origin
@@ -18,6 +19,7 @@ WIDTH = 0.05  # the smooth robust terms' boundary layer
 
 # Solving: tolerances, and the step budgets of a single rollout and of the batched uses, where
 # a batch waits for its slowest member (a stuck one fails instead of holding the batch).
+SOLVER = "tsit5"
 RTOL, ATOL = 1e-6, 1e-8
 MAX_STEPS = 100_000  # fatjax.simulate
 STUDY_MAX_STEPS = 20_000  # fatjax.montecarlo, fatjax.worst_case

@@ -18,7 +18,7 @@ import equinox as eqx
 from . import _defaults
 from ._adjoint import StoredStepsAdjoint
 from ._checks import check_int, check_positive
-from .solvers import Tsit5Unrolled
+from .solvers import Tsit5Unrolled, Unrolled
 
 __all__ = ["COMPARE_OPTIONS", "MONTECARLO_OPTIONS", "OBJECTIVE_OPTIONS", "SolveOptions"]
 
@@ -110,8 +110,12 @@ class SolveOptions(eqx.Module):
     def describe(self) -> dict:
         """Plain data naming these options (part of a study's configuration)."""
         tolerances = self.tolerances
+        solver = self.solver
         return {
-            "solver": type(self.solver).__name__,
+            # An unrolled method is named by its method ("Unrolled(Dopri8)").
+            "solver": f"Unrolled({type(solver.method).__name__})"
+            if isinstance(solver, Unrolled)
+            else type(solver).__name__,
             "stepsize_controller": type(self.stepsize_controller).__name__,
             "rtol": None if tolerances is None else tolerances[0],
             "atol": None if tolerances is None else tolerances[1],

@@ -28,7 +28,9 @@ import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 
-__all__ = ["METHODS", "Tsit5Unrolled", "Unrolled"]
+from . import _defaults
+
+__all__ = ["METHODS", "Tsit5Unrolled", "Unrolled", "make_solver"]
 
 # diffrax's explicit methods whose last stage is taken at the solution (first same as last,
 # and solution as last stage): what the unrolled step relies on.
@@ -119,3 +121,12 @@ class Unrolled(diffrax.AbstractAdaptiveSolver):
 def Tsit5Unrolled() -> Unrolled:  # noqa: N802 - named as the solver it makes, as diffrax names its solvers
     """Tsitouras' 5(4) method, as `diffrax.Tsit5`, with its stages unrolled: the default solver."""
     return Unrolled(diffrax.Tsit5())
+
+
+def make_solver(name: str) -> Unrolled:
+    """The unrolled method called `name` (one of `_defaults.SOLVER_NAMES`: "tsit5",
+    "dopri5", "dopri8", "bosh3"), what the CLI's `--solver` takes."""
+    methods = dict(zip(_defaults.SOLVER_NAMES, METHODS, strict=True))
+    if name not in methods:
+        raise ValueError(f"solver must be one of {', '.join(methods)}; got {name!r}")
+    return Unrolled(methods[name]())

@@ -568,3 +568,18 @@ def test_plots_return_their_axes(reference):
     with pytest.raises(ValueError, match="cells"):
         plot.region_of_attraction(mapped, shape=(3, 3))
     plt.close("all")
+
+
+def test_the_method_is_part_of_the_configuration(setup, tmp_path, capsys):
+    """`--solver`, `--rtol`, `--atol` go into the study's configuration: a resume with
+    another method is refused; a bad name is one line and exit 2."""
+    argv = ["montecarlo", "unicycle", "--n", "8", "--chunk", "8", "--t1", "0.5", "--json", "--out", str(tmp_path)]
+    assert main([*argv, "--solver", "dopri8", "--rtol", "1e-5"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["n"] == 8
+    config = json.loads((tmp_path / "config.json").read_text())["config"]
+    assert config["solver"] == "Unrolled(Dopri8)" and config["rtol"] == 1e-5
+    assert main([*argv, "--solver", "tsit5", "--rtol", "1e-5"]) == 2
+    assert "different configuration" in capsys.readouterr().err
+    assert main([*argv, "--solver", "euler"]) == 2
+    assert "--solver" in capsys.readouterr().err

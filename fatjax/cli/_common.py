@@ -16,7 +16,7 @@ import sys
 import tempfile
 
 from .. import _defaults
-from .._defaults import BASIS_NAMES, CONTROLLER_NAMES, ROBUST_NAMES, SYSTEM_NAMES
+from .._defaults import BASIS_NAMES, CONTROLLER_NAMES, ROBUST_NAMES, SOLVER_NAMES, SYSTEM_NAMES
 
 
 class UsageError(Exception):
@@ -231,6 +231,30 @@ def add_setup_arguments(parser: argparse.ArgumentParser, *, x0: bool = True, con
     parser.add_argument(
         "--params", metavar="FILE", help="controller parameters to use (JSON written by fatjax tune --out)"
     )
+
+
+def add_solve_arguments(parser) -> None:
+    """How each rollout is integrated: the method (unrolled) and its tolerances. A study
+    records them in its configuration, so a resume refuses a changed method."""
+    parser.add_argument(
+        "--solver",
+        choices=SOLVER_NAMES,
+        default=_defaults.SOLVER,
+        help="explicit Runge-Kutta method, its stages unrolled (default %(default)s)",
+    )
+    parser.add_argument(
+        "--rtol", type=positive_float, default=_defaults.RTOL, help="relative tolerance (default %(default)s)"
+    )
+    parser.add_argument(
+        "--atol", type=positive_float, default=_defaults.ATOL, help="absolute tolerance (default %(default)s)"
+    )
+
+
+def solve_options(args, base):
+    """`base` (a `fatjax.SolveOptions`) with the solver and tolerances the options name."""
+    from ..solvers import make_solver
+
+    return base.replace(solver=make_solver(args.solver), rtol=args.rtol, atol=args.atol)
 
 
 def setup_from_args(args):

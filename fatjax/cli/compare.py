@@ -9,18 +9,21 @@ from ._common import (
     UsageError,
     add_machine_arguments,
     add_setup_arguments,
+    add_solve_arguments,
     nonnegative_int,
     output_dir,
     positive_float,
     positive_int,
     print_json,
     setup_from_args,
+    solve_options,
 )
 
 
 def add_parser(subparsers):
     parser = subparsers.add_parser("compare", help="FAT against the baselines on one batch of initial states")
     add_setup_arguments(parser, x0=False, controller=False)
+    add_solve_arguments(parser)
     parser.add_argument(
         "--controllers",
         nargs="+",
@@ -84,6 +87,7 @@ def _applicable(setup, names):
 
 def run(args):
     from .._compare import QUANTILES, compare
+    from .._options import COMPARE_OPTIONS
     from .._settings import Execution, Independent, Lockstep
 
     setup = setup_from_args(args)
@@ -91,7 +95,10 @@ def run(args):
     x0s = initial_states(setup.system, args.n, args.seed)
     solving = Lockstep() if args.lockstep else Independent()
     execution = Execution(progress=False, out=args.out)
-    summaries = compare(setup.system, controllers, x0s, setup.t1, tol=args.tol, solving=solving, execution=execution)
+    options = solve_options(args, COMPARE_OPTIONS)
+    summaries = compare(
+        setup.system, controllers, x0s, setup.t1, tol=args.tol, options=options, solving=solving, execution=execution
+    )
     if args.json:
         print_json(
             {

@@ -10,6 +10,7 @@ from ._common import (
     UsageError,
     add_machine_arguments,
     add_setup_arguments,
+    add_solve_arguments,
     finite_float,
     nonnegative_float,
     nonnegative_int,
@@ -19,6 +20,7 @@ from ._common import (
     positive_int,
     print_json,
     setup_from_args,
+    solve_options,
 )
 
 SAMPLERS = ("box", "gauss", "grid")
@@ -69,7 +71,9 @@ def _add_size_arguments(parser):
 
 
 def _add_solving_arguments(parser):
-    """How each member is solved: the save grid, the step budget, lockstep, the retry."""
+    """How each member is solved: the method and tolerances, the save grid, the step budget,
+    lockstep, the retry."""
+    add_solve_arguments(parser)
     parser.add_argument(
         "--n-points",
         type=positive_int,
@@ -271,7 +275,7 @@ def run(args):
         tol=args.tol,
         n_points=args.n_points,
         perturbations=perturbations,
-        options=MONTECARLO_OPTIONS.replace(max_steps=args.max_steps),
+        options=solve_options(args, MONTECARLO_OPTIONS.replace(max_steps=args.max_steps)),
         solving=(Lockstep if args.lockstep else Independent)(retry=retry),
         stop=FixedSize() if args.until_ci is None else UntilInterval(args.until_ci),
         execution=Execution(chunk_size=args.chunk, out=args.out, progress=not args.json),

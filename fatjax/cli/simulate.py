@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from ._common import add_setup_arguments, output_file, positive_float, print_json, setup_from_args
+from ._common import add_setup_arguments, add_solve_arguments, output_file, print_json, setup_from_args, solve_options
 
 
 def add_parser(subparsers):
     parser = subparsers.add_parser("simulate", help="simulate one closed loop")
     add_setup_arguments(parser)
-    parser.add_argument("--rtol", type=positive_float, default=1e-6, help="relative tolerance (default %(default)s)")
-    parser.add_argument("--atol", type=positive_float, default=1e-8, help="absolute tolerance (default %(default)s)")
+    add_solve_arguments(parser)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument(
         "--plot", type=output_file(plot=True), metavar="FILE", help="write an overview figure (PNG, PDF, ...)"
@@ -41,7 +40,7 @@ def run(args):
     from .._simulate import simulate
 
     setup = setup_from_args(args)
-    rollout = simulate(*setup, options=SolveOptions(rtol=args.rtol, atol=args.atol))
+    rollout = simulate(*setup, options=solve_options(args, SolveOptions()))
     info = summary(args.system, setup, rollout) | {"order": args.order, "basis": args.basis, "delta": args.delta}
     if args.plot:
         from .. import plot

@@ -57,12 +57,14 @@ from ..samplers import box_batches, default_box
 from ._common import (
     UsageError,
     add_setup_arguments,
+    add_solve_arguments,
     nonnegative_float,
     output_file,
     positive_float,
     positive_int,
     print_json,
     setup_from_args,
+    solve_options,
 )
 
 # What of the paper's exponential gains to tune; the other setups have a constant K.
@@ -86,6 +88,7 @@ def default_names(system: str, controller_name: str, controller, objective: str 
 def add_parser(subparsers):
     parser = subparsers.add_parser("tune", help="tune a controller's gains by gradient descent on a closed-loop cost")
     add_setup_arguments(parser, x0=False)
+    add_solve_arguments(parser)
     # One start is one device's program, so `start_jax` makes one device for it; restarts
     # are split over a device per core.
     parser.set_defaults(t1=_defaults.TUNING_T1, devices=lambda args: 1 if args.restarts == 1 else None)
@@ -210,7 +213,9 @@ def run(args):
         tol=args.tol,
         scale=args.scale,
     )
-    objective = Objective(setup.system, cost, args.t1, options=OBJECTIVE_OPTIONS.replace(max_steps=args.max_steps))
+    objective = Objective(
+        setup.system, cost, args.t1, options=solve_options(args, OBJECTIVE_OPTIONS.replace(max_steps=args.max_steps))
+    )
     low, high = default_box(setup.system)
     sampler = box_batches(low, high, args.batch, args.bias)
     # The one place --seed becomes keys: training, validation and held-out starts from

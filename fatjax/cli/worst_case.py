@@ -8,6 +8,7 @@ from __future__ import annotations
 from ._common import (
     UsageError,
     add_setup_arguments,
+    add_solve_arguments,
     nonnegative_float,
     nonnegative_int,
     output_file,
@@ -15,6 +16,7 @@ from ._common import (
     positive_int,
     print_json,
     setup_from_args,
+    solve_options,
 )
 
 NAME = "worst-case"
@@ -25,6 +27,7 @@ def add_parser(subparsers):
         NAME, help="search the default box for the initial state with the largest final error"
     )
     add_setup_arguments(parser, x0=False)
+    add_solve_arguments(parser)
     parser.add_argument(
         "--budget", type=positive_int, default=512, help="rollouts the search may use (default %(default)s)"
     )
@@ -156,6 +159,7 @@ def run(args):
     import jax
     import numpy as np
 
+    from .._options import MONTECARLO_OPTIONS
     from .._worst_case import worst_case
 
     result = worst_case(
@@ -168,6 +172,7 @@ def run(args):
         t1=setup.t1,
         disturbance_bound=args.bias,
         tol=args.tol,
+        options=solve_options(args, MONTECARLO_OPTIONS),
     )
     info = _info(args, setup, result)
     if args.plot:
