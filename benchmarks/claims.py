@@ -7,11 +7,11 @@ gives it and how it is checked. Results, not timings (those are the benchmarks')
 - `--check`: measure them again and compare with what is published, exit 1 naming each
   claim that no longer holds within its tolerance or interval. What is published is
   `benchmarks/results/claims.json` (the numbers, each with the command, date and commit
-  that measured it), and the README's tables between `<!-- claim: NAME -->` and
-  `<!-- /claim -->` are rendered from it: a table that differs from its rendering fails
-  the check too, so no number is copied by hand;
-- `--update`: measure, write `claims.json`, and rewrite the README's tables; `--render`
-  only rewrites the tables from `claims.json` (after a change to how one is drawn);
+  that measured it), and the tables between `<!-- claim: NAME -->` and `<!-- /claim -->`
+  in the README and the documentation site's pages are rendered from it: a table that
+  differs from its rendering fails the check too, so no number is copied by hand;
+- `--update`: measure, write `claims.json`, and rewrite the tables; `--render` only
+  rewrites them from `claims.json` (after a change to how one is drawn);
 - `--quick`: only the claims marked quick (a few minutes: what CI checks); `--only`
   names claims; `--list` lists them with their commands.
 
@@ -39,7 +39,16 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 PUBLISHED = os.path.join(HERE, "results", "claims.json")
-DOCUMENTS = (os.path.join(ROOT, "README.md"),)
+# Where published tables are: the README and the documentation site's pages.
+DOCUMENTS = (
+    os.path.join(ROOT, "README.md"),
+    *sorted(
+        os.path.join(folder, name)
+        for folder, _, names in os.walk(os.path.join(ROOT, "docs"))
+        for name in names
+        if name.endswith(".md")
+    ),
+)
 TOLERANCE = 1e-2  # the paper's figures' scale: "within 1e-2" throughout
 
 

@@ -100,6 +100,7 @@ def __dir__():
 
 if TYPE_CHECKING:  # what static tools see: the eager imports the table above stands for
     from . import export, loss, paper, statistics, tune, zoo
+    from ._adjoint import StoredStepsAdjoint
     from ._compare import Summary, compare, summarize
     from ._montecarlo import MonteCarloResult, montecarlo
     from ._options import COMPARE_OPTIONS, MONTECARLO_OPTIONS, OBJECTIVE_OPTIONS, SolveOptions

@@ -29,13 +29,14 @@ def claims():
 def test_the_readme_tables_are_the_published_numbers(claims):
     published = claims.load_published()
     assert claims.stale_documents(published) == []
-    # Every claim with a table is published and has its block in the README.
-    with open(os.path.join(ROOT, "README.md")) as file:
-        readme = file.read()
+    # Every claim is published, and every table has its block in the README or the site.
+    documents = "".join(open(path).read() for path in claims.DOCUMENTS)
     for claim in claims.CLAIMS:
         assert claim.name in published, claim.name
         if claim.render is not None:
-            assert f"<!-- claim: {claim.name} -->" in readme, claim.name
+            assert f"<!-- claim: {claim.name} -->" in documents, claim.name
+    for name in claims.RENDERINGS:
+        assert f"<!-- claim: {name} -->" in documents, name
 
 
 def test_a_hand_edited_table_is_stale(claims, tmp_path):
@@ -43,6 +44,7 @@ def test_a_hand_edited_table_is_stale(claims, tmp_path):
     readme = tmp_path / "README.md"
     with open(os.path.join(ROOT, "README.md")) as file:
         text = file.read()
+    assert "| unicycle | y | 5 |" in text
     readme.write_text(text.replace("| unicycle | y | 5 |", "| unicycle | y | 6 |"))
     problems = claims.stale_documents(published, documents=(str(readme),))
     assert problems == ["README.md: the 'paper' table is not what claims.json renders"]
