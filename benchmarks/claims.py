@@ -142,7 +142,9 @@ def _percent(fraction: float) -> str:
 
 
 def _interval(ci) -> str:
-    return f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+    """A 95 % interval in percent, its ends rounded outwards (99.96 % shows as 99.9, not 100)."""
+    low, high = np.floor(1000 * ci[0]) / 10, np.ceil(1000 * ci[1]) / 10
+    return f"[{low:.1f}, {high:.1f}]"
 
 
 # --- the claims ---------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """Every name and default the library and the command line share, in one module that
 imports nothing: the CLI builds its parser from it without JAX (`fatjax --help` answers at
 once), and the library's registries and signatures read the same values, so that the two
-cannot drift. Where a default was chosen by measurement, the README's defaults table says
+cannot drift. Where a default was chosen by measurement, the documentation's defaults table says
 how."""
 
 # Names: what each registry holds (tests/test_cli.py checks every registry against its names).
@@ -29,7 +29,7 @@ TUNING_MAX_STEPS = 4096  # fatjax.loss.Objective (its memory, with the stored-st
 CHUNK_SIZE = 1024
 
 # Tuning: the horizon (past it the e^t gains make the loop stiff) and the restarts (one
-# restart in three reached >= 95 % held out on the README's tuning command, 12 of 36 tried:
+# restart in three reached >= 95 % held out on the tuning guide's command, 12 of 36 tried:
 # all of 8 miss about one time in 25, all of 4 one time in 5).
 TUNING_T1 = 5.0
 TUNING_RESTARTS = 8

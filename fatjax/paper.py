@@ -3,7 +3,7 @@
 `fatjax.simulate(*fatjax.paper.unicycle())` reproduces Fig. 2, and
 `fatjax.simulate(*fatjax.paper.rolling_ball())` Fig. 4. The paper leaves the basis
 order `N`, `delta`, the radius `R` and the final time open; the defaults here are
-documented in the README and every one can be set.
+documented on the site's defaults page and every one can be set.
 """
 
 from __future__ import annotations

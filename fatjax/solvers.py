@@ -13,7 +13,7 @@ steps and the solutions agree to rounding; the tests check both against the meth
 Use it like any diffrax solver: `fatjax.SolveOptions(fatjax.Unrolled(diffrax.Dopri8()))`.
 `Tsit5Unrolled()` is `SolveOptions`'s default solver: 2-3x faster under `vmap`
 (Monte-Carlo, tuning, batches). One unbatched rollout with a dense save grid is the
-exception (501 saved points: 7.1 against 3.6 ms on the unicycle; the README's solver
+exception (501 saved points: 7.1 against 3.6 ms on the unicycle; the site's solver
 section), where `diffrax.Tsit5()` is quicker. It takes every term its method takes
 (`ODETerm`, `MultiTerm`, a CDE's or an SDE's `ControlTerm`) and, like it, reuses the last
 stage on each (the field does not depend on the control), unless the term flags its field

@@ -27,12 +27,12 @@ Defaults, and why:
   on itself, `theta(t) = theta0 f(t)` for every start, and starts heading along `x` can
   never move sideways: no gain removes that band (notebook 06). A tuned `dhat(0)` gives the
   heading one start-independent turn that does, and it is what takes the held-out
-  fraction within `1e-2` at `t1 = 10` to 100 % (README, "Gain tuning").
+  fraction within `1e-2` at `t1 = 10` to 100 % (the tuning guide).
 - `--restarts`: optimisations from the starting values and from random perturbations of
   them, side by side in one compiled program; the winner is the one with the lowest loss
   on a validation batch of other starts. One optimisation path can land in a poor basin by
   accident (rounding-level changes to the code moved the unicycle's held-out fraction at
-  1e-2 from 100 % to 77 % with one start); see the README for the measured default.
+  1e-2 from 100 % to 77 % with one start); the tuning guide has the measured default.
 - Keys: `--seed` is turned into one key here, split into the training batches', the
   validation batch's, the held-out batch's and the restarts' keys, so the three batches
   never share a start.
