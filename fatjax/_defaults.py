@@ -7,7 +7,16 @@ how."""
 # Names: what each registry holds (tests/test_cli.py checks every registry against its names).
 SYSTEM_NAMES = ("brockett", "car", "chained", "rolling-ball", "trailer", "unicycle")  # fatjax.zoo.SETUPS
 CONTROLLER_NAMES = ("fat", "plain", "polar", "samson")  # fatjax.zoo.controller
-BASIS_NAMES = ("polynomial", "legendre", "chebyshev", "fourier", "bumps")  # fatjax.make_basis
+BASIS_NAMES = (
+    "polynomial",
+    "legendre",
+    "chebyshev",
+    "fourier",
+    "bumps",
+    "state-polynomial",
+    "state-fourier",
+    "radial",
+)  # fatjax.make_basis
 ROBUST_NAMES = ("sign", "saturation", "tanh")  # fatjax.make_robust
 SOLVER_NAMES = ("tsit5", "dopri5", "dopri8", "bosh3")  # fatjax.solvers.make_solver: each unrolled
 

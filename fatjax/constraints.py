@@ -135,5 +135,9 @@ class Tunable(NamedTuple):
 
     get: Callable  # owner -> the field (None where it defaults)
     constraint: AbstractConstraint
-    shape: str = "state"  # tuned as: "state" one per state (m,); "scalar" (); "matrix" (m, m); "table" (N + 1, m)
-    gain: type | None = None  # for a controller's entry taken from its gain: the gain class
+    # tuned as: "state" one per state (m,); "scalar" (); "matrix" (m, m); "table" (N + 1, m);
+    # "own" the field's own shape (a basis's centres)
+    shape: str = "state"
+    # for a controller's entry taken from one of its parts (its gain, its basis): the part's
+    # attribute and the class it must be for the entry to apply, e.g. ("gain", ExponentialGain)
+    part: tuple[str, type | tuple[type, ...]] | None = None

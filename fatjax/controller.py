@@ -20,7 +20,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._checks import check_nonnegative, check_positive, check_vector, concrete
-from .basis import AbstractBasis, Polynomial
+from .basis import AbstractBasis, Polynomial, basis_tunables
 from .constraints import SPD, NonNegative, Positive, Real, Tunable
 from .gains import AbstractGain, ConstantGain, gain_tunables
 from .robust import AbstractRobust, Sign, make_robust
@@ -100,6 +100,7 @@ class FATController(AbstractController):
 
     tunables: ClassVar[Mapping[str, Tunable]] = {
         **gain_tunables(),
+        **basis_tunables(),
         "gamma": Tunable(operator.attrgetter("gamma"), Positive()),
         "delta": Tunable(operator.attrgetter("delta"), NonNegative()),
         "width": Tunable(operator.attrgetter("robust.width"), Positive()),  # the robust term's boundary layer
@@ -150,6 +151,7 @@ class FATController(AbstractController):
 
     def check(self, system):
         m = system.state_dim
+        self.basis.check(m)
         gain_shape = eqx.filter_eval_shape(self.gain, 0.0).shape
         if gain_shape not in ((), (m,)):
             raise ValueError(
@@ -202,11 +204,12 @@ def check_tunable_names(controller, names) -> tuple[str, ...]:
     for name in names:
         if name not in fields:
             raise ValueError(f"cannot tune {name!r}: the parameters of {type(controller).__name__} are {known}")
-        gain = fields[name].gain
-        if gain is not None and not isinstance(controller.gain, gain):
+        part = fields[name].part
+        if part is not None and not isinstance(getattr(controller, part[0]), part[1]):
+            owners = " or ".join(cls.__name__ for cls in (part[1] if isinstance(part[1], tuple) else (part[1],)))
             raise ValueError(
-                f"{name!r} is a parameter of {gain.__name__}, but the "
-                f"controller's gain is {type(controller.gain).__name__}"
+                f"{name!r} is a parameter of {owners}, but the "
+                f"controller's {part[0]} is {type(getattr(controller, part[0])).__name__}"
             )
     if len(set(names)) != len(names):
         raise ValueError(f"names must not repeat, got {list(names)}")

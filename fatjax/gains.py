@@ -96,7 +96,7 @@ def gain_tunables(*classes: type[AbstractGain]) -> dict[str, Tunable]:
     controller and marked with their gain class (tunable only while the gain is one)."""
     classes = classes or (ConstantGain, ExponentialGain)
     return {
-        name: Tunable(_through_gain(entry.get), entry.constraint, entry.shape, gain=cls)
+        name: Tunable(_through_gain(entry.get), entry.constraint, entry.shape, part=("gain", cls))
         for cls in classes
         for name, entry in cls.tunables.items()
     }

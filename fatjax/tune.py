@@ -87,12 +87,13 @@ TUNABLE = {
 
 
 def tunable(controller: AbstractController) -> tuple[str, ...]:
-    """The names of `controller`'s parameters that `tune` can move (of its gain's, those
-    of the gain class it has: `k` for a `ConstantGain`, `a, b, rate` for an `ExponentialGain`)."""
+    """The names of `controller`'s parameters that `tune` can move (of its gain's and its
+    basis's, those of the class it has: `k` for a `ConstantGain`, `a, b, rate` for an
+    `ExponentialGain`, `period` for a `Fourier` basis)."""
     return tuple(
         name
         for name, field in tunable_table(controller).items()
-        if field.gain is None or isinstance(controller.gain, field.gain)
+        if field.part is None or isinstance(getattr(controller, field.part[0]), field.part[1])
     )
 
 
@@ -101,6 +102,8 @@ def _shape(field: Tunable, controller, system: AbstractSystem) -> tuple[int, ...
     m = system.state_dim
     if field.shape == "table":
         return (controller.basis.size, m)
+    if field.shape == "own":
+        return tuple(jnp.shape(field.get(controller)))
     return {"state": (m,), "scalar": (), "matrix": (m, m)}[field.shape]
 
 

@@ -125,7 +125,7 @@ def test_the_shared_names_are_the_registries():
     assert tuple(sorted(zoo.SETUPS)) == _defaults.SYSTEM_NAMES
     assert tuple(robust._BY_NAME) == _defaults.ROBUST_NAMES
     for name in _defaults.BASIS_NAMES:
-        assert isinstance(basis.make_basis(name, 2), basis.AbstractBasis)
+        assert isinstance(basis.make_basis(name, 2, 10.0, zoo.SETUPS["unicycle"]().system), basis.AbstractBasis)
     setup = zoo.SETUPS["unicycle"]()
     assert {name for name in _defaults.CONTROLLER_NAMES if name != "samson"} == {
         name for name in _defaults.CONTROLLER_NAMES if _applies_to_unicycle(zoo, name, setup)

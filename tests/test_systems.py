@@ -136,9 +136,45 @@ def test_names_and_units():
 
 @pytest.mark.parametrize("name", fatjax.BASIS_NAMES)
 def test_bases_shapes(name):
-    basis = fatjax.make_basis(name, 3, 10.0)
-    values = jax.vmap(lambda t: basis(t, jnp.zeros(3)))(jnp.linspace(0, 12, 7))
+    basis = fatjax.make_basis(name, 3, 10.0, fatjax.Unicycle())
+    x = jnp.array([0.5, -1.0, 0.3])
+    values = jax.vmap(lambda t: basis(t, x))(jnp.linspace(0, 12, 7))
     assert values.shape == (7, basis.size) and np.all(np.isfinite(values))
+
+
+def test_state_bases_match_numpy():
+    x, t = np.array([0.5, -1.0, 0.3]), 1.7
+    product = fatjax.StateProduct(fatjax.Polynomial(2), (0, 2))(t, jnp.asarray(x))
+    b = t ** np.arange(3)
+    np.testing.assert_allclose(product, np.concatenate([b, x[0] * b, x[2] * b]), rtol=1e-12)
+    fourier = fatjax.StateFourier((1, 2), period=4.0)(t, jnp.asarray(x))
+    w = 2 * np.pi / 4.0
+    np.testing.assert_allclose(
+        fourier,
+        [1.0, x[1] * np.cos(w * t), x[2] * np.cos(w * t), x[1] * np.sin(w * t), x[2] * np.sin(w * t)],
+        rtol=1e-12,
+    )
+    centers = np.array([[0.0, 0.0, 0.0], [1.0, -1.0, 0.0]])
+    radial = fatjax.Radial(centers, 0.5)(t, jnp.asarray(x))
+    np.testing.assert_allclose(radial[1:], np.exp(-0.5 * np.sum((x - centers) ** 2, axis=1) / 0.25), rtol=1e-12)
+    assert radial[0] == 1.0
+    custom = fatjax.Custom(lambda t, x: jnp.array([x[0] * t, jnp.sin(x[1])]), 2)(t, jnp.asarray(x))
+    np.testing.assert_allclose(custom, [x[0] * t, np.sin(x[1])], rtol=1e-12)
+    grid = fatjax.Radial.on_box([-1.0, -1.0, 0.0], [1.0, 1.0, 0.0], per_state=3)
+    assert grid.centers.shape == (27, 3) and float(grid.radius) == 1.0
+
+
+def test_state_bases_refuse_what_does_not_fit():
+    with pytest.raises(ValueError, match="states"):
+        fatjax.StateProduct(fatjax.Polynomial(1), (0, 0))
+    with pytest.raises(ValueError, match="past the plant"):
+        fatjax.FATController(fatjax.StateFourier((3,))).check(fatjax.Unicycle())
+    with pytest.raises(ValueError, match="coordinates"):
+        fatjax.FATController(fatjax.Radial(np.zeros((2, 5)))).check(fatjax.Unicycle())
+    with pytest.raises(ValueError, match="needs the plant"):
+        fatjax.make_basis("radial", 2)
+    with pytest.raises(TypeError, match="fn must be"):
+        fatjax.Custom(3, 2)
 
 
 def test_bases_match_numpy():

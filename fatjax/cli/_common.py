@@ -265,18 +265,14 @@ def setup_from_args(args):
     from ..basis import make_basis
     from ..robust import make_robust
 
-    options = dict(
-        order=args.order,
-        basis=make_basis(args.basis, args.order, args.t1),
-        t1=args.t1,
-        delta=args.delta,
-        robust=make_robust(args.robust, args.width),
-    )
+    options = dict(order=args.order, t1=args.t1, delta=args.delta, robust=make_robust(args.robust, args.width))
     if args.radius is not None:
         if args.system != "rolling-ball":
             raise UsageError("--radius applies only to rolling-ball")
         options["radius"] = args.radius
-    setup = system_setup(args.system)(**options)
+    # A state basis is sized by the plant: the setup's plant first, then its basis.
+    plant = system_setup(args.system)(**options).system
+    setup = system_setup(args.system)(**options, basis=make_basis(args.basis, args.order, args.t1, plant))
     x0 = getattr(args, "x0", None)
     if x0 is not None:
         m = setup.system.state_dim
