@@ -8,13 +8,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.flatten_util import ravel_pytree
 
 import fatjax
-from fatjax import tune as tuning
 from fatjax import zoo
 from fatjax.cli import main
 from fatjax.loss import Cost, Objective
+
+from .gradients import check_against_central_differences
 
 STATE_BASES = ("state-polynomial", "state-fourier", "radial")
 
@@ -59,23 +59,7 @@ def test_gradients_of_state_bases_match_central_differences(basis, names):
         options=fatjax.SolveOptions(rtol=1e-11, atol=1e-11, max_steps=4000),
     )
     x0s = jnp.array([[1.0, 0.5, 0.4], [-0.5, 1.0, -0.8]])
-    start = tuning.tunable_values(controller, system, names)
-    theta = tuning.unconstrain(start, controller)
-
-    def parameterise(theta):
-        return fatjax.with_values(controller, tuning.constrain(theta, start, controller))
-
-    loss = jax.jit(lambda theta: objective(parameterise(theta), x0s)[0])
-    (value, members), gradient = jax.jit(lambda t: objective.value_and_grad(parameterise, t, x0s))(theta)
-    assert not np.any(members.failed) and np.isclose(value, loss(theta), rtol=1e-12)
-    flat, unflatten = ravel_pytree(theta)
-    gradient = ravel_pytree(gradient)[0]
-    h = 1e-5
-    for direction in list(np.eye(flat.size)) + [np.random.default_rng(0).normal(size=flat.size)]:
-        direction = jnp.asarray(direction)
-        difference = (loss(unflatten(flat + h * direction)) - loss(unflatten(flat - h * direction))) / (2 * h)
-        exact = gradient @ direction
-        assert abs(exact - difference) <= 1e-5 * max(abs(exact), 1e-8), (exact, difference)
+    check_against_central_differences(objective, controller, names, x0s, h=1e-5, rtol=1e-5, floor=1e-8)
 
 
 def test_a_state_basis_from_the_command_line(tmp_path, capsys):

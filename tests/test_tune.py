@@ -21,6 +21,7 @@ from fatjax import tune as tuning
 from fatjax.cli import main
 from fatjax.loss import Cost, Objective
 
+from .gradients import check_against_central_differences
 from .tracing import CountingBasis
 
 NAMES = ("a", "b", "rate", "gamma", "delta", "width", "weight", "dhat0")
@@ -394,24 +395,8 @@ def test_baseline_gradient_matches_central_differences_and_tune_lowers_the_loss(
         n_points=3,
         options=fatjax.SolveOptions(rtol=1e-12, atol=1e-12, max_steps=4000),
     )
-    start = tuning.tunable_values(controller, system, names)
-    theta = tuning.unconstrain(start, controller)
-
-    def parameterise(theta):
-        return fatjax.with_values(controller, tuning.constrain(theta, start, controller))
-
-    batch = jax.jit(lambda theta: objective(parameterise(theta), x0s)[0])
-    (loss, members), gradient = eqx.filter_jit(objective.value_and_grad)(parameterise, theta, x0s)
-    assert not np.any(members.failed) and np.isclose(loss, batch(theta), rtol=1e-12)
-    flat, unflatten = ravel_pytree(theta)
-    gradient = ravel_pytree(gradient)[0]
+    gradient = check_against_central_differences(objective, controller, names, x0s, h=1e-4, rtol=1e-4)
     assert np.all(gradient != 0)  # every parameter moves the cost
-    h = 1e-4
-    for direction in list(np.eye(flat.size)) + [np.random.default_rng(1).normal(size=flat.size)]:
-        direction = jnp.asarray(direction)
-        finite_difference = (batch(unflatten(flat + h * direction)) - batch(unflatten(flat - h * direction))) / (2 * h)
-        exact = gradient @ direction
-        assert abs(exact - finite_difference) <= 1e-4 * abs(exact), (exact, finite_difference)
     result = tuning.tune(objective, controller, names, x0s, steps=6, learning_rate=0.1, progress=False)
     assert type(result.controller) is type(controller) and list(result.values) == names.split(",")
     assert result.final_loss == min(result.loss_history) < result.initial_loss
