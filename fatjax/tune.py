@@ -352,8 +352,8 @@ class AbstractCallback:
 
 
 class EarlyStopping(AbstractCallback):
-    """Stop after `patience` steps in which no restart improved its best loss by a
-    relative `min_delta`."""
+    """Stop after `patience` steps in which no restart improved its best loss (over every
+    step before, a resumed run's included) by a relative `min_delta`."""
 
     def __init__(self, patience: int, min_delta: float = 1e-4):
         check_int("patience", patience, minimum=1)
@@ -361,13 +361,13 @@ class EarlyStopping(AbstractCallback):
         self.patience, self.min_delta = patience, min_delta
 
     def start(self, run):
-        self._best, self._since = run.best_loss.copy(), 0
+        self._since = 0
 
     def after_step(self, run, better):
-        loss = np.asarray(run.history[-1])
+        history = np.asarray(run.history, dtype=float).reshape(run.step, run.restarts)
+        loss, before = history[-1], history[:-1].min(axis=0) if run.step > 1 else np.full(run.restarts, np.inf)
         with np.errstate(invalid="ignore"):  # inf - inf before a first finite loss: not an improvement
-            improved = loss < self._best - self.min_delta * np.abs(self._best)
-        self._best = np.minimum(self._best, loss)
+            improved = loss < before - self.min_delta * np.abs(before)
         self._since = 0 if improved.any() else self._since + 1
         return self._since >= self.patience
 
