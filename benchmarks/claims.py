@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import functools
 import json
 import os
 import re
@@ -386,61 +387,65 @@ TUNING_SEEDS = range(5)
 TUNE_COMMAND = ("tune", "unicycle", "--tol", "0.01", "--t1", "10", "--steps", "60", "--batch", "64")
 # The README's tuning table: objective and parameters per row (the default names where None).
 TUNING_ROWS = {
+    "converged, a, b, gamma, dhat0": ("--objective", "converged"),
+    "terminal, a, b, gamma, dhat0": ("--objective", "terminal"),
     "running, a, b, gamma, rate": ("--objective", "running", "--tune", "a,b,gamma,rate"),
     "converged, a, b, gamma": ("--objective", "converged", "--tune", "a,b,gamma"),
     "converged, a, b, gamma, rate": ("--objective", "converged", "--tune", "a,b,gamma,rate"),
-    "converged, a, b, gamma, dhat0": ("--objective", "converged"),
-    "terminal, a, b, gamma, dhat0": ("--objective", "terminal"),
 }
 HEADLINE = "converged, a, b, gamma, dhat0"
 PARAMS = os.path.join(HERE, "results", "tuned")
 
 
-def _tuning() -> dict:
-    rows = {}
+def _slug(row: str) -> str:
+    return row.replace(", ", "-").replace(" ", "")
+
+
+def _tuning(row: str) -> dict:
+    """One row of the tuning table: the command for each seed, its held-out report, and for
+    the headline row a 10,000-member study of each seed's parameters."""
+    seeds = {}
     os.makedirs(PARAMS, exist_ok=True)
-    for row, options in TUNING_ROWS.items():
-        seeds = {}
-        for seed in TUNING_SEEDS:
-            out = os.path.join(PARAMS, f"unicycle-{row.replace(', ', '-').replace(' ', '')}-seed{seed}.json")
-            info = cli(*TUNE_COMMAND, *options, "--seed", str(seed), "--out", out)
-            tuned = info["heldout"]["tuned_sign"]
-            entry = {
-                "params_file": os.path.relpath(out, ROOT),
-                "heldout": tuned["converged_fraction"],
-                "heldout_ci95": tuned["converged_fraction_ci95"],
-                "start": info["heldout"]["start"]["converged_fraction"],
-                "peak_input": tuned["peak_input"]["max"] if tuned["peak_input"] else None,
-                "restarts": len(info["restarts"]),
-                "seconds": info["tune_seconds"],
-            }
-            if row == HEADLINE:
-                study = cli("montecarlo", "unicycle", "--n", "10000", "--params", out, "--tol", "0.01")
-                entry["study"] = study["converged_fraction"]
-                entry["study_ci95"] = study["converged_fraction_ci95"]
-            seeds[str(seed)] = entry
-        rows[row] = seeds
-    return rows
+    for seed in TUNING_SEEDS:
+        out = os.path.join(PARAMS, f"unicycle-{_slug(row)}-seed{seed}.json")
+        info = cli(*TUNE_COMMAND, *TUNING_ROWS[row], "--seed", str(seed), "--out", out)
+        tuned = info["heldout"]["tuned_sign"]
+        entry = {
+            "params_file": os.path.relpath(out, ROOT),
+            "heldout": tuned["converged_fraction"],
+            "heldout_ci95": tuned["converged_fraction_ci95"],
+            "start": info["heldout"]["start"]["converged_fraction"],
+            "peak_input": tuned["peak_input"]["max"] if tuned["peak_input"] else None,
+            "restarts": len(info["restarts"]),
+            "seconds": info["tune_seconds"],
+        }
+        if row == HEADLINE:
+            study = cli("montecarlo", "unicycle", "--n", "10000", "--params", out, "--tol", "0.01")
+            entry["study"] = study["converged_fraction"]
+            entry["study_ci95"] = study["converged_fraction_ci95"]
+        seeds[str(seed)] = entry
+    return seeds
 
 
 def _tuning_check(published, measured) -> list[str]:
     problems = []
-    for row, seeds in measured.items():
-        for seed, entry in seeds.items():
-            was = published[row][seed]
-            problems += within(was["heldout_ci95"], entry["heldout"], f"{row}, seed {seed}: held-out")
-            if "study" in was:
-                problems += within(was["study_ci95"], entry["study"], f"{row}, seed {seed}: 10,000-member study")
+    for seed, entry in measured.items():
+        was = published[seed]
+        problems += within(was["heldout_ci95"], entry["heldout"], f"seed {seed}: held-out")
+        if "study" in was:
+            problems += within(was["study_ci95"], entry["study"], f"seed {seed}: 10,000-member study")
     return problems
 
 
-def _tuning_render(published) -> str:
+def _tuning_render(published: dict) -> str:
+    """The tuning table, a row per row claim (`published`: claim name -> its values)."""
     rows = [
         "| objective, tuned | held-out within 1e-2, start -> tuned: median | worst seed | each seed 0-4 | "
         "peak \\|u\\| (worst) | time (median) |",
         "| --- | --- | --- | --- | ---: | ---: |",
     ]
-    for row, seeds in published.items():
+    for row in TUNING_ROWS:
+        seeds = published[f"tuning-{_slug(row)}"]
         entries = [seeds[str(s)] for s in TUNING_SEEDS]
         fractions = [e["heldout"] for e in entries]
         order = np.argsort(fractions)
@@ -455,8 +460,8 @@ def _tuning_render(published) -> str:
     return "\n".join(rows)
 
 
-def _tuned_study_render(published) -> str:
-    seeds = published[HEADLINE]
+def _tuned_study_render(published: dict) -> str:
+    seeds = published[f"tuning-{_slug(HEADLINE)}"]
     rows = [
         "| seed | held-out (256) within 1e-2 | 10,000-member study within 1e-2 | restarts |",
         "| ---: | ---: | ---: | ---: |",
@@ -635,16 +640,23 @@ CLAIMS = (
         _gain_tuning_check,
         _gain_tuning_render,
     ),
-    Claim(
-        "tuning",
-        "fatjax " + " ".join(TUNE_COMMAND) + " --objective OBJ [--tune NAMES] --seed S --json (S = 0..4)",
-        _tuning,
-        _tuning_check,
-        _tuning_render,
+    *(
+        Claim(
+            f"tuning-{_slug(row)}",
+            "fatjax " + " ".join((*TUNE_COMMAND, *options)) + " --seed S --json (S = 0..4)",
+            functools.partial(_tuning, row),
+            _tuning_check,
+        )
+        for row, options in TUNING_ROWS.items()
     ),
 )
-# A second table from the tuning claim's measurements (rendered, not measured twice).
-RENDERINGS = {"tuned-study": ("tuning", _tuned_study_render)}
+# Tables drawn from several claims' measurements (rendered, not measured twice): block name
+# -> (the claims it reads, render({claim: values})).
+_TUNING_CLAIMS = tuple(f"tuning-{_slug(row)}" for row in TUNING_ROWS)
+RENDERINGS = {
+    "tuning": (_TUNING_CLAIMS, _tuning_render),
+    "tuned-study": ((f"tuning-{_slug(HEADLINE)}",), _tuned_study_render),
+}
 
 
 # --- the command line ---------------------------------------------------------------------
@@ -672,9 +684,9 @@ def renderings(published: dict) -> dict[str, str]:
     for claim in CLAIMS:
         if claim.render is not None and claim.name in published:
             tables[claim.name] = claim.render(published[claim.name]["values"])
-    for name, (source, render) in RENDERINGS.items():
-        if source in published:
-            tables[name] = render(published[source]["values"])
+    for name, (sources, render) in RENDERINGS.items():
+        if all(source in published for source in sources):
+            tables[name] = render({source: published[source]["values"] for source in sources})
     return tables
 
 
@@ -759,18 +771,17 @@ def main(argv=None) -> int:
     stamp = {"date": datetime.date.today().isoformat(), "commit": _commit()}
     for claim in claims:
         values = claim.measure()
-        print(f"{claim.name}: {claim.command}")
-        print(json.dumps(values, indent=1) if claim.render is None else claim.render(values))
+        print(f"{claim.name}: {claim.command}", flush=True)
+        print(json.dumps(values, indent=1) if claim.render is None else claim.render(values), flush=True)
         if args.update:
-            published[claim.name] = {"command": claim.command, **stamp, "values": values}
-    if args.update:
-        # Re-read what is published: another run (of other claims) may have written since.
-        published = load_published() | {name: published[name] for name in (c.name for c in claims)}
-        os.makedirs(os.path.dirname(PUBLISHED), exist_ok=True)
-        with open(PUBLISHED, "w") as file:
-            json.dump(published, file, indent=1)
-            file.write("\n")
-        _write_documents(published)
+            # Published as soon as measured (a long update cut short keeps what it finished),
+            # into what is published now (another run, of other claims, may have written).
+            published = load_published() | {claim.name: {"command": claim.command, **stamp, "values": values}}
+            os.makedirs(os.path.dirname(PUBLISHED), exist_ok=True)
+            with open(PUBLISHED, "w") as file:
+                json.dump(published, file, indent=1)
+                file.write("\n")
+            _write_documents(published)
     return 0
 
 
