@@ -91,7 +91,16 @@ def compare(
     controller over the rows of `x0s` (`options`, default `COMPARE_OPTIONS`; `n_points`,
     `solving` go to it), run as `execution` says (default: no progress bar), and with
     `execution.out=DIR` controller `name`'s study is kept in (and resumed from)
-    `DIR/name`. Every controller is checked against `system` before anything runs.
+    `DIR/name`. Every controller is checked against `system` before anything runs;
+    raises `TypeError`/`ValueError` naming the argument.
+
+    ```python
+    setup = fatjax.paper.unicycle()
+    x0s = fatjax.initial_states(fatjax.Box.default(setup.system), jax.random.key(0), 4)
+    controllers = {"fat": setup.controller, "polar": fatjax.PolarUnicycle()}
+    summaries = fatjax.compare(setup.system, controllers, x0s, setup.t1)
+    assert list(summaries) == ["fat", "polar"]
+    ```
     """
     execution = Execution(progress=False) if execution is None else execution
     if not isinstance(execution, Execution):

@@ -364,7 +364,20 @@ def montecarlo(
       progress=True)`: members per device per compiled step, the devices, a study folder
       that each chunk is written to and resumed from, the progress bar.
 
-    Raises `TypeError`/`ValueError` naming the argument, before anything compiles.
+    Returns a `fatjax.MonteCarloResult` (per member: `x0`, `final_state`, `converged`,
+    `successful`, ...; `converged_fraction` and its `converged_fraction_ci95`;
+    `fatjax.statistics.summary(result)` for the statistics). Raises
+    `TypeError`/`ValueError` naming the argument, before anything compiles.
+
+    ```python
+    setup = fatjax.paper.unicycle()
+    result = fatjax.montecarlo(
+        setup.system, setup.controller, None, 8, key=jax.random.key(0), t1=setup.t1,
+        execution=fatjax.Execution(progress=False),
+    )
+    low, high = result.converged_fraction_ci95
+    assert low <= result.converged_fraction <= high
+    ```
     """
     sampler, n, perturbations, options, solving, stop, execution = _checked(
         system, controller, sampler, n, perturbations, options, solving, stop, execution

@@ -233,6 +233,16 @@ def simulate(
 
     Compiled once per structure: new values of `x0`, `t1`, gains, `delta`, ... reuse the
     compiled program. Works under `jax.vmap` (over `x0`, gains, ...) and `jax.grad`.
+
+    Returns a `fatjax.Rollout` (`ts`, `xs`, `us`, `dhat`, `final_state`, `successful`,
+    `result`, `num_steps`). Raises `TypeError`/`ValueError` naming the argument, before
+    anything compiles.
+
+    ```python
+    system, controller, x0, t1 = fatjax.paper.unicycle()  # Fig. 2's setup
+    rollout = fatjax.simulate(system, controller, x0, t1, n_points=11)
+    assert rollout.successful and rollout.xs.shape == (11, 3)
+    ```
     """
     x0, ts, options = _checked(system, controller, x0, t0, t1, ts, n_points, options, ())
     t0, t1 = jnp.asarray(t0, x0.dtype), jnp.asarray(t1, x0.dtype)

@@ -396,7 +396,15 @@ def worst_case(
     - `options`: how each rollout is integrated (`fatjax.SolveOptions`, default
       `MONTECARLO_OPTIONS`: a batch of starts waits for its slowest member).
 
-    Raises `TypeError`/`ValueError` naming the argument, before anything compiles.
+    Returns a `fatjax.WorstCaseResult` (`x0`, `final_error`, `found_by`, `search`,
+    `random`, `sensitive`, ...). Raises `TypeError`/`ValueError` naming the argument,
+    before anything compiles.
+
+    ```python
+    setup = fatjax.paper.unicycle()
+    worst = fatjax.worst_case(setup.system, setup.controller, key=jax.random.key(0), budget=28, starts=2, t1=2.0)
+    assert worst.final_error >= worst.random.final_error
+    ```
     """
     options = MONTECARLO_OPTIONS if options is None else options
     problem, key = _validated(system, controller, key, t1, box, disturbance_bound, tol, compare_random, options)

@@ -498,8 +498,20 @@ def tune(
 
     The sign robust term is tuned as `tanh` (see `fatjax.smooth`). With a fixed batch
     `final_loss` is the winner's best loss in `loss_history`; with fresh batches both
-    `initial_loss` and `final_loss` are measured on the first batch. Raises
-    `TypeError`/`ValueError` naming the argument, before anything compiles.
+    `initial_loss` and `final_loss` are measured on the first batch.
+
+    Returns a `TuneResult` (the tuned `controller`, its `values`, `loss_history`, every
+    restart's result in `restarts`, ...). Raises `TypeError`/`ValueError` naming the argument, before
+    anything compiles.
+
+    ```python
+    from fatjax.tune import tune
+    setup = fatjax.paper.unicycle()
+    objective = fatjax.Objective(setup.system, fatjax.Cost(), t1=1.0, n_points=5)
+    x0s = fatjax.initial_states(fatjax.Box.default(setup.system), jax.random.key(1), 4)
+    result = tune(objective, setup.controller, ("a", "b"), x0s, steps=2, progress=False)
+    assert len(result.loss_history) == 2
+    ```
     """
     callbacks = tuple(callbacks)
     _check_tune_arguments(objective, steps, learning_rate, clip, optimizer, restarts, spread, callbacks)

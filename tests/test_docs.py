@@ -1,12 +1,17 @@
 """The documentation site's generated pages: every public name has a reference entry, the
 command-line page lists every subcommand and option the parsers have, and the examples in
-the guides run. (CI builds the site itself: `mkdocs build --strict`.)"""
+the guides and in the public docstrings run. (CI builds the site itself: `mkdocs build
+--strict`.)"""
 
 import argparse
 import importlib.util
+import inspect
 import pathlib
 import re
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 import fatjax
@@ -63,3 +68,43 @@ def test_the_examples_run(page, tmp_path, monkeypatch):
     for block in _python_blocks(ROOT / "docs" / page):
         exec(compile(block.replace("10_000", "16"), page, "exec"), namespace)  # noqa: S102
     assert (tmp_path / "unicycle.png").exists() and (tmp_path / "unicycle-study.png").exists()
+
+
+def _docstring_examples() -> dict[str, str]:
+    """Every ```python block in the docstrings of the public API (`fatjax.__all__`, each
+    public module's names, and the methods of public classes), by where it is."""
+    seen, blocks = set(), {}
+
+    def visit(where, obj):
+        # Only fatjax's own objects: not what a class inherits from diffrax or equinox.
+        home = obj.__name__ if inspect.ismodule(obj) else getattr(obj, "__module__", None) or ""
+        if id(obj) in seen or not home.startswith("fatjax"):
+            return
+        seen.add(id(obj))
+        for i, block in enumerate(re.findall(r"```python\n(.*?)```", inspect.getdoc(obj) or "", flags=re.S)):
+            blocks[f"{where}[{i}]"] = inspect.cleandoc(block)
+        if inspect.ismodule(obj):
+            for name in getattr(obj, "__all__", ()):
+                visit(f"{where}.{name}", getattr(obj, name))
+        elif inspect.isclass(obj):
+            for name, member in vars(obj).items():
+                if not name.startswith("_") and callable(member):
+                    visit(f"{where}.{name}", member)
+
+    for name in fatjax.__all__:
+        visit(f"fatjax.{name}", getattr(fatjax, name))
+    visit("fatjax.tune", importlib.import_module("fatjax.tune"))
+    return blocks
+
+
+def test_there_are_docstring_examples():
+    examples = _docstring_examples()
+    for where in ("fatjax.simulate", "fatjax.montecarlo", "fatjax.compare", "fatjax.worst_case", "fatjax.tune.tune"):
+        assert f"{where}[0]" in examples, where
+
+
+@pytest.mark.parametrize("where", sorted(_docstring_examples()))
+def test_docstring_example_runs(where, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    namespace = {"fatjax": fatjax, "jax": jax, "jnp": jnp, "np": np}
+    exec(compile(_docstring_examples()[where], where, "exec"), namespace)  # noqa: S102
