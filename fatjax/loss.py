@@ -1,6 +1,7 @@
 """Closed-loop cost of a controller over a batch of initial conditions: what `tune` minimises.
 
-Per member, over `[0, t1]`, one of three objectives (`Cost(kind=...)`, CLI `--objective`):
+Per member, over `[0, t1]`, one of three objectives (`Cost(kind=...)`, a name or an
+`AbstractCriterion`; CLI `--objective`):
 
 - `"running"` (the default):
 
@@ -37,11 +38,16 @@ error of a kilometre; `1` converged, not converged), and is counted in
 `MemberCost.failed`; the values it produced
 are replaced by zeros *before* they enter the cost (the double-`where`), so that neither
 the loss nor its gradient becomes NaN.
+
+An objective is a class (`Running`, `Terminal`, `Converged`): a new one derives from
+`AbstractCriterion` and goes to `Cost(kind=...)`; `OBJECTIVES` names the ones the CLI offers.
 """
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Callable
+from typing import ClassVar, NamedTuple
 
 import diffrax
 import equinox as eqx
@@ -57,12 +63,69 @@ from .controller import AbstractController, Feedback
 from .disturbances import with_bias
 from .systems import AbstractSystem
 
-__all__ = ["OBJECTIVES", "Cost", "MemberCost", "Objective", "log_error"]
+__all__ = [
+    "OBJECTIVES",
+    "AbstractCriterion",
+    "Converged",
+    "Cost",
+    "MemberCost",
+    "Objective",
+    "Parts",
+    "Running",
+    "Terminal",
+    "log_error",
+]
 
-OBJECTIVES = ("running", "terminal", "converged")
-# What a failed member costs unless `failure_penalty` is given: more than any member that
-# finished (running), an error of 1 km (terminal), not converged (converged).
-_FAILURE_PENALTY = {"running": 1e4, "terminal": float(np.log(1e3)), "converged": 1.0}
+
+class Parts(NamedTuple):
+    """What one member's rollout gives an objective (the peak and `dhat` terms are added
+    to every objective by `Objective`)."""
+
+    running: Float[Array, ""]  # integral of x^T Q x + u^T R u over [0, t1]
+    terminal: Float[Array, ""]  # x(t1)^T Q_f x(t1)
+    log_error: Float[Array, ""]  # log of the smooth final error e (module docstring)
+
+
+class AbstractCriterion(eqx.Module):
+    """One member's objective `J` before the peak and `dhat` terms: `__call__(parts, cost)`
+    with a `Parts` and the `Cost` (for its weights and tolerances), and the cost of a failed
+    member unless `Cost(failure_penalty=...)` says otherwise."""
+
+    failure_penalty: ClassVar[float]
+
+    @abc.abstractmethod
+    def __call__(self, parts: Parts, cost: Cost) -> Float[Array, ""]: ...
+
+
+class Running(AbstractCriterion):
+    """The quadratic cost: `integral of (x^T Q x + u^T R u) dt + x(t1)^T Q_f x(t1)`."""
+
+    failure_penalty: ClassVar[float] = 1e4  # more than any member that finished
+
+    def __call__(self, parts, cost):
+        return parts.running + parts.terminal
+
+
+class Terminal(AbstractCriterion):
+    """`log e`: each decade of the final error counts the same."""
+
+    failure_penalty: ClassVar[float] = float(np.log(1e3))  # an error of 1 km
+
+    def __call__(self, parts, cost):
+        return parts.log_error
+
+
+class Converged(AbstractCriterion):
+    """`sigmoid((log e - log tol) / scale)`: one minus a smooth count of `e < tol`."""
+
+    failure_penalty: ClassVar[float] = 1.0  # not converged
+
+    def __call__(self, parts, cost):
+        dtype = parts.log_error.dtype
+        return jax.nn.sigmoid((parts.log_error - jnp.log(cost.tol.astype(dtype))) / cost.scale.astype(dtype))
+
+
+OBJECTIVES = {"running": Running, "terminal": Terminal, "converged": Converged}
 
 
 def _as_float(value) -> Array:
@@ -99,14 +162,15 @@ class Cost(eqx.Module):
     - `peak_weight`: weight of the peak input `max_t |u(t)|_inf` (default 0, off).
     - `dhat_weight`: weight of `|dhat(t1)|^2`, the final parameter estimate (default 0).
     - `kind`: the objective, `"running"` (default), `"terminal"` or `"converged"` (see the
-      module docstring). `Q`, `R`, `Q_f` enter only the running objective; the peak and
-      `dhat` weights enter all three. The parts are reported whatever the objective.
+      module docstring), or an `AbstractCriterion` (`cost.kind` is always one). `Q`,
+      `R`, `Q_f` enter only the running objective; the peak and `dhat` weights enter all
+      three. The parts are reported whatever the objective.
     - `tol`: the converged objective's tolerance on `max_j |x_j(t1)|` (default 1e-2).
     - `scale`: the converged objective's sigmoid width, natural log units (default 1).
     - `floor`: the final error's floor in the log objectives (default `tol / 10`).
     - `sharpness`: `p` of the smooth max over states (default 8).
-    - `failure_penalty`: what a failed member costs (finite, > 0; default per `kind`:
-      1e4 running, `log 1e3` terminal, 1 converged).
+    - `failure_penalty`: what a failed member costs (finite, > 0; default the objective's
+      own: 1e4 running, `log 1e3` terminal, 1 converged).
     """
 
     state_weight: Float[Array, "*m"]
@@ -119,7 +183,7 @@ class Cost(eqx.Module):
     scale: Float[Array, ""]
     floor: Float[Array, ""]
     sharpness: Float[Array, ""]
-    kind: str = eqx.field(static=True)
+    kind: AbstractCriterion
 
     def __init__(
         self,
@@ -130,15 +194,17 @@ class Cost(eqx.Module):
         peak_weight=0.0,
         dhat_weight=0.0,
         failure_penalty=None,
-        kind: str = "running",
+        kind: str | AbstractCriterion = "running",
         tol=1e-2,
         scale=1.0,
         floor=None,
         sharpness=8.0,
     ):
-        if kind not in OBJECTIVES:
-            raise ValueError(f"kind must be one of {', '.join(OBJECTIVES)}; got {kind!r}")
-        failure_penalty = _FAILURE_PENALTY[kind] if failure_penalty is None else failure_penalty
+        if isinstance(kind, str) and kind in OBJECTIVES:
+            kind = OBJECTIVES[kind]()
+        if not isinstance(kind, AbstractCriterion):
+            raise ValueError(f"kind must be one of {', '.join(OBJECTIVES)} or an AbstractCriterion; got {kind!r}")
+        failure_penalty = kind.failure_penalty if failure_penalty is None else failure_penalty
         check_positive("tol", tol)
         check_positive("scale", scale)
         floor = jnp.asarray(tol) / 10 if floor is None else floor
@@ -302,12 +368,7 @@ class Objective(eqx.Module):
         dhat_square = jnp.sum(final_dhat**2)
         dtype = x0.dtype
         log_e = log_error(error, cost.floor, cost.sharpness)
-        if cost.kind == "running":
-            main = running + terminal
-        elif cost.kind == "terminal":
-            main = log_e
-        else:  # converged: one minus a smooth count of `e < tol`
-            main = jax.nn.sigmoid((log_e - jnp.log(cost.tol.astype(dtype))) / cost.scale.astype(dtype))
+        main = cost.kind(Parts(running, terminal, log_e), cost)
         total = main + cost.peak_weight.astype(dtype) * peak + cost.dhat_weight.astype(dtype) * dhat_square
         # The outer `where`: a failed member costs the (constant) penalty, so its gradient
         # is exactly zero, and the safe values above keep that zero from being 0 * NaN.

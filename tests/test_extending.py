@@ -1,5 +1,5 @@
-"""What CONTRIBUTING.md shows: a new stopping rule and a new study, each one class or one
-function in the user's own file, with no other module touched."""
+"""What CONTRIBUTING.md shows: a new objective, a new stopping rule and a new study, each one
+class or one function in the user's own file, with no other module touched."""
 
 import dataclasses
 
@@ -9,6 +9,8 @@ import numpy as np
 
 import fatjax
 from fatjax._engine import Engine, Study
+from fatjax.loss import AbstractCriterion, Cost, Objective
+from fatjax.tune import tune
 
 T1 = 2.0
 
@@ -21,6 +23,29 @@ class EnoughConverged(fatjax.AbstractStoppingRule):
 
     def stop(self, converged, successful, members):
         return converged >= self.count
+
+
+class FinalDistance(AbstractCriterion):
+    """`x(t1)^T Q_f x(t1)` alone: one class is a new objective."""
+
+    failure_penalty = 1e3
+
+    def __call__(self, parts, cost):
+        return parts.terminal
+
+
+def test_a_new_objective():
+    setup = fatjax.paper.unicycle()
+    x0s = jnp.array([[1.0, 1.0, 0.5], [-1.0, 2.0, -1.0]])
+    new = Objective(setup.system, Cost(0.0, 0.0, 1.0, kind=FinalDistance()), t1=T1, n_points=5)
+    # With no running weights, the running objective is the final distance too.
+    running = Objective(setup.system, Cost(0.0, 0.0, 1.0), t1=T1, n_points=5)
+    loss, members = new(setup.controller, x0s)
+    assert float(new.cost.failure_penalty) == 1e3
+    np.testing.assert_allclose(loss, running(setup.controller, x0s)[0], rtol=1e-12)
+    np.testing.assert_allclose(members.total, members.terminal, rtol=1e-12)
+    result = tune(new, setup.controller, ("a",), x0s, steps=3, progress=False)
+    assert result.final_loss < result.initial_loss
 
 
 def test_a_new_stopping_rule():
