@@ -363,6 +363,49 @@ def _tight_final_error(problem: _Problem, p) -> float:
     return float(value[0])
 
 
+def _search(problem, evaluate, explore, starts: int, steps: int):
+    """Evaluate the uniform points `explore`, then compass search from the `starts` worst:
+    the trace, the searched points and their final errors, and what exploring evaluated
+    (values and error vectors; the random comparison reuses them)."""
+    began = time.perf_counter()
+    explored, explored_errors = evaluate(explore)
+    ranked = _ranked(explored)
+    top = np.argsort(-ranked, kind="stable")[:starts]
+    points, values, errors, history = _compass(evaluate, explore[top], ranked[top], explored_errors[top], steps)
+    search = SearchTrace(
+        **_worst(problem, points, values, errors),
+        evaluations=evaluate.evaluations,
+        failed=evaluate.failed,
+        best_so_far=np.concatenate([[np.max(ranked)], history]),
+        best_so_far_evaluations=len(explore) + 2 * problem.size * starts * np.arange(steps + 1),
+        seconds=time.perf_counter() - began,
+        starts=starts,
+        steps=steps,
+        exploration=len(explore),
+        candidates=np.asarray(jax.vmap(lambda p: problem.decode(p)[0])(jnp.asarray(points))),
+        candidate_errors=np.where(np.isfinite(values), values, np.nan),
+    )
+    return search, points, values, (explored, explored_errors)
+
+
+def _random(problem, evaluate, stream, explored):
+    """The random comparison over the uniform `stream`, whose first part exploring has
+    evaluated (`explored`: values, error vectors): its trace and its worst point."""
+    began, failed = time.perf_counter(), evaluate.failed
+    explored_values, explored_errors = explored
+    drawn, drawn_errors = evaluate(stream[len(explored_values) :])
+    ranked = _ranked(np.concatenate([explored_values, drawn]))
+    sample = Sample(
+        **_worst(problem, stream, ranked, np.concatenate([explored_errors, drawn_errors])),
+        evaluations=len(stream),
+        failed=int(np.sum(np.isnan(explored_values))) + evaluate.failed - failed,
+        best_so_far=np.maximum.accumulate(ranked),
+        best_so_far_evaluations=np.arange(1, len(stream) + 1),
+        seconds=time.perf_counter() - began,
+    )
+    return sample, stream[int(np.argmax(ranked))]
+
+
 def worst_case(
     system: AbstractSystem,
     controller: AbstractController,
@@ -417,45 +460,12 @@ def worst_case(
     )
     evaluate = _Evaluator(problem, polls)
 
-    began = time.perf_counter()
-    explored, explored_errors = evaluate(stream[:exploration])
-    ranked = _ranked(explored)
-    top = np.argsort(-ranked, kind="stable")[:starts]
-    points, values, errors, history = _compass(evaluate, stream[top], ranked[top], explored_errors[top], steps)
-    curve = np.concatenate([[np.max(ranked)], history])
-    curve_evaluations = exploration + polls * np.arange(steps + 1)
-    search = SearchTrace(
-        **_worst(problem, points, values, errors),
-        evaluations=evaluate.evaluations,
-        failed=evaluate.failed,
-        best_so_far=curve,
-        best_so_far_evaluations=curve_evaluations,
-        seconds=time.perf_counter() - began,
-        starts=starts,
-        steps=steps,
-        exploration=exploration,
-        candidates=np.asarray(jax.vmap(lambda p: problem.decode(p)[0])(jnp.asarray(points))),
-        candidate_errors=np.where(np.isfinite(values), values, np.nan),
-    )
-
-    random, best = None, (search, points[int(np.argmax(values))])
+    search, points, values, explored = _search(problem, evaluate, stream[:exploration], starts, steps)
+    random, worst, p = None, search, points[int(np.argmax(values))]
     if compare_random:
-        began, failed = time.perf_counter(), evaluate.failed
-        drawn, drawn_errors = evaluate(stream[exploration:])
-        values = np.concatenate([explored, drawn])
-        errors = np.concatenate([explored_errors, drawn_errors])
-        ranked = _ranked(values)
-        random = Sample(
-            **_worst(problem, stream, ranked, errors),
-            evaluations=draws,
-            failed=int(np.sum(np.isnan(explored))) + evaluate.failed - failed,
-            best_so_far=np.maximum.accumulate(ranked),
-            best_so_far_evaluations=np.arange(1, draws + 1),
-            seconds=time.perf_counter() - began,
-        )
+        random, drawn = _random(problem, evaluate, stream, explored)
         if _ranked(random.final_error) > _ranked(search.final_error):
-            best = (random, stream[int(np.argmax(ranked))])
-    worst, p = best
+            worst, p = random, drawn
     return WorstCaseResult(
         x0=worst.x0,
         bias=worst.bias,
@@ -465,7 +475,7 @@ def worst_case(
         found_by="search" if worst is search else "random",
         search=search,
         random=random,
-        late_gain=_late_gain(curve, curve_evaluations),
+        late_gain=_late_gain(search.best_so_far, search.best_so_far_evaluations),
         tight_final_error=_tight_final_error(problem, p),
         budget=budget,
         t1=float(t1),
