@@ -100,6 +100,13 @@ def add_parser(subparsers):
         + ". Default: fat a,b,gamma (unicycle; a,b,gamma,dhat0 with --objective terminal or converged), "
         "b,rate,gamma (rolling-ball), k,gamma (others); plain the same without gamma; polar, samson all of theirs",
     )
+    _add_optimiser_arguments(parser)
+    _add_objective_arguments(parser)
+    _add_output_arguments(parser)
+
+
+def _add_optimiser_arguments(parser):
+    """The optimisation: steps, batches, Adam, early stopping, restarts, the seed."""
     parser.add_argument("--steps", type=positive_int, default=100, help="optimiser steps (default %(default)s)")
     parser.add_argument("--batch", type=positive_int, default=32, help="initial states per step (default %(default)s)")
     parser.add_argument(
@@ -145,6 +152,10 @@ def add_parser(subparsers):
         default=0.0,
         help="constant disturbances uniform in [-BIAS, BIAS] per state (default 0: none)",
     )
+
+
+def _add_objective_arguments(parser):
+    """What is minimised: the objective, its weights and tolerance, the rollouts' step budget."""
     parser.add_argument(
         "--state-weight", type=nonnegative_float, default=1.0, help="Q = this * I (default %(default)s)"
     )
@@ -179,6 +190,10 @@ def add_parser(subparsers):
         default=1.0,
         help="converged objective: sigmoid width in log(error) (default %(default)s: a factor e)",
     )
+
+
+def _add_output_arguments(parser):
+    """Where the result goes: parameter file, checkpoint, plot, JSON."""
     parser.add_argument(
         "--out",
         type=output_file(),
@@ -204,31 +219,14 @@ def run(args):
         raise UsageError("--resume needs --checkpoint FILE")
     setup = setup_from_args(args)
     names = args.tune or default_names(args.system, args.controller, setup.controller, args.objective)
-    cost = Cost(
-        args.state_weight,
-        args.input_weight,
-        args.terminal_weight,
-        peak_weight=args.peak_weight,
-        kind=args.objective,
-        tol=args.tol,
-        scale=args.scale,
-    )
-    objective = Objective(
-        setup.system, cost, args.t1, options=solve_options(args, OBJECTIVE_OPTIONS.replace(max_steps=args.max_steps))
-    )
-    low, high = default_box(setup.system)
-    sampler = box_batches(low, high, args.batch, args.bias)
-    # The one place --seed becomes keys: training, validation and held-out starts from
-    # keys of their own (never a start in two of them), and the restarts' perturbations.
-    train_key, validation_key, heldout_key, restart_key = jax.random.split(jax.random.key(args.seed), 4)
-    validation = box_batches(low, high, args.validation, args.bias)(validation_key)
-    heldout = box_batches(low, high, args.heldout, args.bias)(heldout_key)
+    objective = _objective(args, setup.system)
+    batches, validation, heldout, restart_key = _batches(args, setup.system)
     start = time.perf_counter()
     result = tuning.tune(
         objective,
         setup.controller,
         names,
-        sampler if args.resample else sampler(train_key),
+        batches,
         steps=args.steps,
         learning_rate=args.lr,
         clip=args.clip,
@@ -241,11 +239,71 @@ def run(args):
         progress=not (args.quiet or args.json),
     )
     tune_seconds = time.perf_counter() - start
+    evaluations = _heldout(args, objective, setup.controller, result.controller, heldout)
+    info = _info(args, result, evaluations, _restarts(args, objective, result, validation), tune_seconds)
+    if args.out:
+        robust = getattr(getattr(result.controller, "robust", None), "name", None)  # its name, e.g. "tanh"
+        tuning.save_params(
+            args.out,
+            result.values,
+            controller=type(result.controller).__name__,
+            system=args.system,
+            t1=args.t1,
+            robust=robust,
+            loss=result.final_loss,
+            heldout=info["heldout"],
+        )
+    if args.plot:
+        _plot(args.plot, result, evaluations)
+    if args.json:
+        print_json(info)
+        return 0
+    print(_report(info))
+    return 0
+
+
+def _objective(args, system) -> Objective:
+    cost = Cost(
+        args.state_weight,
+        args.input_weight,
+        args.terminal_weight,
+        peak_weight=args.peak_weight,
+        kind=args.objective,
+        tol=args.tol,
+        scale=args.scale,
+    )
+    options = solve_options(args, OBJECTIVE_OPTIONS.replace(max_steps=args.max_steps))
+    return Objective(system, cost, args.t1, options=options)
+
+
+def _batches(args, system):
+    """The training batches (one fixed batch, or a source of fresh ones with --resample),
+    the validation and held-out starts, and the restarts' key."""
+    low, high = default_box(system)
+    sampler = box_batches(low, high, args.batch, args.bias)
+    # The one place --seed becomes keys: training, validation and held-out starts from
+    # keys of their own (never a start in two of them), and the restarts' perturbations.
+    train_key, validation_key, heldout_key, restart_key = jax.random.split(jax.random.key(args.seed), 4)
+    validation = box_batches(low, high, args.validation, args.bias)(validation_key)
+    heldout = box_batches(low, high, args.heldout, args.bias)(heldout_key)
+    return (sampler if args.resample else sampler(train_key)), validation, heldout, restart_key
+
+
+def _heldout(args, objective, start, tuned, heldout) -> dict:
+    """The held-out evaluations: the starting controller, the tuned one, and for FAT (tuned
+    as tanh) the tuned one with the exact sign term."""
     evaluations = {
-        "start": tuning.evaluate(objective, setup.controller, heldout, tol=args.tol),
-        "tuned": tuning.evaluate(objective, result.controller, heldout, tol=args.tol),
+        "start": tuning.evaluate(objective, start, heldout, tol=args.tol),
+        "tuned": tuning.evaluate(objective, tuned, heldout, tol=args.tol),
     }
-    restarts = [
+    if isinstance(tuned, FATController):
+        evaluations["tuned_sign"] = tuning.evaluate(objective, with_robust(tuned, "sign"), heldout, tol=args.tol)
+    return evaluations
+
+
+def _restarts(args, objective, result, validation) -> list[dict]:
+    """Every restart's values, best loss and validation score."""
+    return [
         {
             "params": run.values,
             "best_loss": run.best_loss,
@@ -257,11 +315,11 @@ def run(args):
         }
         for run in result.restarts
     ]
-    if isinstance(result.controller, FATController):  # tuned as tanh: also with the exact sign term
-        evaluations["tuned_sign"] = tuning.evaluate(
-            objective, with_robust(result.controller, "sign"), heldout, tol=args.tol
-        )
-    info = {
+
+
+def _info(args, result, evaluations, restarts, tune_seconds) -> dict:
+    """The JSON report (`--json`; the text report is drawn from it)."""
+    return {
         "system": args.system,
         "controller": args.controller,
         "t1": args.t1,
@@ -286,25 +344,6 @@ def run(args):
         "seed": args.seed,
         "heldout": {name: _summary(e) for name, e in evaluations.items()},
     }
-    if args.out:
-        robust = getattr(getattr(result.controller, "robust", None), "name", None)  # its name, e.g. "tanh"
-        tuning.save_params(
-            args.out,
-            result.values,
-            controller=type(result.controller).__name__,
-            system=args.system,
-            t1=args.t1,
-            robust=robust,
-            loss=result.final_loss,
-            heldout=info["heldout"],
-        )
-    if args.plot:
-        _plot(args.plot, result, evaluations)
-    if args.json:
-        print_json(info)
-        return 0
-    print(_report(info))
-    return 0
 
 
 def _summary(evaluation: dict) -> dict:
