@@ -537,7 +537,9 @@ def _compare_render(published) -> str:
     return "\n".join(rows)
 
 
-# Tuning each plant's controllers on their defaults (t1 = 5, converged within 0.05).
+# Tuning each plant's controllers on their defaults (t1 = 5, converged within 0.05), one
+# start each: a comparison of the controllers under one optimisation budget (the tuning
+# table's rows are what restarts add).
 
 GAIN_TUNING = (
     ("unicycle", "fat"),
@@ -553,7 +555,7 @@ GAIN_TUNING = (
 def _gain_tuning() -> dict:
     rows = {}
     for system, controller in GAIN_TUNING:
-        info = cli("tune", system, "--controller", controller, "--seed", "0")
+        info = cli("tune", system, "--controller", controller, "--seed", "0", "--restarts", "1")
         start, tuned = info["heldout"]["start"], info["heldout"]["tuned_sign" if controller == "fat" else "tuned"]
         rows[f"{system}/{controller}"] = {
             "tuned": info["tuned"],
@@ -646,7 +648,7 @@ CLAIMS = (
     Claim("compare", "fatjax compare SYSTEM --n 32 --json", _compare, _compare_check, _compare_render),
     Claim(
         "gain-tuning",
-        "fatjax tune SYSTEM --controller NAME --seed 0 --json",
+        "fatjax tune SYSTEM --controller NAME --seed 0 --restarts 1 --json",
         _gain_tuning,
         _gain_tuning_check,
         _gain_tuning_render,
