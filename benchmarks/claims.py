@@ -402,6 +402,7 @@ TUNING_ROWS = {
     "terminal, a, b, gamma, dhat0": ("--objective", "terminal"),
     "running, a, b, gamma, rate": ("--objective", "running", "--tune", "a,b,gamma,rate"),
     "converged, a, b, gamma": ("--objective", "converged", "--tune", "a,b,gamma"),
+    "converged, a, b, gamma, rate": ("--objective", "converged", "--tune", "a,b,gamma,rate"),
 }
 HEADLINE = "converged, a, b, gamma, dhat0"
 PARAMS = os.path.join(HERE, "results", "tuned")
