@@ -24,7 +24,6 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Float
 
@@ -75,8 +74,30 @@ def weighted_pseudoinverse(G: Float[Array, "m n"], weight: Float[Array, "m m"] |
     has full column rank and `W` is SPD, which is what makes Cholesky the right factor.
     """
     GtW = G.T if weight is None else G.T @ weight
-    factor = jsl.cho_factor(GtW @ G, lower=True)
-    return jsl.cho_solve(factor, GtW)
+    return _cholesky_solve(GtW @ G, GtW)
+
+
+def _cholesky_solve(A: Float[Array, "n n"], B: Float[Array, "n k"]) -> Float[Array, "n k"]:
+    """`A^-1 B` for SPD `A`, the factor and both substitutions written out entry by entry.
+
+    `n` is a plant's number of inputs (2 across the zoo), so this is a few dozen scalar
+    operations that XLA fuses into the field. LAPACK's `potrf`/`trsm` custom calls are
+    not used on purpose: batched under `vmap` on the CPU they run on XLA's intra-op
+    thread pool and, with two devices tuning at once, both pool threads were seen
+    blocked in `trsm` waiting on work queued to the same pool (a deadlock)."""
+    n = A.shape[0]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        L[j][j] = jnp.sqrt(A[j, j] - sum(L[j][k] ** 2 for k in range(j)))
+        for i in range(j + 1, n):
+            L[i][j] = (A[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    y = []
+    for i in range(n):
+        y.append((B[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+    return jnp.stack(x)
 
 
 class AbstractSystem(eqx.Module):
