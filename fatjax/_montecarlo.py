@@ -31,10 +31,11 @@ from ._checks import as_key, check_int, check_positive
 from ._engine import LANE_MULTIPLE, Engine, Study, chunk_length, fingerprint
 from ._options import MONTECARLO_OPTIONS, SolveOptions
 from ._results import RESULTS, result_code
-from ._settings import AbstractSolving, AbstractStoppingRule, Execution, FixedSize, Lockstep, UntilInterval
+from ._settings import AbstractSolving, AbstractStoppingRule, Execution, FixedSize, Independent, Lockstep, UntilInterval
 from ._simulate import simulate, simulate_batch
 from .controller import AbstractController
-from .samplers import AbstractPerturbation, AbstractSampler, Box, member_keys
+from .noise import ProcessNoise
+from .samplers import AbstractPerturbation, AbstractSampler, Box, member_keys, noise_key
 from .systems import AbstractSystem
 
 __all__ = ["MEMBER_FIELDS", "MonteCarloResult", "montecarlo"]
@@ -57,6 +58,7 @@ class _Problem(eqx.Module):
     tol: Any
     options: SolveOptions
     lockstep: bool = eqx.field(static=True)
+    noise: ProcessNoise | None = None
 
 
 def _draw(problem: _Problem, key, index):
@@ -135,9 +137,9 @@ def _reduce(problem: _Problem, x0, rollout):
 def _member(problem: _Problem, key, index):
     """One member on its own: draw, simulate, reduce."""
     x0, system = _draw(problem, key, index)
-    return _reduce(
-        problem, x0, simulate(system, problem.controller, x0, problem.t1, ts=problem.ts, options=problem.options)
-    )
+    noisy = {} if problem.noise is None else dict(noise=problem.noise, key=noise_key(key, index))
+    rollout = simulate(system, problem.controller, x0, problem.t1, ts=problem.ts, options=problem.options, **noisy)
+    return _reduce(problem, x0, rollout)
 
 
 def _group(problem: _Problem, key, indices):
@@ -278,7 +280,7 @@ class MonteCarloResult(eqx.Module):
         return self.computed / self.seconds if self.seconds > 0 else float("nan")
 
 
-def _checked(system, controller, sampler, n, perturbations, options, solving, stop, execution):
+def _checked(system, controller, sampler, n, perturbations, options, solving, stop, execution, noise):
     """The eager checks; returns `(sampler, n, perturbations, options, solving, stop, execution)`
     with the defaults filled in."""
     if not isinstance(system, AbstractSystem):
@@ -311,6 +313,14 @@ def _checked(system, controller, sampler, n, perturbations, options, solving, st
     ):
         if value is not None and not isinstance(value, kind):
             raise TypeError(f"{name} must be {example}, got {value!r}")
+    if noise is not None:
+        if not isinstance(noise, ProcessNoise):
+            raise TypeError(f"noise must be a fatjax.ProcessNoise, got {noise!r}")
+        noise.check(system)
+        if solving is not None and solving.lockstep:
+            # Fixed steps leave lockstep nothing to share, and each member has its own path.
+            raise ValueError("noise needs solving=fatjax.Independent() (or None): noisy members are solved one by one")
+        solving = Independent(retry=None if solving is None else solving.retry)
     return (
         sampler,
         n,
@@ -337,6 +347,7 @@ def montecarlo(
     solving: AbstractSolving | None = None,
     stop: AbstractStoppingRule | None = None,
     execution: Execution | None = None,
+    noise: ProcessNoise | None = None,
 ) -> MonteCarloResult:
     """Simulate the closed loop of `system` under `controller` for `n` members.
 
@@ -363,6 +374,11 @@ def montecarlo(
     - `execution`: `fatjax.Execution(chunk_size=1024, devices=None, out=None,
       progress=True)`: members per device per compiled step, the devices, a study folder
       that each chunk is written to and resumed from, the progress bar.
+    - `noise`: a `fatjax.ProcessNoise(sigma)`: each member's plant is the SDE
+      `dx = (G u + xi) dt + sigma dW`, its Brownian path from its own key
+      (`fatjax.samplers.noise_key`), so members stay reproducible and independent of the
+      chunking. Members are then solved one by one (`Independent()`), with the noise's
+      fixed-step method.
 
     Returns a `fatjax.MonteCarloResult` (per member: `x0`, `final_state`, `converged`,
     `successful`, ...; `converged_fraction` and its `converged_fraction_ci95`;
@@ -380,7 +396,7 @@ def montecarlo(
     ```
     """
     sampler, n, perturbations, options, solving, stop, execution = _checked(
-        system, controller, sampler, n, perturbations, options, solving, stop, execution
+        system, controller, sampler, n, perturbations, options, solving, stop, execution, noise
     )
     check_positive("t1", t1)
     check_positive("tol", tol)
@@ -399,6 +415,7 @@ def montecarlo(
         tol=jnp.asarray(tol, jnp.result_type(float)),
         options=options,
         lockstep=solving.lockstep,
+        noise=noise,
     )
     retry = None if solving.retry is None else dataclasses.replace(problem, options=solving.retry, lockstep=False)
     # As given, not as stored in the float type (the configuration hash must not move with it).
@@ -428,6 +445,8 @@ def _config(problem: _Problem, retry: _Problem | None, key, n: int, group: int, 
         "lockstep_group": group if problem.lockstep else None,
         "dtype": str(np.dtype(problem.t1.dtype)),
         "retry": None if retry is None else retry.options.describe(),
+        # Only when set, so that a noiseless study's hash (and folder) is what it was.
+        **({} if problem.noise is None else {"noise": problem.noise.describe()}),
         "state_names": list(problem.system.state_names),
         "problem": fingerprint((problem, retry)),
         "key": fingerprint(key),

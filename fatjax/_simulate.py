@@ -21,10 +21,11 @@ from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float, Int
 
 from ._adjoint import solve_at
-from ._checks import check_finite, check_int, concrete
+from ._checks import as_key, check_finite, check_int, concrete
 from ._options import SolveOptions
 from ._results import RESULTS
 from .controller import AbstractController
+from .noise import ProcessNoise
 from .systems import AbstractSystem
 
 __all__ = ["Rollout", "cast_floats", "closed_loop", "simulate", "simulate_batch"]
@@ -114,26 +115,34 @@ def _finite(tree, batch_dims: int):
 
 
 @eqx.filter_jit
-def _simulate(system, controller, x0, t0, t1, ts, n_points, options, throw, lockstep):
+def _simulate(system, controller, x0, t0, t1, ts, n_points, options, throw, lockstep, noise=None, key=None):
     """One solve. `lockstep` is None for one member, else `batch_system` of a batch
-    solved as one ODE (`x0` of shape `(B, m)`)."""
+    solved as one ODE (`x0` of shape `(B, m)`). With `noise` (a `ProcessNoise`, one
+    member only) the solve is its SDE, its Brownian path from `key`."""
     system, controller = cast_floats((system, controller), x0.dtype)
     if ts is None:
         ts = jnp.linspace(t0, t1, n_points).at[-1].set(t1)
+    solver, dt0, adjoint = options.solver, options.dt0, options.adjoint
     if lockstep is None:
         y0, unravel = ravel_pytree((x0, controller.init(system, x0)))
-        term, stepsize_controller = _flat(unravel), options.stepsize_controller
+        term, stepsize_controller = diffrax.ODETerm(_flat(unravel)), options.stepsize_controller
     else:
         y0 = (x0, jax.vmap(lambda x: controller.init(system, x))(x0))
-        term, unravel = functools.partial(_lockstep_vector_field, lockstep), None
+        term, unravel = diffrax.ODETerm(functools.partial(_lockstep_vector_field, lockstep)), None
         stepsize_controller = _lockstep_controller(options.stepsize_controller)
+    if noise is not None:
+        term = noise.terms(term.vector_field, key, y0.shape[0], x0.shape[0], x0.dtype)
+        # The Brownian path is consistent on one fixed grid only, and admits forward
+        # differentiation only (fatjax.noise).
+        solver, dt0, adjoint = noise.solver, noise.dt, diffrax.ForwardMode()
+        stepsize_controller = diffrax.ConstantStepSize()
     saved = solve_at(
-        diffrax.ODETerm(term),
-        options.solver,
+        term,
+        solver,
         stepsize_controller,
         t0,
         t1,
-        options.dt0,
+        dt0,
         ts,
         y0,
         # The plant and controller travel as `args`, not in a closure, so that every
@@ -141,7 +150,7 @@ def _simulate(system, controller, x0, t0, t1, ts, n_points, options, throw, lock
         # differentiate closed-over values). Failures are raised below, through
         # `RESULTS`, so that a non-finite state raises too.
         (system, controller),
-        adjoint=options.adjoint,
+        adjoint=adjoint,
         max_steps=options.max_steps,
     )
     xs, zs = saved.ys if unravel is None else jax.vmap(unravel)(saved.ys)
@@ -222,6 +231,8 @@ def simulate(
     n_points: int = 501,
     options: SolveOptions | None = None,
     throw: bool = False,
+    noise: ProcessNoise | None = None,
+    key=None,
 ) -> Rollout:
     """Simulate the closed loop of `system` under `controller` from `x0` over `[t0, t1]`.
 
@@ -245,8 +256,15 @@ def simulate(
     ```
     """
     x0, ts, options = _checked(system, controller, x0, t0, t1, ts, n_points, options, ())
+    if noise is not None:
+        if not isinstance(noise, ProcessNoise):
+            raise TypeError(f"noise must be a fatjax.ProcessNoise, got {noise!r}")
+        noise.check(system)
+        if key is None:
+            raise ValueError("key is needed with noise: the Brownian path is drawn from it (e.g. jax.random.key(0))")
+        key = as_key(key)
     t0, t1 = jnp.asarray(t0, x0.dtype), jnp.asarray(t1, x0.dtype)
-    return _simulate(system, controller, x0, t0, t1, ts, n_points, options, throw, None)
+    return _simulate(system, controller, x0, t0, t1, ts, n_points, options, throw, None, noise, key)
 
 
 def simulate_batch(

@@ -340,6 +340,14 @@ def member_keys(key, index):
     return jax.random.split(jax.random.fold_in(key, index))
 
 
+def noise_key(key, index):
+    """The key of study member `index`'s Brownian path (`fatjax.ProcessNoise`): from
+    `fold_in(key, index)` like `member_keys`, by another derivation (`fold_in`, not
+    `split`), so that adding noise to a study leaves every member's `x0` and plant as
+    they were."""
+    return jax.random.fold_in(jax.random.fold_in(key, index), 0)
+
+
 def initial_states(sampler: AbstractSampler, key, n: int):
     """The initial states of members `0..n-1` exactly as `fatjax.montecarlo(system,
     controller, sampler, key=key)` draws them (`member_keys`), shape `(n, m)`: to run the

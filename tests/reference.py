@@ -55,3 +55,24 @@ def simulate(rhs, x0, order, t1, ts, rtol=1e-10, atol=1e-12):
     sol = solve_ivp(rhs, (0.0, t1), y0, t_eval=ts, method="DOP853", rtol=rtol, atol=atol)
     assert sol.success, sol.message
     return sol.y[:m].T
+
+
+def unicycle_fat_euler_maruyama(x0s, order, t1, sigma, dt, rng, gain=None):
+    """Final states of the paper's unicycle under FAT with additive process noise
+    `dx = (G u) dt + sigma dW`, by Euler-Maruyama with step `dt`, all members at once
+    (`x0s` of shape `(B, 3)`), `dhat(0) = 0`, the Brownian increments from `rng`.
+    For `W = I` the unicycle's `G*` is `G^T`, so `x' = G G^T u*`."""
+    gain = paper_gain("unicycle") if gain is None else gain
+    x = np.array(x0s, dtype=float)
+    dhat = np.zeros((x.shape[0], order + 1, 3))
+    steps = int(round(t1 / dt))
+    for k in range(steps):
+        t = k * dt
+        psi = t ** np.arange(order + 1)
+        ustar = -gain(t) * x - np.einsum("i,bij->bj", psi, dhat)
+        c, s = np.cos(x[:, 2]), np.sin(x[:, 2])
+        along = c * ustar[:, 0] + s * ustar[:, 1]  # v = G^T u*, first entry
+        xdot = np.stack([c * along, s * along, ustar[:, 2]], axis=1)
+        dhat = dhat + dt * psi[None, :, None] * x[:, None, :]
+        x = x + dt * xdot + sigma * np.sqrt(dt) * rng.standard_normal(x.shape)
+    return x

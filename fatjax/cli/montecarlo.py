@@ -141,6 +141,20 @@ def _add_sampling_arguments(parser):
         metavar="S",
         help="rolling-ball: scale the radius by a factor uniform in [1-S, 1+S]",
     )
+    parser.add_argument(
+        "--noise",
+        type=nonnegative_float,
+        metavar="SIGMA",
+        help="process noise: dx = (G u + xi) dt + SIGMA dW, one Brownian path per member; members are then "
+        "solved one by one with fixed steps (--noise-dt) by diffrax's ShARK",
+    )
+    parser.add_argument(
+        "--noise-dt",
+        type=positive_float,
+        default=1e-3,
+        metavar="DT",
+        help="--noise: the fixed step in s (default %(default)s; stable while DT times the largest gain is below ~2)",
+    )
 
 
 def _add_output_arguments(parser):
@@ -262,9 +276,12 @@ def run(args):
     from .._options import MONTECARLO_OPTIONS, SolveOptions
     from .._settings import Execution, FixedSize, Independent, Lockstep, UntilInterval
     from ..export import write_table
+    from ..noise import ProcessNoise
     from ..statistics import summary
 
     retry = SolveOptions(diffrax.Kvaerno5(), max_steps=10 * args.max_steps) if args.retry else None
+    noise = None if args.noise is None else ProcessNoise(args.noise, dt=args.noise_dt)
+    lockstep = args.lockstep and noise is None  # noisy members are solved one by one
     result = montecarlo(
         setup.system,
         setup.controller,
@@ -276,9 +293,10 @@ def run(args):
         n_points=args.n_points,
         perturbations=perturbations,
         options=solve_options(args, MONTECARLO_OPTIONS.replace(max_steps=args.max_steps)),
-        solving=(Lockstep if args.lockstep else Independent)(retry=retry),
+        solving=(Lockstep if lockstep else Independent)(retry=retry),
         stop=FixedSize() if args.until_ci is None else UntilInterval(args.until_ci),
         execution=Execution(chunk_size=args.chunk, out=args.out, progress=not args.json),
+        noise=noise,
     )
     info = {
         "system": args.system,
@@ -290,7 +308,8 @@ def run(args):
     }
     info |= summary(result)
     info["cap"] = args.n  # with --until-ci, "n" is the members used
-    info["lockstep"] = args.lockstep
+    info["lockstep"] = lockstep
+    info["noise"] = args.noise
     if args.table and jax.process_index() == 0:  # one writer when several processes share the study
         write_table(result, args.table)
     if args.plot:
