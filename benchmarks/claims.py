@@ -599,6 +599,62 @@ def _gain_tuning_render(published) -> str:
 # Accessibility: the paper's section III.
 
 
+# The unicycle under process noise `dx = (G u) dt + sigma dW` (fatjax.noise): each
+# controller's converged fraction at t1 = 10 within 1e-2 as sigma grows, one CLI study per
+# point (benchmarks/noise.py checks the noisy studies against an Euler-Maruyama loop and
+# plots this table).
+
+NOISE_SIGMAS = ("0", "0.01", "0.02", "0.05", "0.1")
+NOISE_N = "512"
+NOISE_CONTROLLERS = {
+    "FAT (paper, Fig. 2)": (),
+    "FAT tuned (converged; a, b, gamma, dhat0; seed 0)": (
+        "--params",
+        os.path.join("benchmarks", "results", "tuned", f"unicycle-{_slug(HEADLINE)}-seed0.json"),
+    ),
+    "polar law": ("--controller", "polar"),
+    "projected feedback (no FAT terms)": ("--controller", "plain"),
+}
+
+
+def _noise() -> dict:
+    rows = {}
+    for name, options in NOISE_CONTROLLERS.items():
+        options = tuple(os.path.join(ROOT, o) if o.endswith(".json") else o for o in options)
+        rows[name] = {}
+        for sigma in NOISE_SIGMAS:
+            noise = ("--noise", sigma) if float(sigma) > 0 else ()
+            info = cli("montecarlo", "unicycle", "--n", NOISE_N, "--tol", str(TOLERANCE), *options, *noise)
+            rows[name][sigma] = {
+                "converged": info["converged_fraction"],
+                "converged_ci95": info["converged_fraction_ci95"],
+                "failed": info["n_failed"],
+                "final_error_p50": {state: q["p50"] for state, q in info["final_abs_quantiles"].items()},
+            }
+    return rows
+
+
+def _noise_check(published, measured) -> list[str]:
+    problems = []
+    for name, points in measured.items():
+        for sigma, row in points.items():
+            was = published[name][sigma]
+            problems += within(was["converged_ci95"], row["converged"], f"{name}, sigma {sigma}: converged")
+            problems += close(was["failed"], row["failed"], where=f"{name}, sigma {sigma}: failed")
+    return problems
+
+
+def _noise_render(published) -> str:
+    header = " | ".join(f"sigma = {sigma}" for sigma in NOISE_SIGMAS)
+    rows = [f"| controller | {header} |", "| --- |" + " ---: |" * len(NOISE_SIGMAS)]
+    for name, points in published.items():
+        cells = " | ".join(
+            f"{_percent(points[s]['converged'])} {_interval(points[s]['converged_ci95'])}" for s in NOISE_SIGMAS
+        )
+        rows.append(f"| {name} | {cells} |")
+    return "\n".join(rows)
+
+
 def _accessibility() -> dict:
     return {
         "unicycle": cli("check", "unicycle")["rank"],
@@ -652,6 +708,13 @@ CLAIMS = (
         _gain_tuning,
         _gain_tuning_check,
         _gain_tuning_render,
+    ),
+    Claim(
+        "noise",
+        f"fatjax montecarlo unicycle --n {NOISE_N} --tol 0.01 [--controller C | --params F] --noise SIGMA --json",
+        _noise,
+        _noise_check,
+        _noise_render,
     ),
     *(
         Claim(

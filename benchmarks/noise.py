@@ -1,17 +1,19 @@
-"""Process noise: a noisy study checked against an independent Euler-Maruyama loop, then
-how the paper's FAT controller, a tuned one and the baselines degrade as `sigma` grows.
+"""Process noise: a noisy study checked against an independent Euler-Maruyama loop, and
+the plot of how the paper's FAT controller, a tuned one and the baselines degrade as
+`sigma` grows.
 
-    python benchmarks/noise.py [--n 512] [--check-n 4000] [--out DIR]
+    python benchmarks/noise.py [--check-n 4000] [--out DIR]
 
 1. `fatjax montecarlo unicycle --n CHECK_N --noise 0.05` (in process) against a plain
-   numpy Euler-Maruyama loop of the same equations (tests/reference.py; step 2.5e-4,
+   numpy Euler-Maruyama loop of the same equations (tests/reference.py; step 1.25e-4,
    its own random numbers and its own uniform starts from the same box): the fraction of
    members whose final error `max_j |e_j(10)|` is below each threshold, with 95 % Wilson
    intervals and a two-proportion z.
-2. For each controller and `sigma`: `fatjax montecarlo unicycle --n N --noise SIGMA
-   [--controller C] [--params F] --json`, its converged fraction at `--tol 0.01` and the
-   largest over the states of the median `|e_j(10)|` ("median final error"). The plot
-   (both against `sigma`) and the JSON go to `--out` (default benchmarks/results).
+2. The published sweep (the `noise` claim of benchmarks/claims.py: one `fatjax montecarlo
+   unicycle --noise SIGMA` study per controller and `sigma`), plotted: the converged
+   fraction at `--tol 0.01` with its interval, and the largest over the states of the
+   median `|e_j(10)|`. The plot and the agreement's JSON go to `--out` (default
+   benchmarks/results).
 """
 
 from __future__ import annotations
@@ -19,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 
@@ -28,14 +29,6 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))  # tests/reference.py, the independent loop
 
-SIGMAS = (0.0, 0.01, 0.02, 0.05, 0.1)
-TUNED = os.path.join(HERE, "results", "tuned", "unicycle-converged-a-b-gamma-dhat0-seed0.json")
-CONTROLLERS = {
-    "FAT (paper, Fig. 2)": [],
-    "FAT tuned (converged; a, b, gamma, dhat0; seed 0)": ["--params", TUNED],
-    "polar law": ["--controller", "polar"],
-    "projected feedback (no FAT terms)": ["--controller", "plain"],
-}
 THRESHOLDS = (0.01, 0.03, 0.1, 0.3, 1.0)
 
 
@@ -71,7 +64,7 @@ def agreement(n: int, sigma: float = 0.05, t1: float = 10.0) -> dict:
     x0s = np.random.default_rng(1).uniform([-5, -5, -np.pi], [5, 5, np.pi], size=(n, 3))
     began = time.perf_counter()
     final = reference.unicycle_fat_euler_maruyama(
-        x0s, setup.controller.basis.order, t1, sigma, 2.5e-4, np.random.default_rng(2)
+        x0s, setup.controller.basis.order, t1, sigma, 1.25e-4, np.random.default_rng(2)
     )
     reference_s = time.perf_counter() - began
     theirs = np.maximum(np.abs(final[:, :2]).max(axis=1), np.abs((final[:, 2] + np.pi) % (2 * np.pi) - np.pi))
@@ -89,43 +82,20 @@ def agreement(n: int, sigma: float = 0.05, t1: float = 10.0) -> dict:
             "rows": rows}  # fmt: skip
 
 
-def sweep(n: int) -> dict:
-    """Section 2: one CLI study per controller and sigma."""
-    out = {}
-    for name, extra in CONTROLLERS.items():
-        out[name] = []
-        for sigma in SIGMAS:
-            command = ["fatjax", "montecarlo", "unicycle", "--n", str(n), "--tol", "0.01", "--json", *extra]
-            command += ["--noise", str(sigma)] if sigma > 0 else []
-            began = time.perf_counter()
-            info = json.loads(subprocess.run(command, check=True, capture_output=True, text=True).stdout)
-            finals = info["final_abs_quantiles"]
-            out[name].append(
-                {"sigma": sigma, "command": " ".join(command[:1] + command[1:]).replace(HERE, "benchmarks"),
-                 "converged": info["converged_fraction"], "converged_ci95": info["converged_fraction_ci95"],
-                 "failed": info["n_failed"], "median_final_error": max(q["p50"] for q in finals.values()),
-                 "seconds": time.perf_counter() - began}
-            )  # fmt: skip
-            row = out[name][-1]
-            print(f"  {name:52s} sigma {sigma:<5g} converged {100 * row['converged']:5.1f} %  "
-                  f"median final error {row['median_final_error']:.3g}", flush=True)  # fmt: skip
-    return out
-
-
-def plot(results: dict, path: str) -> None:
+def plot(published: dict, path: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     figure, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
-    for name, rows in results["sweep"].items():
-        sigma = [row["sigma"] for row in rows]
+    for name, points in published["values"].items():
+        sigma, rows = [float(s) for s in points], list(points.values())
         fraction = np.array([row["converged"] for row in rows])
         low, high = np.array([row["converged_ci95"] for row in rows]).T
         left.errorbar(sigma, 100 * fraction, yerr=100 * np.stack([fraction - low, high - fraction]), marker="o",
                       capsize=3, label=name)  # fmt: skip
-        right.plot(sigma, [row["median_final_error"] for row in rows], marker="o", label=name)
+        right.plot(sigma, [max(row["final_error_p50"].values()) for row in rows], marker="o", label=name)
     left.set(xlabel="sigma (state unit / sqrt(s))", ylabel="converged at t1 = 10 s, tol 1e-2 (%)",
              title="Unicycle under process noise")  # fmt: skip
     right.set(xlabel="sigma", ylabel="largest per-state median |e_j(10)|", yscale="log", title="Median final error")
@@ -136,7 +106,6 @@ def plot(results: dict, path: str) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n", type=int, default=512, help="members per sweep point (default %(default)s)")
     parser.add_argument(
         "--check-n", type=int, default=4000, help="members of the agreement check (default %(default)s)"
     )
@@ -144,16 +113,19 @@ def main() -> None:
     args = parser.parse_args()
     results = {"command": "python benchmarks/noise.py " + " ".join(sys.argv[1:])}
     results["agreement"] = agreement(args.check_n)
-    print(f"1. fatjax (ShARK, dt 1e-3) against Euler-Maruyama (dt 2.5e-4), sigma 0.05, n {args.check_n}:")
+    print(f"1. fatjax (ShARK, dt 1e-3) against Euler-Maruyama (dt 1.25e-4), sigma 0.05, n {args.check_n}:")
     for row in results["agreement"]["rows"]:
         print(f"  final error < {row['threshold']:<5g} fatjax {100 * row['fatjax']:5.1f} %  "
               f"reference {100 * row['reference']:5.1f} %  z {row['z']:+.2f}")  # fmt: skip
-    print("2. converged fraction against sigma:")
-    results["sweep"] = sweep(args.n)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "noise.json"), "w") as handle:
         json.dump(results, handle, indent=1)
-    plot(results, os.path.join(args.out, "noise.png"))
+    with open(os.path.join(HERE, "results", "claims.json")) as handle:
+        published = json.load(handle)["noise"]
+    print(
+        f"2. the published sweep ({published['command']}; {published['date']}, commit {published['commit']}), plotted"
+    )
+    plot(published, os.path.join(args.out, "noise.png"))
     print(f"wrote {os.path.join(args.out, 'noise.json')} and noise.png")
 
 

@@ -16,7 +16,7 @@ API_PAGES = {
     "Simulation": ("_simulate", "_options", "_results", "solvers", "_adjoint"),
     "Plants": ("systems",),
     "Controllers": ("controller", "baselines", "gains", "robust", "basis"),
-    "Disturbances and samplers": ("disturbances", "samplers"),
+    "Disturbances and samplers": ("disturbances", "noise", "samplers"),
     "Studies": ("_montecarlo", "_settings", "_compare", "_worst_case"),
     "Analysis": ("analysis",),
     "Devices": ("devices",),

@@ -37,6 +37,7 @@ _NAMES = {
     "devices": ("cpu_cores", "use_cpu_cores"),
     "disturbances": ("AbstractDisturbance", "BandLimitedNoise", "ConstantBias", "Sinusoid", "Sum"),
     "gains": ("AbstractGain", "ConstantGain", "ExponentialGain"),
+    "noise": ("ProcessNoise",),
     "loss": ("Cost", "Objective"),
     "_montecarlo": ("MonteCarloResult", "montecarlo"),
     "samplers": (
@@ -141,6 +142,7 @@ if TYPE_CHECKING:  # what static tools see: the eager imports the table above st
     from .disturbances import AbstractDisturbance, BandLimitedNoise, ConstantBias, Sinusoid, Sum
     from .gains import AbstractGain, ConstantGain, ExponentialGain
     from .loss import Cost, Objective
+    from .noise import ProcessNoise
     from .robust import ROBUST_NAMES, AbstractRobust, Saturation, Sign, Tanh, make_robust
     from .samplers import (
         AbstractPerturbation,

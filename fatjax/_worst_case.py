@@ -15,6 +15,18 @@ whatever its unit):
    (pattern) search: each step polls the point `+-h` along every coordinate (clipped to
    the box), moves to the best poll if it is worse than the point (keeping `h`), and
    halves `h` otherwise; `h` starts at a tenth of the box.
+3. **The failure boundary**, when exploring met rollouts that failed (the solver gave up,
+   or the state left the floats): as many compass searches again, each started on the
+   finite side of the boundary of the failed region. From each of the failed points
+   nearest the worst finite one, the segment to its nearest finite explored point is
+   halved `_BISECTIONS` times, keeping the finite end; the compass then starts there with
+   `h` twice the bracket. Why: on a loop that diverges from part of the box, the largest
+   errors a solve still reaches at `t1` are its members that have only just begun to
+   diverge, and they lie next to the failed region, in thin slivers that neither random
+   draws nor a compass search from the bulk find (the unicycle with a trailer: the two
+   largest errors of 1,024 draws each had failed starts within 0.04 along a coordinate,
+   and errors of half their size a little farther off). The compass steps pay for them;
+   a loop without failures is searched exactly as before.
 
 Why derivative-free: the closed loops of the zoo differ in kind. Where the final error is a
 smooth function of the start (the paper's unicycle), a compass search climbs to the worst
@@ -28,7 +40,9 @@ values than random draws, because large errors cluster in regions of the box.
 Budget: a *rollout* is one closed-loop solve of one member. With `S = starts`, `k`
 search variables and `n` steps, the refinement polls `S * 2k` points a step and the
 exploration takes the rest: `budget = exploration + n * S * 2k`, with at least `S`
-explored points. By default `n` is about 10 and the exploration about a quarter.
+explored points. By default `n` is about 10 and the exploration about a quarter. With
+`F` boundary searches (at most `S`), `budget >= exploration + F * _BISECTIONS +
+n * (S + F) * 2k`: `n` shrinks to fit (or, when `steps` is given, `F` does).
 
 For comparison, `budget` uniform draws from the same stream are evaluated too (the
 exploration is their first part, reused, not solved again): the best of random sampling
@@ -67,6 +81,8 @@ _INITIAL_STEP = 0.1  # of the box's width, in every search variable
 _TARGET_STEPS = 10  # compass steps per start the default `starts` aims at
 _SENSITIVE = 1e-2  # relative change under a tighter tolerance that marks a sensitive answer
 _TIGHTER = 100.0  # how much tighter the confirming solve's tolerances are
+_BISECTIONS = 6  # halvings of a failed-to-finite segment: the boundary to 1/64 of it
+_MIN_STEP = 1e-3  # the smallest initial compass step of a boundary search
 
 
 def _rollout(system: AbstractSystem, controller: AbstractController, x0, bias, t1, n_points, options) -> Rollout:
@@ -161,11 +177,12 @@ class Sample:
 class SearchTrace(Sample):
     """The search's own result, with what it explored and refined."""
 
-    starts: int  # local searches
+    starts: int  # local searches from the worst points explored
+    boundary_starts: int  # local searches from the boundary of the failed region (module docstring)
     steps: int  # compass steps per start
     exploration: int  # uniform draws explored first (the random comparison's first members)
-    candidates: np.ndarray  # (starts, m): each local search's final point (initial states)
-    candidate_errors: np.ndarray  # (starts,): their exact final errors (nan: failed)
+    candidates: np.ndarray  # (starts + boundary_starts, m): each local search's final point (initial states)
+    candidate_errors: np.ndarray  # (starts + boundary_starts,): their exact final errors (nan: failed)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -270,14 +287,13 @@ def plan(budget: int, size: int, starts: int | None = None, steps: int | None = 
     return starts, steps, exploration
 
 
-def _compass(evaluate: _Evaluator, points, values, errors, steps: int):
+def _compass(evaluate: _Evaluator, points, values, errors, step, steps: int):
     """Compass search from each row of `points` (their final errors `values`, -inf where
-    failed, and error vectors `errors`): `steps` rounds of `+-h` polls along every
-    coordinate, all starts in one batch. Returns the final points, values and error
-    vectors, and the best value after each round."""
+    failed, error vectors `errors` and initial steps `step`): `steps` rounds of `+-h`
+    polls along every coordinate, all starts in one batch. Returns the final points,
+    values and error vectors, and the best value after each round."""
     starts, size = points.shape
     directions = np.concatenate([np.eye(size), -np.eye(size)])  # (2 size, size)
-    step = np.full(starts, _INITIAL_STEP)
     rows = np.arange(starts)
     history = []
     for _ in range(steps):
@@ -363,7 +379,42 @@ def _tight_final_error(problem: _Problem, p) -> float:
     return float(value[0])
 
 
-def _search(problem, evaluate, explore, starts: int, steps: int):
+def _boundary(evaluate: _Evaluator, explore, explored, errors, count: int):
+    """Up to `count` points on the finite side of the failed region's boundary, with their
+    values, error vectors and initial compass steps (module docstring, step 3)."""
+    failed, finite = np.flatnonzero(np.isnan(explored)), np.flatnonzero(~np.isnan(explored))
+    worst = explore[finite[np.argmax(explored[finite])]]
+    chosen = failed[np.argsort(np.sum((explore[failed] - worst) ** 2, axis=1), kind="stable")[:count]]
+    inside = explore[chosen]
+    distances = np.sum((explore[finite][None] - inside[:, None]) ** 2, axis=-1)
+    nearest = finite[np.argmin(distances, axis=1)]
+    outside, values, vectors = explore[nearest], explored[nearest], errors[nearest]
+    for _ in range(_BISECTIONS):
+        middle = (inside + outside) / 2
+        value, vector = evaluate(middle)
+        ok = ~np.isnan(value)
+        outside = np.where(ok[:, None], middle, outside)
+        values, vectors = np.where(ok, value, values), np.where(ok[:, None], vector, vectors)
+        inside = np.where(ok[:, None], inside, middle)
+    step = np.maximum(2 * np.max(np.abs(inside - outside), axis=1), _MIN_STEP)
+    return outside, values, vectors, step
+
+
+def _boundary_budget(explored, budget: int, starts: int, steps: int, fixed_steps: bool, size: int):
+    """`(boundary searches, compass steps)` the budget leaves after exploring `explored`."""
+    polls = 2 * size
+    count = min(int(np.sum(np.isnan(explored))), starts) if np.any(~np.isnan(explored)) else 0
+    while count:
+        left = budget - explored.size - count * _BISECTIONS
+        if fixed_steps and left >= steps * polls * (starts + count):
+            return count, steps
+        if not fixed_steps and left // (polls * (starts + count)) >= 1:
+            return count, left // (polls * (starts + count))
+        count -= 1
+    return 0, steps
+
+
+def _search(problem, evaluate, explore, budget: int, starts: int, steps: int, fixed_steps: bool):
     """Evaluate the uniform points `explore`, then compass search from the `starts` worst:
     the trace, the searched points and their final errors, and what exploring evaluated
     (values and error vectors; the random comparison reuses them)."""
@@ -371,15 +422,25 @@ def _search(problem, evaluate, explore, starts: int, steps: int):
     explored, explored_errors = evaluate(explore)
     ranked = _ranked(explored)
     top = np.argsort(-ranked, kind="stable")[:starts]
-    points, values, errors, history = _compass(evaluate, explore[top], ranked[top], explored_errors[top], steps)
+    points, values, errors = explore[top], ranked[top], explored_errors[top]
+    step = np.full(starts, _INITIAL_STEP)
+    boundary, steps = _boundary_budget(explored, budget, starts, steps, fixed_steps, problem.size)
+    best, counts = [np.max(ranked)], [len(explore)]
+    if boundary:
+        found = _boundary(evaluate, explore, explored, explored_errors, boundary)
+        points, values, errors, step = (np.concatenate([a, b]) for a, b in zip((points, values, errors, step), found))
+        best, counts = best + [max(best[0], np.max(found[1]))], counts + [evaluate.evaluations]
+    points, values, errors, history = _compass(evaluate, points, values, errors, step, steps)
+    polls = 2 * problem.size * (starts + boundary)
     search = SearchTrace(
         **_worst(problem, points, values, errors),
         evaluations=evaluate.evaluations,
         failed=evaluate.failed,
-        best_so_far=np.concatenate([[np.max(ranked)], history]),
-        best_so_far_evaluations=len(explore) + 2 * problem.size * starts * np.arange(steps + 1),
+        best_so_far=np.concatenate([best, history]),
+        best_so_far_evaluations=np.concatenate([counts, counts[-1] + polls * np.arange(1, steps + 1)]),
         seconds=time.perf_counter() - began,
         starts=starts,
+        boundary_starts=boundary,
         steps=steps,
         exploration=len(explore),
         candidates=np.asarray(jax.vmap(lambda p: problem.decode(p)[0])(jnp.asarray(points))),
@@ -451,6 +512,7 @@ def worst_case(
     """
     options = MONTECARLO_OPTIONS if options is None else options
     problem, key = _validated(system, controller, key, t1, box, disturbance_bound, tol, compare_random, options)
+    fixed_steps = steps is not None
     starts, steps, exploration = plan(budget, problem.size, starts, steps)
     polls = 2 * problem.size * starts
     draws = budget if compare_random else exploration
@@ -460,7 +522,9 @@ def worst_case(
     )
     evaluate = _Evaluator(problem, polls)
 
-    search, points, values, explored = _search(problem, evaluate, stream[:exploration], starts, steps)
+    search, points, values, explored = _search(
+        problem, evaluate, stream[:exploration], budget, starts, steps, fixed_steps
+    )
     random, worst, p = None, search, points[int(np.argmax(values))]
     if compare_random:
         random, drawn = _random(problem, evaluate, stream, explored)

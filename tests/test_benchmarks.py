@@ -48,3 +48,19 @@ def test_run_smoke_json(tmp_path):
         "gradient.grad_over_forward",
     }
     assert os.path.exists(tmp_path / "results.json")
+
+
+def test_noise_script_runs_and_plots_the_published_sweep(tmp_path):
+    done = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "benchmarks", "noise.py"), "--check-n", "32", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    agreement = json.loads((tmp_path / "noise.json").read_text())["agreement"]
+    assert agreement["n"] == 32 and len(agreement["rows"]) == 5
+    assert all(0 <= row["fatjax"] <= 1 and 0 <= row["reference"] <= 1 for row in agreement["rows"])
+    assert (tmp_path / "noise.png").stat().st_size > 0

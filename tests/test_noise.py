@@ -131,7 +131,7 @@ def test_study_statistics_match_an_independent_euler_maruyama_loop(setup):
     ours = np.max(study.final_error, axis=1)
     x0s = np.random.default_rng(1).uniform([-5, -5, -np.pi], [5, 5, np.pi], size=(n, 3))
     final = reference.unicycle_fat_euler_maruyama(
-        x0s, setup.controller.basis.order, t1, sigma, 2.5e-4, np.random.default_rng(2)
+        x0s, setup.controller.basis.order, t1, sigma, 1.25e-4, np.random.default_rng(2)
     )
     theirs = np.maximum(np.abs(final[:, :2]).max(axis=1), np.abs((final[:, 2] + np.pi) % (2 * np.pi) - np.pi))
     for threshold in (0.03, 0.1, 0.3, 1.0):

@@ -104,6 +104,7 @@ def _info(args, setup, result) -> dict:
         "late_gain": result.late_gain,
         "evaluations": result.evaluations,
         "starts": search.starts,
+        "boundary_starts": search.boundary_starts,
         "steps": search.steps,
         "exploration": search.exploration,
         "failed": search.failed + (0 if result.random is None else result.random.failed),
@@ -134,7 +135,9 @@ def _table(info: dict) -> str:
         f"budget {info['budget']} rollouts, seed {info['seed']}",
         f"  worst seen: {info['final_error']:.4g} in {info['worst_state']} (found by {info['found_by']}), "
         f"from ({names}) = {vector(info['x0'])}" + (f", bias {vector(info['bias'])}" if "bias" in info else ""),
-        f"  search ({info['exploration']} explored, then {info['starts']} compass searches x {info['steps']} steps): "
+        f"  search ({info['exploration']} explored, then {info['starts']} compass searches"
+        + (f" and {info['boundary_starts']} from the failed region's boundary" if info["boundary_starts"] else "")
+        + f" x {info['steps']} steps): "
         f"{search['final_error']:.4g}; its last quarter gained {100 * info['late_gain']:.2g} %",
     ]
     if random is not None:
@@ -154,7 +157,7 @@ def _table(info: dict) -> str:
 
 def run(args):
     setup = setup_from_args(args)
-    starts, steps, _ = _plan(args, setup.system)  # before anything is compiled
+    _plan(args, setup.system)  # before anything is compiled
 
     import jax
     import numpy as np
@@ -167,8 +170,8 @@ def run(args):
         setup.controller,
         key=jax.random.key(args.seed),
         budget=args.budget,
-        starts=starts,
-        steps=steps,
+        starts=args.starts,
+        steps=args.steps,
         t1=setup.t1,
         disturbance_bound=args.bias,
         tol=args.tol,
