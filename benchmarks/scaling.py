@@ -6,7 +6,8 @@
 - Batch size: `fatjax.montecarlo` of the paper's unicycle and ball (Fig. 2 / Fig. 4 gains,
   N = 2, t1 = 10, rtol 1e-6, atol 1e-8, initial states uniform on the default box, key 0)
   for n members; whole-call throughput with the compile (first call) reported apart.
-  The chunk is `min(n, 512)` (montecarlo's default, 512) on one device; the last rows run
+  The chunk is `min(n, 512)` on one device (montecarlo's default is 1024; 512 is what these
+  sizes were measured with); the last rows run
   the same studies with the chunk split over every CPU device (JAX is started with one
   CPU device per core).
 - Lockstep group size: the unicycle's study on every device for `chunk_size` (members per

@@ -121,6 +121,33 @@ def test_a_diverging_plant():
     assert result.sensitive and np.isfinite(result.tight_final_error)
 
 
+def test_searches_from_the_failed_region_boundary():
+    """The unicycle with a trailer diverges from part of the box (about 8 % of starts fail):
+    exploring meets failed rollouts, so one more compass search starts on the finite side
+    of their boundary, bisected first, its cost taken from the compass steps."""
+    setup = fatjax.zoo.trailer()
+    budget = 96
+    result = fatjax.worst_case(
+        setup.system, setup.controller, key=jax.random.key(0), budget=budget, starts=1, t1=setup.t1
+    )
+    search, polls = result.search, 2 * setup.system.state_dim
+    assert search.starts == 1 and search.boundary_starts == 1 and search.failed > 0
+    bisections = search.best_so_far_evaluations[1] - search.exploration
+    assert bisections == 6
+    assert search.evaluations == search.exploration + bisections + search.steps * polls * 2 <= budget
+    np.testing.assert_array_equal(
+        search.best_so_far_evaluations[1:], search.exploration + bisections + 2 * polls * np.arange(search.steps + 1)
+    )
+    assert search.best_so_far.shape == search.best_so_far_evaluations.shape
+    assert np.all(np.diff(search.best_so_far) >= 0)
+    assert search.candidates.shape == (2, 4) and np.all(np.isfinite(search.candidate_errors))
+    assert result.final_error >= result.random.final_error
+
+
+def test_no_failures_no_boundary_search(found):
+    assert found.search.boundary_starts == 0
+
+
 def test_reported_error_confirmed_by_the_reference(found):
     """The reported worst case, re-simulated by the numpy/scipy closed loop: the same
     final error (fatjax solves at rtol 1e-6, the reference at 1e-10) in the same state."""
