@@ -583,3 +583,26 @@ def test_the_method_is_part_of_the_configuration(setup, tmp_path, capsys):
     assert "different configuration" in capsys.readouterr().err
     assert main([*argv, "--solver", "euler"]) == 2
     assert "--solver" in capsys.readouterr().err
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=ValueError,
+    reason="known bug: under the engine's shard_map, diffrax's implicit root finder hands lineax an operator "
+    "whose out_structure carries the mesh's sharding and a vector whose structure does not; lineax's "
+    "ravel_vector refuses the pair ('pytree does not match out_structure'). Strict: passing means it is fixed.",
+)
+def test_a_study_with_an_implicit_solver(setup):
+    import diffrax
+
+    fatjax.montecarlo(
+        setup.system,
+        setup.controller,
+        None,
+        4,
+        key=jax.random.key(0),
+        t1=1.0,
+        options=fatjax.SolveOptions(diffrax.Kvaerno5()),
+        solving=fatjax.Independent(),
+        execution=fatjax.Execution(progress=False),
+    )
