@@ -29,6 +29,8 @@ from fatjax.cli import main
         (["simulate", "bicycle-built-for-two"], "system"),
         (["simulate", "unicycle", "--basis", "wavelets"], "--basis"),
         (["paper", "--t1", "nan"], "--t1"),
+        (["montecarlo", "unicycle", "--n", "4", "--noise", "-0.1"], "--noise"),
+        (["montecarlo", "unicycle", "--n", "4", "--noise", "0.1", "--noise-dt", "0"], "--noise-dt"),
         (["frobnicate"], "COMMAND"),
     ],
 )

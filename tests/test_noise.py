@@ -1,6 +1,8 @@
 """Process noise (`fatjax.ProcessNoise`): checks, reproducibility, the noiseless limit, and
 the statistics of a noisy study against an independent Euler-Maruyama loop."""
 
+import json
+
 import diffrax
 import jax
 import jax.numpy as jnp
@@ -8,6 +10,7 @@ import numpy as np
 import pytest
 
 import fatjax
+from fatjax.cli import main
 from fatjax.noise import ProcessNoise
 
 from . import reference
@@ -139,3 +142,9 @@ def test_study_statistics_match_an_independent_euler_maruyama_loop(setup):
         pooled = (p + q) / 2
         z = (p - q) / np.sqrt(pooled * (1 - pooled) * 2 / n)
         assert abs(z) < 3.5, (threshold, p, q, z)
+
+
+def test_the_cli_runs_a_noisy_study(capsys):
+    assert main(["montecarlo", "unicycle", "--n", "8", "--t1", "1", "--noise", "0.02", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["noise"] == 0.02 and out["lockstep"] is False and out["n_failed"] == 0

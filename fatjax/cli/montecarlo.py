@@ -232,7 +232,8 @@ def _interval(ci) -> str:
 def _table(info: dict) -> str:
     lines = [
         f"{info['system']}: {info['n']} members, t1 = {info['t1']:g} "
-        f"s, tol = {info['tol']:g}, sampler {info['sampler']}",
+        f"s, tol = {info['tol']:g}, sampler {info['sampler']}"
+        + ("" if info["noise"] is None else f", process noise sigma = {info['noise']:g}"),
     ]
     if info["until_ci"] is not None:
         ci = info["converged_fraction_ci95"]
