@@ -33,6 +33,7 @@ RTOL, ATOL = 1e-6, 1e-8
 MAX_STEPS = 100_000  # fatjax.simulate
 STUDY_MAX_STEPS = 20_000  # fatjax.montecarlo, fatjax.worst_case
 TUNING_MAX_STEPS = 4096  # fatjax.loss.Objective (its memory, with the stored-steps adjoint)
+NOISE_DT = 1e-3  # s, fatjax.ProcessNoise's fixed step: stable for the paper's unicycle to t1 = 10
 
 # Studies: members a device solves together (in lockstep, one group).
 CHUNK_SIZE = 1024

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from . import _defaults
 from ._checks import check_nonnegative, check_positive, check_vector
 
 __all__ = ["ProcessNoise"]
@@ -44,7 +45,7 @@ class ProcessNoise(eqx.Module):
     dt: float = eqx.field(static=True)
     solver: diffrax.AbstractSolver
 
-    def __init__(self, sigma, *, dt: float = 1e-3, solver: diffrax.AbstractSolver | None = None):
+    def __init__(self, sigma, *, dt: float = _defaults.NOISE_DT, solver: diffrax.AbstractSolver | None = None):
         check_nonnegative("sigma", sigma)
         check_positive("dt", dt)
         if solver is not None and not isinstance(solver, diffrax.AbstractSolver):

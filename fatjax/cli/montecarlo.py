@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import math
 
+from .. import _defaults
 from ._common import (
     UsageError,
     add_machine_arguments,
@@ -151,7 +152,7 @@ def _add_sampling_arguments(parser):
     parser.add_argument(
         "--noise-dt",
         type=positive_float,
-        default=1e-3,
+        default=_defaults.NOISE_DT,
         metavar="DT",
         help="--noise: the fixed step in s (default %(default)s; stable while DT times the largest gain is below ~2)",
     )
