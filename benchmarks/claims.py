@@ -406,6 +406,9 @@ TUNING_ROWS = {
 }
 HEADLINE = "converged, a, b, gamma, dhat0"
 PARAMS = os.path.join(HERE, "results", "tuned")
+# Where the tuning claims write parameter files: PARAMS when publishing (`--update`); `main`
+# points it at a scratch folder otherwise, so that a check never overwrites what is published.
+_params_folder = PARAMS
 
 
 def _slug(row: str) -> str:
@@ -416,13 +419,14 @@ def _tuning(row: str) -> dict:
     """One row of the tuning table: the command for each seed, its held-out report, and for
     the headline row a 10,000-member study of each seed's parameters."""
     seeds = {}
-    os.makedirs(PARAMS, exist_ok=True)
+    os.makedirs(_params_folder, exist_ok=True)
     for seed in TUNING_SEEDS:
-        out = os.path.join(PARAMS, f"unicycle-{_slug(row)}-seed{seed}.json")
+        name = f"unicycle-{_slug(row)}-seed{seed}.json"
+        out = os.path.join(_params_folder, name)
         info = cli(*TUNE_COMMAND, *TUNING_ROWS[row], "--seed", str(seed), "--out", out)
         tuned = info["heldout"]["tuned_sign"]
         entry = {
-            "params_file": os.path.relpath(out, ROOT),
+            "params_file": os.path.relpath(os.path.join(PARAMS, name), ROOT),
             "heldout": tuned["converged_fraction"],
             "heldout_ci95": tuned["converged_fraction_ci95"],
             "start": info["heldout"]["start"]["converged_fraction"],
@@ -833,6 +837,9 @@ def main(argv=None) -> int:
     if args.render:
         _write_documents(published)
         return 0
+    if not args.update:
+        global _params_folder
+        _params_folder = tempfile.mkdtemp(prefix="fatjax-claims-")
     if args.check:
         failures = check(claims, published)
         stale = stale_documents(published)
