@@ -67,7 +67,7 @@ def agreement(n: int, sigma: float = 0.05, t1: float = 10.0) -> dict:
         x0s, setup.controller.basis.order, t1, sigma, 1.25e-4, np.random.default_rng(2)
     )
     reference_s = time.perf_counter() - began
-    theirs = np.maximum(np.abs(final[:, :2]).max(axis=1), np.abs((final[:, 2] + np.pi) % (2 * np.pi) - np.pi))
+    theirs = reference.unicycle_final_error(final)
     rows = []
     for threshold in THRESHOLDS:
         k, j = int(np.sum(ours < threshold)), int(np.sum(theirs < threshold))

@@ -35,6 +35,7 @@ from ._settings import AbstractSolving, AbstractStoppingRule, Execution, FixedSi
 from ._simulate import simulate, simulate_batch
 from .controller import AbstractController
 from .noise import ProcessNoise
+from .noise import checked as noise_checked
 from .samplers import AbstractPerturbation, AbstractSampler, Box, member_keys, noise_key
 from .systems import AbstractSystem
 
@@ -313,10 +314,8 @@ def _checked(system, controller, sampler, n, perturbations, options, solving, st
     ):
         if value is not None and not isinstance(value, kind):
             raise TypeError(f"{name} must be {example}, got {value!r}")
+    noise_checked(noise, system)
     if noise is not None:
-        if not isinstance(noise, ProcessNoise):
-            raise TypeError(f"noise must be a fatjax.ProcessNoise, got {noise!r}")
-        noise.check(system)
         if solving is not None and solving.lockstep:
             # Fixed steps leave lockstep nothing to share, and each member has its own path.
             raise ValueError("noise needs solving=fatjax.Independent() (or None): noisy members are solved one by one")
@@ -445,7 +444,7 @@ def _config(problem: _Problem, retry: _Problem | None, key, n: int, group: int, 
         "lockstep_group": group if problem.lockstep else None,
         "dtype": str(np.dtype(problem.t1.dtype)),
         "retry": None if retry is None else retry.options.describe(),
-        # Only when set, so that a noiseless study's hash (and folder) is what it was.
+        # Only when set: a noiseless study's configuration reads as it did.
         **({} if problem.noise is None else {"noise": problem.noise.describe()}),
         "state_names": list(problem.system.state_names),
         "problem": fingerprint((problem, retry)),

@@ -26,6 +26,7 @@ from ._options import SolveOptions
 from ._results import RESULTS
 from .controller import AbstractController
 from .noise import ProcessNoise
+from .noise import checked as noise_checked
 from .systems import AbstractSystem
 
 __all__ = ["Rollout", "cast_floats", "closed_loop", "simulate", "simulate_batch"]
@@ -256,10 +257,8 @@ def simulate(
     ```
     """
     x0, ts, options = _checked(system, controller, x0, t0, t1, ts, n_points, options, ())
+    noise_checked(noise, system)
     if noise is not None:
-        if not isinstance(noise, ProcessNoise):
-            raise TypeError(f"noise must be a fatjax.ProcessNoise, got {noise!r}")
-        noise.check(system)
         if key is None:
             raise ValueError("key is needed with noise: the Brownian path is drawn from it (e.g. jax.random.key(0))")
         key = as_key(key)

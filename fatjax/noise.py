@@ -70,3 +70,13 @@ class ProcessNoise(eqx.Module):
     def describe(self) -> dict:
         """Plain data for a study's configuration (what resume compares)."""
         return {"sigma": self.sigma.tolist(), "dt": self.dt, "solver": type(self.solver).__name__}
+
+
+def checked(noise, system) -> None:
+    """`TypeError`/`ValueError` unless `noise` is None or a `ProcessNoise` fitting `system`:
+    the one check `simulate` and `montecarlo` share."""
+    if noise is None:
+        return
+    if not isinstance(noise, ProcessNoise):
+        raise TypeError(f"noise must be a fatjax.ProcessNoise, got {noise!r}")
+    noise.check(system)

@@ -76,3 +76,9 @@ def unicycle_fat_euler_maruyama(x0s, order, t1, sigma, dt, rng, gain=None):
         dhat = dhat + dt * psi[None, :, None] * x[:, None, :]
         x = x + dt * xdot + sigma * np.sqrt(dt) * rng.standard_normal(x.shape)
     return x
+
+
+def unicycle_final_error(final):
+    """`max_j |e_j|` per row of unicycle states `(B, 3)`, the heading wrapped to [-pi, pi)."""
+    heading = np.abs((final[:, 2] + np.pi) % (2 * np.pi) - np.pi)
+    return np.maximum(np.abs(final[:, :2]).max(axis=1), heading)

@@ -136,7 +136,7 @@ def test_study_statistics_match_an_independent_euler_maruyama_loop(setup):
     final = reference.unicycle_fat_euler_maruyama(
         x0s, setup.controller.basis.order, t1, sigma, 1.25e-4, np.random.default_rng(2)
     )
-    theirs = np.maximum(np.abs(final[:, :2]).max(axis=1), np.abs((final[:, 2] + np.pi) % (2 * np.pi) - np.pi))
+    theirs = reference.unicycle_final_error(final)
     for threshold in (0.03, 0.1, 0.3, 1.0):
         p, q = np.mean(ours < threshold), np.mean(theirs < threshold)
         pooled = (p + q) / 2
