@@ -229,6 +229,12 @@ class Study:
     members: Callable
     problem: Any
     key: Any
+    # True: each device runs its share as a program of its own (`shard_map`), so that a
+    # device's while loops end when its own members are done. False: one program that the
+    # compiler partitions over the devices, which then step together. Implicit solvers
+    # need False: under `shard_map` (jax 0.10) lineax's structure check compares a
+    # vector with an operator whose structure carries the manual mesh, and fails.
+    split_by_device: bool = True
 
 
 class Fallback(Protocol):
@@ -311,13 +317,19 @@ class Engine:
         mesh, members = self.mesh, study.members
         dynamic, static = eqx.partition(study.problem, eqx.is_array)
         leaves, treedef = jax.tree_util.tree_flatten(dynamic)
-        signature = (members, static, treedef, tuple((x.shape, x.dtype) for x in leaves), study.key.dtype, chunk, mesh)
+        signature = (
+            (members, static, treedef, tuple((x.shape, x.dtype) for x in leaves)),
+            (study.key.dtype, chunk, mesh, study.split_by_device),
+        )
         if signature in _COMPILED:
             return _COMPILED[signature]
 
         def run(dynamic, key, indices):
-            sharded = jax.shard_map(
-                lambda d, k, i: members(eqx.combine(d, static), k, i),
+            return members(eqx.combine(dynamic, static), key, indices)
+
+        if study.split_by_device:
+            run = jax.shard_map(
+                run,
                 mesh=mesh,
                 in_specs=(PartitionSpec(), PartitionSpec(), PartitionSpec(_AXIS)),
                 out_specs=PartitionSpec(_AXIS),
@@ -325,12 +337,11 @@ class Engine:
                 # correct as written, the replication checker just cannot see it.
                 check_vma=False,
             )
-            return sharded(dynamic, key, indices)
-
         replicated, batched = NamedSharding(mesh, PartitionSpec()), NamedSharding(mesh, PartitionSpec(_AXIS))
         start = time.perf_counter()
         index = jax.ShapeDtypeStruct((chunk,), jnp.result_type(int))
-        traced = jax.jit(run, in_shardings=(replicated, replicated, batched)).trace(dynamic, study.key, index)
+        jitted = jax.jit(run, in_shardings=(replicated, replicated, batched), out_shardings=batched)
+        traced = jitted.trace(dynamic, study.key, index)
         _COMPILED[signature] = _Program(traced.out_info, traced, time.perf_counter() - start)
         return _COMPILED[signature]
 

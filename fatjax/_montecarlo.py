@@ -452,10 +452,14 @@ def _config(problem: _Problem, retry: _Problem | None, key, n: int, group: int, 
     }
 
 
+def _study(problem: _Problem, key) -> Study:
+    return Study(_members, problem, key, split_by_device=not problem.options.implicit)
+
+
 def _run(engine: Engine, problem: _Problem, retry: _Problem | None, key, stop, group: int, tol: float):
     """The study's members: `(records of the members used, which were retried, how many
     were computed by this call)`."""
-    study = Study(_members, problem, key)
+    study = _study(problem, key)
     records = engine.records(study)
     engine.load("chunk", study, records)
     system = problem.system
@@ -467,7 +471,7 @@ def _run(engine: Engine, problem: _Problem, retry: _Problem | None, key, stop, g
         return stop.stop(int(np.sum(np.max(final, axis=1) < float(problem.tol))), int(ok.sum()), m)
 
     fallback = (
-        _SolveAlone(Study(_members, dataclasses.replace(problem, lockstep=False), key)) if problem.lockstep else None
+        _SolveAlone(_study(dataclasses.replace(problem, lockstep=False), key)) if problem.lockstep else None
     )
     computed, stopped = engine.run(
         "chunk", study, records, fallback=fallback, stop=None if isinstance(stop, FixedSize) else enough, looks=group
@@ -480,7 +484,7 @@ def _run(engine: Engine, problem: _Problem, retry: _Problem | None, key, stop, g
         # A fresh set of records for the retried members: their new values replace the old ones.
         again = dataclasses.replace(records.copy(), done=np.ones(engine.n, dtype=bool))
         again.done[:used] = ~retried
-        study = Study(_members, retry, key)
+        study = _study(retry, key)
         engine.load("retry", study, again)
         count, _ = engine.run("retry", study, again, shrink=True)
         computed += count

@@ -84,6 +84,11 @@ class SolveOptions(eqx.Module):
         self.dt0 = dt0
         self.max_steps = max_steps
 
+    @property
+    def implicit(self) -> bool:
+        """Whether the solver is implicit (it solves a nonlinear system each step)."""
+        return isinstance(self.solver, diffrax.AbstractImplicitSolver)
+
     def replace(self, **changes) -> SolveOptions:
         """A copy with some fields changed (`rtol=`/`atol=` change the PID controller's)."""
         fields = {field.name: getattr(self, field.name) for field in dataclasses.fields(self)}

@@ -585,24 +585,26 @@ def test_the_method_is_part_of_the_configuration(setup, tmp_path, capsys):
     assert "--solver" in capsys.readouterr().err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=ValueError,
-    reason="known bug: under the engine's shard_map, diffrax's implicit root finder hands lineax an operator "
-    "whose out_structure carries the mesh's sharding and a vector whose structure does not; lineax's "
-    "ravel_vector refuses the pair ('pytree does not match out_structure'). Strict: passing means it is fixed.",
-)
 def test_a_study_with_an_implicit_solver(setup):
+    """An implicit solver runs as one program the compiler partitions (lineax refuses
+    `shard_map`'s structures), and its members agree with the default
+    explicit solver's to the tolerances both solve to."""
     import diffrax
 
-    fatjax.montecarlo(
-        setup.system,
-        setup.controller,
-        None,
-        4,
-        key=jax.random.key(0),
-        t1=1.0,
-        options=fatjax.SolveOptions(diffrax.Kvaerno5()),
-        solving=fatjax.Independent(),
-        execution=fatjax.Execution(progress=False),
-    )
+    tight = dict(rtol=1e-9, atol=1e-11)
+    results = [
+        fatjax.montecarlo(
+            setup.system,
+            setup.controller,
+            None,
+            8,
+            key=jax.random.key(0),
+            t1=1.0,
+            options=fatjax.SolveOptions(solver, **tight),
+            execution=fatjax.Execution(progress=False),
+        )
+        for solver in (diffrax.Kvaerno5(), None)
+    ]
+    implicit, explicit = results
+    assert np.all(implicit.result == 0)
+    np.testing.assert_allclose(implicit.final_state, explicit.final_state, rtol=0, atol=1e-6)
