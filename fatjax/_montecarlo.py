@@ -470,9 +470,7 @@ def _run(engine: Engine, problem: _Problem, retry: _Problem | None, key, stop, g
         final = statistics.final_error(done["final_state"][:m][ok], system.state_units)
         return stop.stop(int(np.sum(np.max(final, axis=1) < float(problem.tol))), int(ok.sum()), m)
 
-    fallback = (
-        _SolveAlone(_study(dataclasses.replace(problem, lockstep=False), key)) if problem.lockstep else None
-    )
+    fallback = _SolveAlone(_study(dataclasses.replace(problem, lockstep=False), key)) if problem.lockstep else None
     computed, stopped = engine.run(
         "chunk", study, records, fallback=fallback, stop=None if isinstance(stop, FixedSize) else enough, looks=group
     )
