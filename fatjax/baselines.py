@@ -4,7 +4,8 @@
   that what the adaptation adds is measurable;
 - `PolarUnicycle`: the discontinuous polar-coordinate law of Aicardi et al. (1995) for
   the unicycle;
-- `SamsonChained`: Samson's (1995) time-varying feedback for the chained form.
+- `SamsonChained`: Samson's (1995) time-varying feedback for the chained form, and for
+  the unicycle through its chained coordinates.
 
 Each is stateless: its controller state is an empty array, so `simulate` and the batch
 tools drive it unchanged. `Feedback.ustar` is the commanded velocity `G u` for all three.
@@ -49,10 +50,11 @@ def _driven(system: AbstractSystem, x, u) -> Feedback:
     return Feedback(u=u, ustar=xdot, xdot=xdot, zdot=_no_state(x))
 
 
-def _require(controller, system, kind: type) -> None:
-    if not isinstance(system, kind):
+def _require(controller, system, *kinds: type) -> None:
+    if not isinstance(system, kinds):
+        names = " or ".join(kind.__name__ for kind in kinds)
         raise ValueError(
-            f"{type(controller).__name__} is a law for {kind.__name__} plants, got {type(system).__name__}; "
+            f"{type(controller).__name__} is a law for {names} plants, got {type(system).__name__}; "
             "use ProjectedFeedback or FATController for other plants"
         )
 
@@ -156,6 +158,11 @@ class SamsonChained(AbstractController):
     while `xbar != 0` and vanishes with it, so that `x1 -> 0` too. For `n = 3`,
     `V = c_1 x3^2 + x2^2` has `V' = -2 c_2 |u1| x2^2` for either sign of `u1`.
 
+    The unicycle `(x, y, theta)` is this chain for `n = 3` in the coordinates
+    `z = (theta, x cos theta + y sin theta, x sin theta - y cos theta)`, with `omega = u1`
+    and `v = u2 + z3 u1` (then `z2' = u2`, `z3' = z2 u1`), so the law drives it too; `z = 0`
+    is the unicycle's goal.
+
     The law is continuous, smooth where `u1 != 0` and `xbar != 0`, and converges only
     asymptotically: the state shrinks by the loops `u1` drives, whose size shrinks with the
     state, so the final approach is slow (polynomial in time) -- the known price of
@@ -177,12 +184,21 @@ class SamsonChained(AbstractController):
         self.k1, self.rate, self.excitation, self.frequency = map(_as_float, (k1, rate, excitation, frequency))
 
     def check(self, system):
-        _require(self, system, ChainedForm)
+        _require(self, system, ChainedForm, Unicycle)
 
     def init(self, system, x0):
         return _no_state(x0)
 
     def __call__(self, t, x, z, system):
+        if isinstance(system, Unicycle):
+            cos, sin = jnp.cos(x[2]), jnp.sin(x[2])
+            chained = jnp.stack([x[2], x[0] * cos + x[1] * sin, x[0] * sin - x[1] * cos])
+            u1, u2 = self._law(t, chained)
+            return _driven(system, x, jnp.stack([u2 + chained[2] * u1, u1]))
+        return _driven(system, x, jnp.stack(self._law(t, x)))
+
+    def _law(self, t, x):
+        """`(u1, u2)` for the chained-form state `x`."""
         n = x.shape[0]
         xbar = x[1:]
         u1 = -self.k1 * x[0] + self.excitation * jnp.linalg.norm(xbar) * jnp.sin(self.frequency * t)
@@ -193,4 +209,4 @@ class SamsonChained(AbstractController):
         # |u1| sgn(u1)^(n-1-j): |u1| on every other term, counted from y_(n-1) = x2.
         scale = jnp.where((n - 1 - j) % 2 == 0, jnp.abs(u1), u1)
         u2 = -jnp.sum(c * scale * y)
-        return _driven(system, x, jnp.stack([u1, u2]))
+        return u1, u2

@@ -104,7 +104,7 @@ def controller(name: str, setup: Setup) -> AbstractController:
 
     `"fat"` is the setup's own controller; `"plain"` is `ProjectedFeedback` with its gains;
     `"polar"` (`PolarUnicycle`, unicycle only) and `"samson"` (`SamsonChained`, chained
-    form only) raise `ValueError` for other plants.
+    form and unicycle) raise `ValueError` for other plants.
     """
     if name == "fat":
         return setup.controller

@@ -89,11 +89,31 @@ def test_samson_lyapunov_function_decreases_and_the_state_shrinks():
     assert np.max(np.abs(xs[-1])) < 0.2 and rollout.dhat.shape == (301, 0)
 
 
+def test_samson_drives_the_unicycle_as_the_chain_it_is():
+    # In z = (theta, x cos + y sin, x sin - y cos) the unicycle under Samson's law is the
+    # 3-state chain under the same law: the two closed loops, solved apart, agree.
+    options = fatjax.SolveOptions(rtol=1e-10, atol=1e-12)
+    x0 = np.array([2.0, -1.5, 0.7])
+
+    def chained(x):
+        x, y, theta = x[..., 0], x[..., 1], x[..., 2]
+        c, s = np.cos(theta), np.sin(theta)
+        return np.stack([theta, x * c + y * s, x * s - y * c], axis=-1)
+
+    unicycle = fatjax.simulate(fatjax.Unicycle(), fatjax.SamsonChained(), jnp.asarray(x0), 10.0, options=options)
+    chain = fatjax.simulate(
+        fatjax.ChainedForm(3), fatjax.SamsonChained(), jnp.asarray(chained(x0)), 10.0, options=options
+    )
+    assert bool(unicycle.successful) and bool(chain.successful)
+    np.testing.assert_allclose(chained(np.asarray(unicycle.xs)), np.asarray(chain.xs), atol=1e-7)
+    assert np.max(np.abs(np.asarray(chain.xs)[-1])) < 0.5 * np.max(np.abs(chained(x0)))
+
+
 @pytest.mark.parametrize(
     ("controller", "system"),
     [
         (fatjax.PolarUnicycle(), fatjax.RollingBall()),
-        (fatjax.SamsonChained(), fatjax.Unicycle()),
+        (fatjax.SamsonChained(), fatjax.RollingBall()),
         (fatjax.ProjectedFeedback(jnp.ones(4)), fatjax.Unicycle()),
     ],
 )

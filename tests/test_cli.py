@@ -129,9 +129,7 @@ def test_the_shared_names_are_the_registries():
     for name in _defaults.BASIS_NAMES:
         assert isinstance(basis.make_basis(name, 2, 10.0, zoo.SETUPS["unicycle"]().system), basis.AbstractBasis)
     setup = zoo.SETUPS["unicycle"]()
-    assert {name for name in _defaults.CONTROLLER_NAMES if name != "samson"} == {
-        name for name in _defaults.CONTROLLER_NAMES if _applies_to_unicycle(zoo, name, setup)
-    }
+    assert all(_applies_to_unicycle(zoo, name, setup) for name in _defaults.CONTROLLER_NAMES)
     defaults = inspect.signature(paper.rolling_ball).parameters
     assert (defaults["order"].default, defaults["t1"].default, defaults["radius"].default) == (
         _defaults.ORDER,

@@ -128,7 +128,7 @@ def test_bad_compare_arguments(call, error, match):
 
 def test_cli_compare_json(capsys, tmp_path):
     # By default, every controller that applies to the plant.
-    assert list(_applicable(fatjax.paper.unicycle(), None)) == ["fat", "plain", "polar"]
+    assert list(_applicable(fatjax.paper.unicycle(), None)) == ["fat", "plain", "polar", "samson"]
     assert list(_applicable(fatjax.zoo.chained(), None)) == ["fat", "plain", "samson"]
     argv = ["compare", "unicycle", "--n", "3", "--t1", "1", "--controllers", "polar", "--json", "--out", str(tmp_path)]
     assert main(argv) == 0
@@ -149,7 +149,7 @@ def test_cli_compare_json(capsys, tmp_path):
 @pytest.mark.parametrize(
     ("args", "names"),
     [
-        (["compare", "unicycle", "--controllers", "samson"], "--controllers"),
+        (["compare", "rolling-ball", "--controllers", "samson"], "--controllers"),
         (["compare", "unicycle", "--n", "0"], "--n"),
         (["compare", "car", "--controllers", "fat", "pid"], "--controllers"),
         (["compare", "unicycle", "--tol", "-1"], "--tol"),

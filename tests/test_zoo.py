@@ -124,7 +124,7 @@ def test_cli_simulates_a_new_plant_under_a_baseline(capsys):
 @pytest.mark.parametrize(
     ("args", "names"),
     [
-        (["simulate", "unicycle", "--controller", "samson"], "SamsonChained"),
+        (["simulate", "rolling-ball", "--controller", "samson"], "SamsonChained"),
         (["simulate", "car", "--controller", "pid"], "--controller"),
     ],
 )
