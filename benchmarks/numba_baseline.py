@@ -30,7 +30,7 @@ batching overhead, scalar float64 code that LLVM compiles for this CPU. What it 
 Members run in a `numba.prange` loop (`parallel=True`): one member per thread at a time,
 all threads (numba's default: one per core). The initial states are the ones
 `fatjax.montecarlo`'s default sampler draws (uniform on the unicycle's default box, member
-`i` from `fold_in(key(seed), i)`), drawn with JAX through montecarlo's own `_draw`, so the
+`i` from `fold_in(key(seed), i)`), drawn with JAX by `fatjax.initial_states`, so the
 numbers agree member by member. Compiled functions are cached on disk (`cache=True`, in
 benchmarks/__pycache__ or `NUMBA_CACHE_DIR`): a second process loads them instead of
 compiling. IEEE arithmetic (no fastmath).

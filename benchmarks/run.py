@@ -44,16 +44,6 @@ GOALS = {
 }
 
 
-def _optional_script(name: str):
-    """A benchmark script another part of the project provides (None if it is absent)."""
-    try:
-        return __import__(name)
-    except ImportError as error:
-        if error.name == name:
-            return None
-        raise
-
-
 def _part(name: str, function, log):
     start = time.perf_counter()
     print(f"[{name}] ...", file=log, flush=True)
@@ -134,13 +124,12 @@ def _montecarlo(quick: bool, smoke: bool) -> dict:
         },
         "raw": results,
     }
-    script = _optional_script("montecarlo")
-    if script is None:
-        out["montecarlo_script"] = {"skipped": "benchmarks/montecarlo.py not present"}
-    elif smoke:
+    if smoke:
         out["montecarlo_script"] = {"skipped": "not run in --smoke mode"}
     else:
-        out["montecarlo_script"] = script.run(quick)
+        import montecarlo
+
+        out["montecarlo_script"] = montecarlo.run(quick)
     return out
 
 

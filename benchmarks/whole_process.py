@@ -9,8 +9,8 @@ numba's JIT, compile, the run, printing), one after another on the same machine:
   core, lockstep, JAX's persistent compilation cache), twice on a fresh cache folder
   (`FATJAX_CACHE_DIR`): the first run compiles and fills it, the second loads from it; and
   once with `--cpu-devices 1 --no-lockstep`, the defaults before they changed.
-- (b) benchmarks/numba_baseline.py on the same 20,000 members (drawn with JAX through
-  montecarlo's own `_draw`, imports included), twice: once with an empty numba cache
+- (b) benchmarks/numba_baseline.py on the same 20,000 members (drawn with JAX by
+  `fatjax.initial_states`, imports included), twice: once with an empty numba cache
   (`NUMBA_CACHE_DIR` a fresh folder: numba compiles), once with that cache filled
   (`cache=True`: it loads the compiled code instead).
 - (c) `fatjax montecarlo unicycle --n 4000 --json` (with the cache (a) left, and without a
