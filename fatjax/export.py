@@ -7,6 +7,7 @@ appears twice)."""
 from __future__ import annotations
 
 import csv
+import math
 import os
 
 import numpy as np
@@ -71,3 +72,16 @@ def write_table(result, path: str) -> None:
         writer.writerow(columns)
         for row in zip(*columns.values(), strict=True):
             writer.writerow([cell(value) for value in row])
+
+
+def jsonable(value):
+    """Arrays to lists; non-finite floats to None (JSON has no inf or nan)."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, (np.ndarray, np.generic)) or hasattr(value, "__array__"):
+        return jsonable(np.asarray(value).tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

@@ -54,6 +54,7 @@ from .controller import (
     tunable_table,
     with_values,
 )
+from .export import jsonable
 from .loss import Objective
 from .systems import AbstractSystem
 
@@ -681,9 +682,11 @@ def evaluate(objective: Objective, controller: AbstractController, batch, *, tol
 
 def save_params(path: str | os.PathLike, values: Mapping[str, Any], **meta) -> None:
     """Write parameter values (and JSON-able `meta`) to `path` as JSON, atomically: a
-    temporary file in the same folder, then a rename, so a reader never sees half a file."""
+    temporary file in the same folder, then a rename, so a reader never sees half a file.
+    A non-finite number in `meta` (a failed member's inf final error) is written as null;
+    a non-finite parameter value raises `ValueError`."""
     document = {"format": _FORMAT, "version": 1, "params": {name: np.asarray(v).tolist() for name, v in values.items()}}
-    document.update(meta)
+    document.update(jsonable(meta))
     folder = os.path.dirname(os.path.abspath(path))
     descriptor, temporary = tempfile.mkstemp(dir=folder, prefix=".params-", suffix=".json")
     try:

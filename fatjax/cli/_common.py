@@ -17,6 +17,7 @@ import tempfile
 
 from .. import _defaults
 from .._defaults import BASIS_NAMES, CONTROLLER_NAMES, ROBUST_NAMES, SOLVER_NAMES, SYSTEM_NAMES
+from ..export import jsonable
 
 
 class UsageError(Exception):
@@ -463,21 +464,6 @@ def start_jax(args, *, defaults: bool = True) -> None:
 
 
 # -- Output.
-
-
-def jsonable(value):
-    """Arrays to lists; non-finite floats to None (JSON has no inf or nan)."""
-    import numpy as np
-
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, (np.ndarray, np.generic)) or hasattr(value, "__array__"):
-        return jsonable(np.asarray(value).tolist())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def print_json(value) -> None:
