@@ -148,6 +148,18 @@ def _interval(ci) -> str:
     return f"[{low:.1f}, {high:.1f}]"
 
 
+def _study_errors(system: str, *options: str) -> tuple[dict, np.ndarray]:
+    """`fatjax montecarlo SYSTEM OPTIONS --table F`: its JSON, and each member's final error
+    `max_j |e_j(t1)|` from the table (nan where the solve failed)."""
+    table = os.path.join(tempfile.mkdtemp(prefix="claims-study-"), "study.csv")
+    study = cli("montecarlo", system, *options, "--table", table)
+    with open(table) as file:
+        header = file.readline().strip().split(",")
+        column = header.index("final_error")
+        errors = np.array([float(line.split(",")[column] or "nan") for line in file])
+    return study, errors
+
+
 # --- the claims ---------------------------------------------------------------------------
 
 # The paper's setups from their own starts: `fatjax paper`.
@@ -333,12 +345,7 @@ STUDY_SEED = 100  # the study's seed, apart from the searches' 0-2
 def _worst_zoo() -> dict:
     rows = {}
     for system in ZOO:
-        table = os.path.join(tempfile.mkdtemp(prefix="claims-zoo-"), "study.csv")
-        study = cli("montecarlo", system, "--n", "1024", "--seed", str(STUDY_SEED), "--table", table)
-        with open(table) as file:
-            header = file.readline().strip().split(",")
-            column = header.index("final_error")
-            errors = [float(line.split(",")[column] or "nan") for line in file]
+        study, errors = _study_errors(system, "--n", "1024", "--seed", str(STUDY_SEED))
         row = {"study_worst": float(np.nanmax(errors)), "study_failed": study["n_failed"], "seeds": {}}
         for seed in range(3):
             info = cli("worst-case", system, "--budget", "256", "--seed", str(seed))
@@ -395,14 +402,21 @@ def _worst_zoo_render(published) -> str:
 # Tuning the unicycle at t1 = 10 to what a study measures, over seeds.
 
 TUNING_SEEDS = range(5)
-TUNE_COMMAND = ("tune", "unicycle", "--tol", "0.01", "--t1", "10", "--steps", "60", "--batch", "64")
-# The README's tuning table: objective and parameters per row (the default names where None).
+TUNE_OPTIONS = ("--tol", "0.01", "--t1", "10", "--steps", "60", "--batch", "64")
+# The tuning table, a row per label: the plant, the options that shape the controller (a
+# study of the tuned parameters needs them too), and what is tuned to which objective
+# (the default names where no --tune).
 TUNING_ROWS = {
-    "converged, a, b, gamma, dhat0": ("--objective", "converged"),
-    "terminal, a, b, gamma, dhat0": ("--objective", "terminal"),
-    "running, a, b, gamma, rate": ("--objective", "running", "--tune", "a,b,gamma,rate"),
-    "converged, a, b, gamma": ("--objective", "converged", "--tune", "a,b,gamma"),
-    "converged, a, b, gamma, rate": ("--objective", "converged", "--tune", "a,b,gamma,rate"),
+    "converged, a, b, gamma, dhat0": ("unicycle", (), ("--objective", "converged")),
+    "terminal, a, b, gamma, dhat0": ("unicycle", (), ("--objective", "terminal")),
+    "running, a, b, gamma, rate": ("unicycle", (), ("--objective", "running", "--tune", "a,b,gamma,rate")),
+    "converged, a, b, gamma": ("unicycle", (), ("--objective", "converged", "--tune", "a,b,gamma")),
+    "converged, a, b, gamma, rate": ("unicycle", (), ("--objective", "converged", "--tune", "a,b,gamma,rate")),
+    "converged, a, b, gamma, period, dhat0 (state-fourier basis)": (
+        "unicycle",
+        ("--basis", "state-fourier"),
+        ("--objective", "converged", "--tune", "a,b,gamma,period,dhat0"),
+    ),
 }
 HEADLINE = "converged, a, b, gamma, dhat0"
 PARAMS = os.path.join(HERE, "results", "tuned")
@@ -412,21 +426,41 @@ _params_folder = PARAMS
 
 
 def _slug(row: str) -> str:
-    return row.replace(", ", "-").replace(" ", "")
+    return re.sub(r"[^a-z0-9]+", "-", row.lower()).strip("-")
+
+
+def _tuning_claim(row: str) -> str:
+    """The claim's name: `tuning-SLUG`, the plant first where it is not the unicycle."""
+    system = TUNING_ROWS[row][0]
+    return f"tuning-{'' if system == 'unicycle' else system + '-'}{_slug(row)}"
+
+
+def _plant_prefix(row: str) -> str:
+    system = TUNING_ROWS[row][0]
+    return "" if system == "unicycle" else f"{system.replace('-', ' ')}: "
+
+
+def _params_name(row: str, seed: int) -> str:
+    return f"{TUNING_ROWS[row][0]}-{_slug(row)}-seed{seed}.json"
+
+
+def _tuning_command(row: str) -> str:
+    system, setup, tuning = TUNING_ROWS[row]
+    return " ".join(("fatjax", "tune", system, *TUNE_OPTIONS, *setup, *tuning, "--seed S --json (S = 0..4)"))
 
 
 def _tuning(row: str) -> dict:
     """One row of the tuning table: the command for each seed, its held-out report, and for
     the headline row a 10,000-member study of each seed's parameters."""
+    system, setup, tuning = TUNING_ROWS[row]
     seeds = {}
     os.makedirs(_params_folder, exist_ok=True)
     for seed in TUNING_SEEDS:
-        name = f"unicycle-{_slug(row)}-seed{seed}.json"
-        out = os.path.join(_params_folder, name)
-        info = cli(*TUNE_COMMAND, *TUNING_ROWS[row], "--seed", str(seed), "--out", out)
+        out = os.path.join(_params_folder, _params_name(row, seed))
+        info = cli("tune", system, *TUNE_OPTIONS, *setup, *tuning, "--seed", str(seed), "--out", out)
         tuned = info["heldout"]["tuned_sign"]
         entry = {
-            "params_file": os.path.relpath(os.path.join(PARAMS, name), ROOT),
+            "params_file": os.path.relpath(os.path.join(PARAMS, _params_name(row, seed)), ROOT),
             "heldout": tuned["converged_fraction"],
             "heldout_ci95": tuned["converged_fraction_ci95"],
             "start": info["heldout"]["start"]["converged_fraction"],
@@ -435,7 +469,7 @@ def _tuning(row: str) -> dict:
             "seconds": info["tune_seconds"],
         }
         if row == HEADLINE:
-            study = cli("montecarlo", "unicycle", "--n", "10000", "--params", out, "--tol", "0.01")
+            study = cli("montecarlo", system, "--n", "10000", "--params", out, "--tol", "0.01")
             entry["study"] = study["converged_fraction"]
             entry["study_ci95"] = study["converged_fraction_ci95"]
         seeds[str(seed)] = entry
@@ -460,14 +494,14 @@ def _tuning_render(published: dict) -> str:
         "| --- | --- | --- | --- | ---: | ---: |",
     ]
     for row in TUNING_ROWS:
-        seeds = published[f"tuning-{_slug(row)}"]
+        seeds = published[_tuning_claim(row)]
         entries = [seeds[str(s)] for s in TUNING_SEEDS]
         fractions = [e["heldout"] for e in entries]
         order = np.argsort(fractions)
         median, worst = entries[order[len(order) // 2]], entries[order[0]]
         peaks = [e["peak_input"] for e in entries if e["peak_input"] is not None]
         rows.append(
-            f"| {row} | {_percent(entries[0]['start'])} -> **{_percent(median['heldout'])}** "
+            f"| {_plant_prefix(row)}{row} | {_percent(entries[0]['start'])} -> **{_percent(median['heldout'])}** "
             f"{_interval(median['heldout_ci95'])} | {_percent(worst['heldout'])} {_interval(worst['heldout_ci95'])} | "
             + ", ".join(f"{100 * f:.0f}" for f in fractions)
             + f" % | {max(peaks):.0f} | {np.median([e['seconds'] for e in entries]):.0f} s |"
@@ -476,7 +510,7 @@ def _tuning_render(published: dict) -> str:
 
 
 def _tuned_study_render(published: dict) -> str:
-    seeds = published[f"tuning-{_slug(HEADLINE)}"]
+    seeds = published[_tuning_claim(HEADLINE)]
     rows = [
         "| seed | held-out (256) within 1e-2 | 10,000-member study within 1e-2 | restarts |",
         "| ---: | ---: | ---: | ---: |",
@@ -614,7 +648,7 @@ NOISE_CONTROLLERS = {
     "FAT (paper, Fig. 2)": (),
     "FAT tuned (converged; a, b, gamma, dhat0; seed 0)": (
         "--params",
-        os.path.join("benchmarks", "results", "tuned", f"unicycle-{_slug(HEADLINE)}-seed0.json"),
+        os.path.join("benchmarks", "results", "tuned", _params_name(HEADLINE, 0)),
     ),
     "polar law": ("--controller", "polar"),
     "projected feedback (no FAT terms)": ("--controller", "plain"),
@@ -657,6 +691,148 @@ def _noise_render(published) -> str:
         )
         rows.append(f"| {name} | {cells} |")
     return "\n".join(rows)
+
+
+# Beyond the stall: does a configuration converge, or stop small? A controller that
+# converges asymptotically does better at t1 = 20 than at 10, and at 1e-4 as at 1e-2; one
+# that stalls does not. Each configuration's fraction of all members within each tolerance
+# (a failed solve counts as not converged) on 1,000 starts of the default box (seed 7) at
+# each horizon; a tuned row is each of its seeds' parameters, and the worst seed stands for
+# it. The best FAT row of each cell (its worst seed) is checked on 10,000 starts, beside the
+# best baseline.
+
+STALL_T1S = ("10", "20")
+STALL_TOLERANCES = ("0.01", "0.001", "0.0001")
+STALL_SEED = "7"
+STALL_N, STALL_CHECK_N = "1000", "10000"
+STALL_PAPER = {"unicycle": "FAT, paper (Fig. 2)", "rolling-ball": "FAT, paper (Fig. 4)"}
+STALL_BASELINES = {
+    "unicycle": {
+        "polar law": ("--controller", "polar"),
+        "Samson's law (chained coordinates)": ("--controller", "samson"),
+        "projected feedback": ("--controller", "plain"),
+    },
+    "rolling-ball": {"projected feedback": ("--controller", "plain")},
+}
+
+
+# The tuning rows studied: the best of each kind (a time basis with and without dhat0 and
+# the gain's rate; each state basis), not every objective.
+STALL_TUNED = (
+    "converged, a, b, gamma, dhat0",
+    "converged, a, b, gamma, rate",
+    "converged, a, b, gamma, period, dhat0 (state-fourier basis)",
+)
+
+
+def _stall_configurations(system: str) -> dict[str, list[tuple]]:
+    """Name -> the options of each of its variants (a tuned row: one per seed)."""
+    configurations = {STALL_PAPER[system]: [()]}
+    for row in STALL_TUNED:
+        plant, setup, _ = TUNING_ROWS[row]
+        if plant == system:
+            configurations[f"FAT tuned: {row}"] = [
+                (*setup, "--params", os.path.join(PARAMS, _params_name(row, seed))) for seed in TUNING_SEEDS
+            ]
+    return configurations | {name: [options] for name, options in STALL_BASELINES[system].items()}
+
+
+def _stall_study(system: str, t1: str, n: str, options: tuple) -> dict:
+    from fatjax.statistics import wilson_interval
+
+    study, errors = _study_errors(system, "--n", n, "--seed", STALL_SEED, "--t1", t1, *options)
+    within = {tol: int(np.sum(np.nan_to_num(errors, nan=np.inf) < float(tol))) for tol in STALL_TOLERANCES}
+    return {
+        "failed": study["n_failed"],
+        "fraction": {tol: count / errors.size for tol, count in within.items()},
+        "ci95": {tol: list(wilson_interval(count, errors.size)) for tol, count in within.items()},
+    }
+
+
+def _worst_variant(variants: list[dict], t1: str, tol: str) -> int:
+    return int(np.argmin([v[t1]["fraction"][tol] for v in variants]))
+
+
+def _stall() -> dict:
+    plants = {}
+    for system in STALL_PAPER:
+        configurations = _stall_configurations(system)
+        rows = {
+            name: [{t1: _stall_study(system, t1, STALL_N, options) for t1 in STALL_T1S} for options in variants]
+            for name, variants in configurations.items()
+        }
+        best = {}
+        for t1 in STALL_T1S:
+            for tol in STALL_TOLERANCES:
+                cell = {}
+                for kind in ("FAT", "baseline"):
+                    names = [n for n in rows if n.startswith("FAT") == (kind == "FAT")]
+                    name = max(names, key=lambda n: rows[n][_worst_variant(rows[n], t1, tol)][t1]["fraction"][tol])
+                    variant = _worst_variant(rows[name], t1, tol)
+                    cell[kind] = {"name": name, "variant": variant, "options": list(configurations[name][variant])}
+                best[f"{t1}/{tol}"] = cell
+        # The 10,000-member checks, one study per (configuration, variant, t1).
+        checked = {}
+        for key, cell in best.items():
+            t1 = key.split("/")[0]
+            for entry in cell.values():
+                study = (entry["name"], entry["variant"], t1)
+                if study not in checked:
+                    checked[study] = _stall_study(system, t1, STALL_CHECK_N, tuple(entry["options"]))
+                tol = key.split("/")[1]
+                entry |= {k: checked[study][k][tol] for k in ("fraction", "ci95")}
+                entry["failed"] = checked[study]["failed"]
+                entry["options"] = [os.path.relpath(o, ROOT) if o.endswith(".json") else o for o in entry["options"]]
+        plants[system] = {"rows": rows, "best": best}
+    return plants
+
+
+def _stall_check(published, measured) -> list[str]:
+    problems = []
+    for system, plant in measured.items():
+        was = published[system]
+        for name, variants in plant["rows"].items():
+            for i, variant in enumerate(variants):
+                for t1, study in variant.items():
+                    for tol, fraction in study["fraction"].items():
+                        where = f"{system}, {name} [{i}], t1 {t1}, tol {tol}"
+                        problems += within(was["rows"][name][i][t1]["ci95"][tol], fraction, where)
+        for key, cell in plant["best"].items():
+            for kind, entry in cell.items():
+                where = f"{system}, best {kind} at t1/tol {key} ({STALL_CHECK_N} starts)"
+                problems += within(was["best"][key][kind]["ci95"], entry["fraction"], where)
+    return problems
+
+
+def _stall_render(published) -> str:
+    """Per plant: every configuration's fractions (a tuned row: its worst seed, the median
+    in brackets), then the best FAT row and the best baseline of each cell on 10,000 starts."""
+    columns = [(t1, tol) for t1 in STALL_T1S for tol in STALL_TOLERANCES]
+    header = " | ".join(f"t1 {t1}, {float(tol):.0e}" for t1, tol in columns)
+    lines = []
+    for system, plant in published.items():
+        lines += [f"**{system}**, {STALL_N} starts (seed {STALL_SEED}): within tol at t1, of all starts", ""]
+        lines += [f"| configuration | {header} | failed at t1 20 |", "| --- |" + " ---: |" * (len(columns) + 1)]
+        for name, variants in plant["rows"].items():
+            cells = []
+            for t1, tol in columns:
+                fractions = sorted(v[t1]["fraction"][tol] for v in variants)
+                median = f" ({100 * fractions[len(fractions) // 2]:.1f})" if len(fractions) > 1 else ""
+                cells.append(f"{100 * fractions[0]:.1f}{median} %")
+            failed = max(v["20"]["failed"] for v in variants)
+            lines.append(f"| {name} | {' | '.join(cells)} | {failed} |")
+        lines += ["", f"| t1, tol | best FAT (worst seed), {STALL_CHECK_N} starts | best baseline |"]
+        lines.append("| --- | --- | --- |")
+        for key, cell in plant["best"].items():
+            t1, tol = key.split("/")
+            fat, base = cell["FAT"], cell["baseline"]
+            seed = f", seed {fat['variant']}" if fat["name"].startswith("FAT tuned") else ""
+            lines.append(
+                f"| {t1}, {float(tol):.0e} | {fat['name']}{seed}: **{_percent(fat['fraction'])}** "
+                f"{_interval(fat['ci95'])} | {base['name']}: {_percent(base['fraction'])} {_interval(base['ci95'])} |"
+            )
+        lines.append("")
+    return "\n".join(lines).rstrip("\n")
 
 
 def _accessibility() -> dict:
@@ -721,21 +897,25 @@ CLAIMS = (
         _noise_render,
     ),
     *(
-        Claim(
-            f"tuning-{_slug(row)}",
-            "fatjax " + " ".join((*TUNE_COMMAND, *options)) + " --seed S --json (S = 0..4)",
-            functools.partial(_tuning, row),
-            _tuning_check,
-        )
-        for row, options in TUNING_ROWS.items()
+        Claim(_tuning_claim(row), _tuning_command(row), functools.partial(_tuning, row), _tuning_check)
+        for row in TUNING_ROWS
+    ),
+    # After the tuning rows: it studies their published parameters.
+    Claim(
+        "beyond-the-stall",
+        f"fatjax montecarlo SYSTEM --n {STALL_N} --seed {STALL_SEED} --t1 T [--controller C | --params F] "
+        "--table F (T = 10, 20); the best of each cell again with --n 10000",
+        _stall,
+        _stall_check,
+        _stall_render,
     ),
 )
 # Tables drawn from several claims' measurements (rendered, not measured twice): block name
 # -> (the claims it reads, render({claim: values})).
-_TUNING_CLAIMS = tuple(f"tuning-{_slug(row)}" for row in TUNING_ROWS)
+_TUNING_CLAIMS = tuple(_tuning_claim(row) for row in TUNING_ROWS)
 RENDERINGS = {
     "tuning": (_TUNING_CLAIMS, _tuning_render),
-    "tuned-study": ((f"tuning-{_slug(HEADLINE)}",), _tuned_study_render),
+    "tuned-study": ((_tuning_claim(HEADLINE),), _tuned_study_render),
 }
 
 
