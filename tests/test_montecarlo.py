@@ -592,19 +592,8 @@ def test_a_study_with_an_implicit_solver(setup):
     import diffrax
 
     tight = dict(rtol=1e-9, atol=1e-11)
-    results = [
-        fatjax.montecarlo(
-            setup.system,
-            setup.controller,
-            None,
-            8,
-            key=jax.random.key(0),
-            t1=1.0,
-            options=fatjax.SolveOptions(solver, **tight),
-            execution=fatjax.Execution(progress=False),
-        )
-        for solver in (diffrax.Kvaerno5(), None)
-    ]
-    implicit, explicit = results
+    implicit, explicit = (
+        study(setup, 8, t1=1.0, options=fatjax.SolveOptions(solver, **tight)) for solver in (diffrax.Kvaerno5(), None)
+    )
     assert np.all(implicit.result == 0)
     np.testing.assert_allclose(implicit.final_state, explicit.final_state, rtol=0, atol=1e-6)
