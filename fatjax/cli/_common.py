@@ -17,7 +17,6 @@ import tempfile
 
 from .. import _defaults
 from .._defaults import BASIS_NAMES, CONTROLLER_NAMES, ROBUST_NAMES, SOLVER_NAMES, SYSTEM_NAMES
-from ..export import jsonable
 
 
 class UsageError(Exception):
@@ -467,5 +466,7 @@ def start_jax(args, *, defaults: bool = True) -> None:
 
 
 def print_json(value) -> None:
+    from ..export import jsonable  # here, not at the top: --help loads no numpy
+
     json.dump(jsonable(value), sys.stdout, indent=2)
     sys.stdout.write("\n")
