@@ -430,14 +430,8 @@ def _slug(row: str) -> str:
 
 
 def _tuning_claim(row: str) -> str:
-    """The claim's name: `tuning-SLUG`, the plant first where it is not the unicycle."""
-    system = TUNING_ROWS[row][0]
-    return f"tuning-{'' if system == 'unicycle' else system + '-'}{_slug(row)}"
-
-
-def _plant_prefix(row: str) -> str:
-    system = TUNING_ROWS[row][0]
-    return "" if system == "unicycle" else f"{system.replace('-', ' ')}: "
+    """The claim's name (a row of another plant than the unicycle says so in its label)."""
+    return f"tuning-{_slug(row)}"
 
 
 def _params_name(row: str, seed: int) -> str:
@@ -501,7 +495,7 @@ def _tuning_render(published: dict) -> str:
         median, worst = entries[order[len(order) // 2]], entries[order[0]]
         peaks = [e["peak_input"] for e in entries if e["peak_input"] is not None]
         rows.append(
-            f"| {_plant_prefix(row)}{row} | {_percent(entries[0]['start'])} -> **{_percent(median['heldout'])}** "
+            f"| {row} | {_percent(entries[0]['start'])} -> **{_percent(median['heldout'])}** "
             f"{_interval(median['heldout_ci95'])} | {_percent(worst['heldout'])} {_interval(worst['heldout_ci95'])} | "
             + ", ".join(f"{100 * f:.0f}" for f in fractions)
             + f" % | {max(peaks):.0f} | {np.median([e['seconds'] for e in entries]):.0f} s |"
