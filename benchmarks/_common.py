@@ -158,13 +158,20 @@ def script_main(doc: str, run, print_table, filename: str, *, smoke: bool = True
     save(args.out, filename, results)
 
 
-def draw_unicycle_x0s(n: int, seed: int = 0) -> np.ndarray:
-    """Members 0..n-1's initial states exactly as `fatjax montecarlo unicycle --seed S`
-    draws them (`fatjax.initial_states` of the default box), in float64 (JAX's x64 must be
-    on), so that baselines run the same members."""
+def _system(name: str):
     import fatjax
 
-    return np.asarray(fatjax.initial_states(fatjax.Box.default(fatjax.Unicycle()), jax.random.key(seed), n))
+    return fatjax.zoo.SETUPS[name]().system
+
+
+def draw_x0s(system: str, n: int, seed: int = 0) -> np.ndarray:
+    """Members 0..n-1's initial states exactly as `fatjax montecarlo SYSTEM --seed S` draws
+    them (`fatjax.initial_states` of the default box), in float64 (JAX's x64 must be on),
+    so that baselines run the same members."""
+    import fatjax
+
+    box = fatjax.Box.default(_system(system))
+    return np.asarray(fatjax.initial_states(box, jax.random.key(seed), n))
 
 
 def quantiles(values: np.ndarray, qs) -> dict[str, float]:
@@ -174,15 +181,17 @@ def quantiles(values: np.ndarray, qs) -> dict[str, float]:
     return {f"p{100 * q:g}": float(np.quantile(values, q, method="inverted_cdf")) for q in qs}
 
 
-def unicycle_statistics(final_state, successful, num_steps, tol: float = 1e-2, converged=None) -> dict:
-    """What `fatjax.statistics.summary(result)` (`fatjax montecarlo --json`) says about unicycle
+def member_statistics(system: str, final_state, successful, num_steps, tol: float = 1e-2, converged=None) -> dict:
+    """What `fatjax.statistics.summary(result)` (`fatjax montecarlo SYSTEM --json`) says about
     members solved elsewhere: counts, the converged fraction (`max_j |error_j(x(t1))| < tol`,
-    the heading wrapped into [-pi, pi) as `AbstractSystem.error` does; `converged` if the
+    the angles wrapped into [-pi, pi) as `AbstractSystem.error` does; `converged` if the
     solver computed it), quantiles of `|error_j(x(t1))|` and of the steps over successful members."""
+    plant = _system(system)
     final_state, successful = np.asarray(final_state), np.asarray(successful, bool)
-    theta = final_state[:, 2]
-    wrapped = np.where((theta >= -np.pi) & (theta < np.pi), theta, np.mod(theta + np.pi, 2 * np.pi) - np.pi)
-    error = np.abs(np.stack([final_state[:, 0], final_state[:, 1], wrapped], axis=1))
+    angles = np.array([unit == "rad" for unit in plant.state_units])
+    inside = (final_state >= -np.pi) & (final_state < np.pi)
+    wrapped = np.where(inside, final_state, np.mod(final_state + np.pi, 2 * np.pi) - np.pi)
+    error = np.abs(np.where(angles, wrapped, final_state))
     if converged is None:
         with np.errstate(invalid="ignore"):
             converged = successful & (np.max(error, axis=1) < tol)
@@ -194,7 +203,7 @@ def unicycle_statistics(final_state, successful, num_steps, tol: float = 1e-2, c
         "converged_fraction": float(np.sum(converged) / ok) if ok else float("nan"),
         "tol": tol,
         "final_abs_quantiles": {
-            name: quantiles(error[successful, j], (0.5, 0.9, 0.99)) for j, name in enumerate(("x", "y", "theta"))
+            name: quantiles(error[successful, j], (0.5, 0.9, 0.99)) for j, name in enumerate(plant.state_names)
         },
         "num_steps_quantiles": quantiles(np.asarray(num_steps)[successful].astype(float), (0.5, 0.99, 1.0)),
         "num_steps_total": int(np.sum(num_steps)),

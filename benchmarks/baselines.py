@@ -322,7 +322,7 @@ def _numba(reference, repeats: int) -> dict:
 
     x0s = reference.x0
     _, compile_s = _common.timed(lambda: numba_baseline.solve(x0s[:1]))  # compile, or load numba's cache
-    cache = numba_baseline.cache_state()
+    cache = numba_baseline.cache_state("tsit5", "unicycle")
     out, timing = _steady(lambda: numba_baseline.solve(x0s), repeats)
     threads = numba.get_num_threads()
     steps_total = int(np.sum(out["num_steps"]))
@@ -340,8 +340,9 @@ def _numba(reference, repeats: int) -> dict:
         "cores": threads,
         "us_per_member_step": timing["run_s_median"] * threads / max(steps_total, 1) * 1e6,
         "max_final_diff_vs_fatjax": float(np.max(np.abs(out["final_state"] - reference.final_state))),
-        "tableau_max_diff_vs_diffrax": numba_baseline.check_tableau(),
-        "statistics_check": _compare_statistics(reference, out, numba_baseline.statistics(out, reference.tol)),
+        "statistics_check": _compare_statistics(
+            reference, out, numba_baseline.statistics(out, "unicycle", reference.tol)
+        ),
     }
 
 

@@ -1,43 +1,55 @@
-"""A hand-written numba baseline: the paper's unicycle closed loop (Fig. 2's controller,
-N = 2, t1 = 10 s) and an adaptive Tsit5, compiled by numba, one member per thread.
+"""A hand-written numba baseline: the paper's two closed loops (Fig. 2's unicycle, Fig. 4's
+rolling ball; N = 2, t1 = 10 s) under an adaptive explicit Runge-Kutta method, compiled by
+numba, one member per thread.
 
-    python benchmarks/numba_baseline.py [--n N] [--seed S] [--threads T] [--json]
+    python benchmarks/numba_baseline.py [--system unicycle|rolling-ball] [--method tsit5|dopri8]
+        [--rtol R] [--atol A] [--n N] [--seed S] [--threads T] [--json]
 
 The strongest CPU peer we could write for `fatjax.montecarlo`: no Python in the loop, no
 batching overhead, scalar float64 code that LLVM compiles for this CPU. What it solves:
 
-- the closed loop of eqs. (11)-(13), (18), (20)-(22) with Fig. 2's gains,
-  `u* = -K(t) x - psi(t) @ dhat`, `K(t) = diag(5, 5, e^(t + 0.5) / 50)`,
-  `psi = (1, t, t^2)`, `u = G^T u*` (the unicycle's closed-form `G*`, W = I),
-  `x' = G u = G G^T u*`, `dhat' = psi x^T` (Gamma = 1, delta = 0), from `dhat(0) = 0`:
-  the same equations as `fatjax.paper.unicycle()` and tests/reference.py;
-- by Tsit5 with diffrax's tableau (`diffrax.Tsit5.tableau`, written out below as
-  constants and checked against diffrax by `check_tableau`), its error estimate
-  (`b_error`), first-same-as-last reuse of the last stage;
-- with diffrax's `PIDController` defaults (pcoeff = 0, icoeff = 1, dcoeff = 0, i.e. an
-  I controller; safety 0.9, factors clipped to [0.2, 10], at most 0.9 after a reject,
-  error order 5), `rtol = 1e-6`, `atol = 1e-8`, the RMS norm over the whole augmented state
-  `(x, dhat)` of `error / (atol + rtol max(|y0|, |y1|))`, diffrax's clipping of the last
-  step to `t1` (within 100 ULPs), and the first step diffrax takes: `dt0 = 0.01`, fixed.
-  (fatjax passes `dt0=None`, but diffrax 0.7.2's heuristic `_select_initial_step` sees a
-  `WrapTerm`, not an `ODETerm`, and returns 0.01; checked step by step against diffrax.)
+- the closed loop of eqs. (11)-(13), (18), (20)-(22) with the figures' gains,
+  `u* = -K(t) x - psi(t) @ dhat`, `psi = (1, t, t^2)`, `x' = P(x) u*` (`P = G G*`, the
+  plants' closed forms for W = I), `dhat' = psi x^T` (Gamma = 1, delta = 0), from
+  `dhat(0) = 0`:
+  - unicycle: `K(t) = diag(5, 5, e^(t + 0.5) / 50)`, `x' = (cos theta v, sin theta v, u*_3)`
+    with `v = cos theta u*_1 + sin theta u*_2`;
+  - rolling ball (R = 1): `K(t) = e^(t + 0.5) diag(1/10, 1/10, 1/10, 1/2, 1/25)`, `P` the
+    repaired eq. (30) as `fatjax.RollingBall.closed_form_projector` writes it;
+  the same equations as `fatjax.paper.unicycle()` and `fatjax.paper.rolling_ball()`;
+- by an explicit Runge-Kutta method whose last stage is taken at the solution (Tsit5 or
+  Dopri8), with diffrax's tableau (`diffrax.Tsit5.tableau`, `diffrax.Dopri8.tableau`), its
+  error estimate (`b_error`) and first-same-as-last reuse of the last stage. Each method's
+  step is written out stage by stage with its coefficients as literals, as one writes it by
+  hand: the block of generated code below, which `--write-steps` writes from the tableaus
+  and `solve` checks against them (the same code as the hand-written Tsit5 this script
+  had before, within 1 % in time, and the same steps);
+- with diffrax's `PIDController` defaults (an I controller; safety 0.9, factors clipped to
+  [0.2, 10], at most 0.9 after a reject, the method's error order: 5 for Tsit5, 8 for
+  Dopri8), the RMS norm over the whole augmented state `(x, dhat)` of
+  `error / (atol + rtol max(|y0|, |y1|))`, diffrax's clipping of the last step to `t1`
+  (within 100 ULPs), and the first step diffrax takes: `dt0 = 0.01`, fixed. (fatjax passes
+  `dt0=None`, but diffrax 0.7.2's heuristic `_select_initial_step` sees a `WrapTerm`, not
+  an `ODETerm`, and returns 0.01.)
 - per member, what `fatjax.montecarlo` reduces a member to: the final state, the number
   of steps (attempted, as diffrax's `num_steps`), success (reached t1 within
-  `max_steps` = 20,000, finite), and whether `max_j |error_j(x(t1))| < tol` (tol 1e-2),
-  the heading wrapped into [-pi, pi) as `AbstractSystem.error` does.
+  `max_steps` = 20,000, finite), and the final error `max_j |error_j(x(t1))|` with the angles
+  wrapped into [-pi, pi) as `AbstractSystem.error` does (converged: below tol, 1e-2).
   It does less than fatjax does: no save grid, no dense output, no settling time or peaks.
 
 Members run in a `numba.prange` loop (`parallel=True`): one member per thread at a time,
 all threads (numba's default: one per core). The initial states are the ones
-`fatjax.montecarlo`'s default sampler draws (uniform on the unicycle's default box, member
+`fatjax.montecarlo`'s default sampler draws (uniform on the plant's default box, member
 `i` from `fold_in(key(seed), i)`), drawn with JAX by `fatjax.initial_states`, so the
-numbers agree member by member. Compiled functions are cached on disk (`cache=True`, in
+members are the same. Compiled functions are cached on disk (`cache=True`, in
 benchmarks/__pycache__ or `NUMBA_CACHE_DIR`): a second process loads them instead of
 compiling. IEEE arithmetic (no fastmath).
 
-Run alone it prints what `fatjax montecarlo unicycle --n N --json` prints about the
+Run alone it prints what `fatjax montecarlo SYSTEM --n N --json` prints about the
 statistics (converged fraction, final-error quantiles, steps) and a breakdown of the
-whole process's time (imports, drawing, compile or cache load, run).
+whole process's time (imports, drawing, compile or cache load, run); `--errors FILE`
+writes every member's final error (`.npy`), what benchmarks/whole_process.py compares with
+a tight reference.
 """
 
 from __future__ import annotations
@@ -47,172 +59,211 @@ import time
 _START = time.perf_counter()
 
 import argparse  # noqa: E402
+import ast  # noqa: E402
+import functools  # noqa: E402
 import importlib  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import os  # noqa: E402
 import sys  # noqa: E402
 
+import diffrax  # noqa: E402
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
 _NUMBA_IMPORTED = time.perf_counter()
 
 T1, RTOL, ATOL, TOL, MAX_STEPS = 10.0, 1e-6, 1e-8, 1e-2, 20_000
-DIM = 12  # (x, y, theta) and dhat (3 basis functions x 3 states, row i = psi_i)
+SYSTEMS = ("unicycle", "rolling-ball")
+# (states, augmented dimension: the states and dhat, 3 basis functions x the states)
+SHAPES = {"unicycle": (3, 12), "rolling-ball": (5, 20)}
+# Which states are angles (wrapped into [-pi, pi) in the error), by plant.
+ANGLES = {"unicycle": (False, False, True), "rolling-ball": (False, False, True, True, True)}
 
-# Fig. 2's gain K(t) = a + b exp(t + t0).
-GAIN_A0, GAIN_A1, GAIN_B2, GAIN_T0 = 5.0, 5.0, 1 / 50, 0.5
 
-# diffrax.Tsit5.tableau (diffrax 0.7.2), to the last digit.
-C1, C2, C3, C4, C5, C6 = 0.161, 0.327, 0.9, 0.9800255409045097, 1.0, 1.0
-A10 = 0.161
-A20, A21 = -0.008480655492356989, 0.335480655492357
-A30, A31, A32 = 2.8971530571054935, -6.359448489975075, 4.3622954328695815
-A40, A41, A42, A43 = 5.325864828439257, -11.748883564062828, 7.4955393428898365, -0.09249506636175525
-A50, A51, A52, A53, A54 = (
-    5.86145544294642,
-    -12.92096931784711,
-    8.159367898576159,
-    -0.071584973281401,
-    -0.028269050394068383,
-)
-A60, A61, A62, A63, A64, A65 = (
-    0.09646076681806523,
-    0.01,
-    0.4798896504144996,
-    1.379008574103742,
-    -3.290069515436081,
-    2.324710524099774,
-)
-E0, E1, E2, E3, E4, E5, E6 = (
-    0.0017800110522257773,
-    0.0008164344596567463,
-    -0.007880878010261994,
-    0.1447110071732629,
-    -0.5823571654525552,
-    0.45808210592918686,
-    -0.015151515151515152,
-)
-# diffrax's PIDController defaults, and Tsit5's error order (its order, 5).
-SAFETY, FACTOR_MIN, FACTOR_MAX, EXPONENT = 0.9, 0.2, 10.0, 1 / 5
-# The first step diffrax takes with dt0=None: its `_select_initial_step` returns a fixed 0.01
-# for any term that is not an `ODETerm`, and diffeqsolve hands it a `WrapTerm` (diffrax 0.7.2).
-DT0 = 0.01
+def _tableau(method):
+    """`(a, c, b_error, 1 / error order)` of a diffrax method, `a` square with a zero first
+    row, `c` with the first stage's 0: what the generated steps are written from."""
+    tableau = method.tableau
+    stages = len(tableau.c) + 1
+    a = np.zeros((stages, stages))
+    for i, row in enumerate(tableau.a_lower):
+        a[i + 1, : len(row)] = row
+    # The last row of a is the solution's weights (first same as last): the last stage is
+    # the field at the solution, which the next step reuses.
+    assert tableau.fsal and np.array_equal(a[-1, :-1], np.asarray(tableau.b_sol)[:-1]), method
+    c = np.concatenate([[0.0], np.asarray(tableau.c, dtype=float)])
+    return a, c, np.asarray(tableau.b_error, dtype=float), 1.0 / float(method.error_order(None))
+
+
+def _step_source(method_name: str, system: str) -> str:
+    """numba source of one step of a method on a closed loop, its stages written out with
+    the tableau's coefficients as literals, as one would write them by hand: the stages
+    (each `f dt`) into `k`, the candidate `y1` into `stage`, its field into `f_new`."""
+    a, c, _, _ = _tableau(METHODS[method_name])
+    field, stages = FIELDS[system], a.shape[0]
+    lines = [
+        '@numba.njit(inline="always", **_JIT)',
+        f"def _{method_name}_{field[1:-6]}_step(t, dt, y, f, k, stage, f_new):",
+        "    for i in range(y.shape[0]):",
+        "        k[0, i] = f[i] * dt",
+    ]
+    for s in range(1, stages):
+        terms = " + ".join(f"{float(a[s, j])!r} * k[{j}, i]" for j in range(s) if a[s, j] != 0.0)
+        if s > 1:
+            lines += ["    for i in range(y.shape[0]):", f"        k[{s - 1}, i] *= dt"]
+        lines.append(f"        stage[i] = y[i] + ({terms})")
+        target = "f_new" if s == stages - 1 else f"k[{s}]"
+        lines.append(f"    {field}(t + {float(c[s])!r} * dt, stage, {target})")
+    lines += ["    for i in range(y.shape[0]):", f"        k[{stages - 1}, i] = f_new[i] * dt"]
+    return "\n".join(lines)
+
+
+def _error_source(method_name: str) -> str:
+    """numba source of a method's error estimate of component `i`, `sum_j b_error_j k_ji`."""
+    _, _, b_error, _ = _tableau(METHODS[method_name])
+    terms = " + ".join(f"{float(b)!r} * k[{j}, i]" for j, b in enumerate(b_error) if b != 0.0)
+    return f'@numba.njit(inline="always", **_JIT)\ndef _{method_name}_error(k, i):\n    return {terms}'
+
+
+def _entry_source(method_name: str, system: str) -> str:
+    """numba source of the parallel loop over members of one method on one closed loop:
+    its step and error estimate named as globals, so that numba compiles the pair as one
+    program of its own (as if written alone) and caches it on disk."""
+    name = f"{method_name}_{FIELDS[system][1:-6]}"
+    return "\n".join(
+        [
+            "@numba.njit(parallel=True, **_JIT)",
+            f"def _solve_{name}(",
+            "    ball, stages, exponent, angles, x0s, t1, t1_floor, rtol, atol, max_steps,",
+            "    finals, errors, steps, accepted, success,",
+            "):",
+            "    for member in numba.prange(x0s.shape[0]):",
+            "        y = np.empty(x0s.shape[1] * 4)",
+            "        n, taken, reached = _solve_member(",
+            f"            _{name}_step, _{method_name}_error, ball, stages, exponent, x0s[member], t1, t1_floor, rtol,",
+            "            atol, max_steps, y",
+            "        )",
+            "        _record(member, y, n, taken, reached, angles, finals, errors, steps, accepted, success)",
+        ]
+    )
+
+
+def generated_steps() -> str:
+    """The block between the markers below, as the tableaus give it: every method's error
+    estimate, its step on every closed loop, and the loop over members of each pair."""
+    parts = [_error_source(name) for name in METHODS]
+    parts += [_step_source(name, system) for name, system in KINDS]
+    parts += [_entry_source(name, system) for name, system in KINDS]
+    return "\n\n\n".join(parts) + "\n"
+
+
+METHODS = {"tsit5": diffrax.Tsit5(), "dopri8": diffrax.Dopri8()}
+EXPONENTS = {name: _tableau(method)[3] for name, method in METHODS.items()}
+FIELDS = {"unicycle": "_unicycle_field", "rolling-ball": "_ball_field"}
+BEGIN, END = "# BEGIN " + "GENERATED STEPS\n", "# END " + "GENERATED STEPS"  # the block's markers
+KINDS = tuple((name, system) for name in METHODS for system in SYSTEMS)  # the generated steps
+
+
+# diffrax's PIDController defaults.
+SAFETY, FACTOR_MIN, FACTOR_MAX = 0.9, 0.2, 10.0
+DT0 = 0.01  # the first step diffrax takes with dt0=None (see the module docstring)
 
 _JIT = dict(cache=True, error_model="numpy")  # numpy's error model: 1 / 0 is inf, as in JAX
 
 
-def check_tableau() -> float:
-    """The largest difference between the constants above and `diffrax.Tsit5.tableau`."""
-    import diffrax
-
-    tableau = diffrax.Tsit5.tableau
-    mine = (
-        [C1, C2, C3, C4, C5, C6],
-        [A10, A20, A21, A30, A31, A32, A40, A41, A42, A43, A50, A51, A52, A53, A54],
-        [A60, A61, A62, A63, A64, A65],
-        [E0, E1, E2, E3, E4, E5, E6],
-    )
-    theirs = (
-        list(tableau.c),
-        [a for row in tableau.a_lower[:-1] for a in row],
-        list(tableau.a_lower[-1]),
-        list(tableau.b_error),
-    )
-    return max(float(np.max(np.abs(np.subtract(a, b)))) for a, b in zip(mine, theirs))
-
-
 @numba.njit(inline="always", **_JIT)
-def field(t, y, out):
-    """The closed loop's right-hand side at `(t, y)`, `y = (x, dhat.ravel())`, into `out`."""
+def _unicycle_field(t, y, out):
+    """The unicycle's closed loop at `(t, y)`, `y = (x, dhat.ravel())`, into `out`."""
     x0, x1, x2 = y[0], y[1], y[2]
     p2 = t * t  # psi = (1, t, t^2), fatjax's running product
-    k2 = GAIN_B2 * math.exp(t + GAIN_T0)
-    u0 = -GAIN_A0 * x0 - (y[3] + t * y[6] + p2 * y[9])
-    u1 = -GAIN_A1 * x1 - (y[4] + t * y[7] + p2 * y[10])
+    k2 = math.exp(t + 0.5) / 50
+    u0 = -5.0 * x0 - (y[3] + t * y[6] + p2 * y[9])
+    u1 = -5.0 * x1 - (y[4] + t * y[7] + p2 * y[10])
     u2 = -k2 * x2 - (y[5] + t * y[8] + p2 * y[11])
     c, s = math.cos(x2), math.sin(x2)
     v = c * u0 + s * u1  # u = G^T u* = (v, omega = u2)
     out[0] = c * v
     out[1] = s * v
     out[2] = u2
-    out[3] = x0
-    out[4] = x1
-    out[5] = x2
-    out[6] = t * x0
-    out[7] = t * x1
-    out[8] = t * x2
-    out[9] = p2 * x0
-    out[10] = p2 * x1
-    out[11] = p2 * x2
-
-
-@numba.njit(**_JIT)
-def solve_member(x0, t1, t1_floor, rtol, atol, max_steps, y):
-    """One member from `(x0, dhat = 0)` at t = 0 to `t1`: the final augmented state into `y`;
-    returns `(num_steps, num_accepted, reached_t1)`."""
-    k = np.empty((7, DIM))
-    stage = np.empty(DIM)
-    f = np.empty(DIM)
-    f_new = np.empty(DIM)
-    for i in range(DIM):
-        y[i] = 0.0
     for i in range(3):
-        y[i] = x0[i]
+        out[3 + i] = y[i]
+        out[6 + i] = t * y[i]
+        out[9 + i] = p2 * y[i]
+
+
+@numba.njit(inline="always", **_JIT)
+def _ball_field(t, y, out):
+    """The rolling ball's closed loop (R = 1) at `(t, y)` into `out`: `x' = P(x) u*`."""
+    e = math.exp(t + 0.5)
+    p2 = t * t
+    u0 = -e / 10 * y[0] - (y[5] + t * y[10] + p2 * y[15])
+    u1 = -e / 10 * y[1] - (y[6] + t * y[11] + p2 * y[16])
+    u2 = -e / 10 * y[2] - (y[7] + t * y[12] + p2 * y[17])
+    u3 = -e / 2 * y[3] - (y[8] + t * y[13] + p2 * y[18])
+    u4 = -e / 25 * y[4] - (y[9] + t * y[14] + p2 * y[19])
+    R = 1.0
+    sp, cp = math.sin(y[4]), math.cos(y[4])
+    s, c = math.sin(y[3]), math.cos(y[3])
+    inv_e = 1 / (1 + R**2 * c**2)
+    inv_g = 1 / (1 + R**2)
+    inv_d = inv_g * inv_e
+    p11 = R**2 * (R**2 * c**2 + sp**2 + cp**2 * c**2) * inv_d
+    p22 = R**2 * (1 + R**2 - R**2 * s**2 - sp**2 * s**2) * inv_d
+    off = R**2 * sp * cp * s**2 * inv_d
+    p13, p23 = -R * cp * c * inv_e, R * sp * c * inv_e
+    p14, p24 = R * sp * inv_g, R * cp * inv_g
+    out[0] = p11 * u0 + off * u1 + p13 * u2 + p14 * u3
+    out[1] = off * u0 + p22 * u1 + p23 * u2 + p24 * u3
+    out[2] = p13 * u0 + p23 * u1 + inv_e * u2
+    out[3] = p14 * u0 + p24 * u1 + inv_g * u3
+    out[4] = u4
+    for i in range(5):
+        out[5 + i] = y[i]
+        out[10 + i] = t * y[i]
+        out[15 + i] = p2 * y[i]
+
+
+@numba.njit(inline="always", **_JIT)
+def _field(ball, t, y, out):
+    if ball:
+        _ball_field(t, y, out)
+    else:
+        _unicycle_field(t, y, out)
+
+
+@numba.njit(inline="always", **_JIT)
+def _solve_member(step, step_error, ball, stages, exponent, x0, t1, t1_floor, rtol, atol, max_steps, y):
+    """One member from `(x0, dhat = 0)` at t = 0 to `t1` by a method's generated `step` and
+    `step_error` on one closed loop, the method of `stages` stages: the final augmented state into `y`;
+    returns `(num_steps, num_accepted, reached_t1)`."""
+    dim = y.shape[0]
+    k = np.empty((stages, dim))
+    f = np.empty(dim)
+    f_new = np.empty(dim)
+    stage = np.empty(dim)
+    y[:] = 0.0
+    y[: x0.shape[0]] = x0
     tprev = 0.0
-    field(tprev, y, f)
+    _field(ball, tprev, y, f)
     tnext = min(tprev + DT0, t1)
     steps, accepted = 0, 0
     while tprev < t1 and steps < max_steps:
         dt = tnext - tprev
         # f holds the field at (tprev, y): computed above, or the last accepted step's last stage.
-        for i in range(DIM):
-            k[0, i] = f[i] * dt
-        for i in range(DIM):
-            stage[i] = y[i] + A10 * k[0, i]
-        field(tprev + C1 * dt, stage, k[1])
-        for i in range(DIM):
-            k[1, i] *= dt
-            stage[i] = y[i] + (A20 * k[0, i] + A21 * k[1, i])
-        field(tprev + C2 * dt, stage, k[2])
-        for i in range(DIM):
-            k[2, i] *= dt
-            stage[i] = y[i] + (A30 * k[0, i] + A31 * k[1, i] + A32 * k[2, i])
-        field(tprev + C3 * dt, stage, k[3])
-        for i in range(DIM):
-            k[3, i] *= dt
-            stage[i] = y[i] + (A40 * k[0, i] + A41 * k[1, i] + A42 * k[2, i] + A43 * k[3, i])
-        field(tprev + C4 * dt, stage, k[4])
-        for i in range(DIM):
-            k[4, i] *= dt
-            stage[i] = y[i] + (A50 * k[0, i] + A51 * k[1, i] + A52 * k[2, i] + A53 * k[3, i] + A54 * k[4, i])
-        field(tprev + C5 * dt, stage, k[5])
-        for i in range(DIM):
-            k[5, i] *= dt
-            stage[i] = y[i] + (
-                A60 * k[0, i] + A61 * k[1, i] + A62 * k[2, i] + A63 * k[3, i] + A64 * k[4, i] + A65 * k[5, i]
-            )
-        field(tprev + C6 * dt, stage, f_new)  # the field at the candidate y1 (FSAL)
-        # diffrax's scale: where a leaf of y1 (x, or dhat) has a nan, that leaf's y0 instead.
-        nan_x, nan_dhat = False, False
-        for i in range(DIM):
-            if math.isnan(stage[i]):
-                if i < 3:
-                    nan_x = True
-                else:
-                    nan_dhat = True
+        step(tprev, dt, y, f, k, stage, f_new)
         total = 0.0
-        for i in range(DIM):
-            k6 = f_new[i] * dt
-            e = E0 * k[0, i] + E1 * k[1, i] + E2 * k[2, i] + E3 * k[3, i] + E4 * k[4, i] + E5 * k[5, i] + E6 * k6
-            if math.isnan(e):
-                e = math.inf
-            y1 = y[i] if (nan_x if i < 3 else nan_dhat) else stage[i]
-            total += (e / (atol + max(abs(y[i]), abs(y1)) * rtol)) ** 2
-        scaled_error = math.sqrt(total / DIM)
+        for i in range(dim):
+            error = step_error(k, i)
+            if math.isnan(error):
+                error = math.inf
+            # diffrax's scale takes y0 where the candidate is nan (checked per leaf there;
+            # a nan anywhere fails the member either way).
+            y1 = y[i] if math.isnan(stage[i]) else stage[i]
+            total += (error / (atol + max(abs(y[i]), abs(y1)) * rtol)) ** 2
+        scaled_error = math.sqrt(total / dim)
         keep = scaled_error < 1.0
-        factor = SAFETY * (1.0 / scaled_error) ** EXPONENT
+        factor = SAFETY * (1.0 / scaled_error) ** exponent
         if keep:
             factor = min(max(factor, 1.0), FACTOR_MAX)
         else:
@@ -221,7 +272,7 @@ def solve_member(x0, t1, t1_floor, rtol, atol, max_steps, y):
         steps += 1
         if keep:
             accepted += 1
-            for i in range(DIM):
+            for i in range(dim):
                 y[i] = stage[i]
                 f[i] = f_new[i]
             tprev = tnext
@@ -240,22 +291,553 @@ def _wrap_angle(angle):
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
+@numba.njit(**_JIT)
+def _record(member, y, n, taken, reached, angles, finals, errors, steps, accepted, success):
+    """Member `member`'s final state, error, steps and success, from its final `y`."""
+    finite = True
+    for i in range(y.shape[0]):
+        finite = finite and math.isfinite(y[i])
+    error = 0.0
+    for i in range(finals.shape[1]):
+        finals[member, i] = y[i]
+        error = max(error, abs(_wrap_angle(y[i]) if angles[i] else y[i]))
+    steps[member] = n
+    accepted[member] = taken
+    success[member] = reached and finite
+    errors[member] = error if reached and finite else math.nan
+
+
+# Generated by `python benchmarks/numba_baseline.py --write-steps` from diffrax's tableaus;
+# `solve` checks it against them before its first solve.
+# BEGIN GENERATED STEPS
+@numba.njit(inline="always", **_JIT)
+def _tsit5_error(k, i):
+    return (
+        0.0017800110522257773 * k[0, i]
+        + 0.0008164344596567463 * k[1, i]
+        + -0.007880878010261994 * k[2, i]
+        + 0.1447110071732629 * k[3, i]
+        + -0.5823571654525552 * k[4, i]
+        + 0.45808210592918686 * k[5, i]
+        + -0.015151515151515152 * k[6, i]
+    )
+
+
+@numba.njit(inline="always", **_JIT)
+def _dopri8_error(k, i):
+    return (
+        0.012194277465176744 * k[0, i]
+        + 0.7731539478765578 * k[5, i]
+        + -0.07192809284993823 * k[6, i]
+        + -1.763834521196444 * k[7, i]
+        + 1.787182038027448 * k[8, i]
+        + -0.7829855527544889 * k[9, i]
+        + 0.07877188662899604 * k[10, i]
+        + -0.28255398319730723 * k[11, i]
+        + 0.25 * k[12, i]
+    )
+
+
+@numba.njit(inline="always", **_JIT)
+def _tsit5_unicycle_step(t, dt, y, f, k, stage, f_new):
+    for i in range(y.shape[0]):
+        k[0, i] = f[i] * dt
+        stage[i] = y[i] + (0.161 * k[0, i])
+    _unicycle_field(t + 0.161 * dt, stage, k[1])
+    for i in range(y.shape[0]):
+        k[1, i] *= dt
+        stage[i] = y[i] + (-0.008480655492356989 * k[0, i] + 0.335480655492357 * k[1, i])
+    _unicycle_field(t + 0.327 * dt, stage, k[2])
+    for i in range(y.shape[0]):
+        k[2, i] *= dt
+        stage[i] = y[i] + (2.8971530571054935 * k[0, i] + -6.359448489975075 * k[1, i] + 4.3622954328695815 * k[2, i])
+    _unicycle_field(t + 0.9 * dt, stage, k[3])
+    for i in range(y.shape[0]):
+        k[3, i] *= dt
+        stage[i] = y[i] + (
+            5.325864828439257 * k[0, i]
+            + -11.748883564062828 * k[1, i]
+            + 7.4955393428898365 * k[2, i]
+            + -0.09249506636175525 * k[3, i]
+        )
+    _unicycle_field(t + 0.9800255409045097 * dt, stage, k[4])
+    for i in range(y.shape[0]):
+        k[4, i] *= dt
+        stage[i] = y[i] + (
+            5.86145544294642 * k[0, i]
+            + -12.92096931784711 * k[1, i]
+            + 8.159367898576159 * k[2, i]
+            + -0.071584973281401 * k[3, i]
+            + -0.028269050394068383 * k[4, i]
+        )
+    _unicycle_field(t + 1.0 * dt, stage, k[5])
+    for i in range(y.shape[0]):
+        k[5, i] *= dt
+        stage[i] = y[i] + (
+            0.09646076681806523 * k[0, i]
+            + 0.01 * k[1, i]
+            + 0.4798896504144996 * k[2, i]
+            + 1.379008574103742 * k[3, i]
+            + -3.290069515436081 * k[4, i]
+            + 2.324710524099774 * k[5, i]
+        )
+    _unicycle_field(t + 1.0 * dt, stage, f_new)
+    for i in range(y.shape[0]):
+        k[6, i] = f_new[i] * dt
+
+
+@numba.njit(inline="always", **_JIT)
+def _tsit5_ball_step(t, dt, y, f, k, stage, f_new):
+    for i in range(y.shape[0]):
+        k[0, i] = f[i] * dt
+        stage[i] = y[i] + (0.161 * k[0, i])
+    _ball_field(t + 0.161 * dt, stage, k[1])
+    for i in range(y.shape[0]):
+        k[1, i] *= dt
+        stage[i] = y[i] + (-0.008480655492356989 * k[0, i] + 0.335480655492357 * k[1, i])
+    _ball_field(t + 0.327 * dt, stage, k[2])
+    for i in range(y.shape[0]):
+        k[2, i] *= dt
+        stage[i] = y[i] + (2.8971530571054935 * k[0, i] + -6.359448489975075 * k[1, i] + 4.3622954328695815 * k[2, i])
+    _ball_field(t + 0.9 * dt, stage, k[3])
+    for i in range(y.shape[0]):
+        k[3, i] *= dt
+        stage[i] = y[i] + (
+            5.325864828439257 * k[0, i]
+            + -11.748883564062828 * k[1, i]
+            + 7.4955393428898365 * k[2, i]
+            + -0.09249506636175525 * k[3, i]
+        )
+    _ball_field(t + 0.9800255409045097 * dt, stage, k[4])
+    for i in range(y.shape[0]):
+        k[4, i] *= dt
+        stage[i] = y[i] + (
+            5.86145544294642 * k[0, i]
+            + -12.92096931784711 * k[1, i]
+            + 8.159367898576159 * k[2, i]
+            + -0.071584973281401 * k[3, i]
+            + -0.028269050394068383 * k[4, i]
+        )
+    _ball_field(t + 1.0 * dt, stage, k[5])
+    for i in range(y.shape[0]):
+        k[5, i] *= dt
+        stage[i] = y[i] + (
+            0.09646076681806523 * k[0, i]
+            + 0.01 * k[1, i]
+            + 0.4798896504144996 * k[2, i]
+            + 1.379008574103742 * k[3, i]
+            + -3.290069515436081 * k[4, i]
+            + 2.324710524099774 * k[5, i]
+        )
+    _ball_field(t + 1.0 * dt, stage, f_new)
+    for i in range(y.shape[0]):
+        k[6, i] = f_new[i] * dt
+
+
+@numba.njit(inline="always", **_JIT)
+def _dopri8_unicycle_step(t, dt, y, f, k, stage, f_new):
+    for i in range(y.shape[0]):
+        k[0, i] = f[i] * dt
+        stage[i] = y[i] + (0.05555555555555555 * k[0, i])
+    _unicycle_field(t + 0.05555555555555555 * dt, stage, k[1])
+    for i in range(y.shape[0]):
+        k[1, i] *= dt
+        stage[i] = y[i] + (0.020833333333333332 * k[0, i] + 0.0625 * k[1, i])
+    _unicycle_field(t + 0.08333333333333333 * dt, stage, k[2])
+    for i in range(y.shape[0]):
+        k[2, i] *= dt
+        stage[i] = y[i] + (0.03125 * k[0, i] + 0.09375 * k[2, i])
+    _unicycle_field(t + 0.125 * dt, stage, k[3])
+    for i in range(y.shape[0]):
+        k[3, i] *= dt
+        stage[i] = y[i] + (0.3125 * k[0, i] + -1.171875 * k[2, i] + 1.171875 * k[3, i])
+    _unicycle_field(t + 0.3125 * dt, stage, k[4])
+    for i in range(y.shape[0]):
+        k[4, i] *= dt
+        stage[i] = y[i] + (0.0375 * k[0, i] + 0.1875 * k[3, i] + 0.15 * k[4, i])
+    _unicycle_field(t + 0.375 * dt, stage, k[5])
+    for i in range(y.shape[0]):
+        k[5, i] *= dt
+        stage[i] = y[i] + (
+            0.04791013711111111 * k[0, i]
+            + 0.11224871277777777 * k[3, i]
+            + -0.02550567377777778 * k[4, i]
+            + 0.012846823888888888 * k[5, i]
+        )
+    _unicycle_field(t + 0.1475 * dt, stage, k[6])
+    for i in range(y.shape[0]):
+        k[6, i] *= dt
+        stage[i] = y[i] + (
+            0.01691798978729228 * k[0, i]
+            + 0.3878482784860432 * k[3, i]
+            + 0.03597736985150033 * k[4, i]
+            + 0.19697021421566607 * k[5, i]
+            + -0.17271385234050185 * k[6, i]
+        )
+    _unicycle_field(t + 0.465 * dt, stage, k[7])
+    for i in range(y.shape[0]):
+        k[7, i] *= dt
+        stage[i] = y[i] + (
+            0.0690957533591923 * k[0, i]
+            + -0.6342479767288541 * k[3, i]
+            + -0.16119757522460407 * k[4, i]
+            + 0.13865030945882525 * k[5, i]
+            + 0.9409286140357562 * k[6, i]
+            + 0.21163632648194397 * k[7, i]
+        )
+    _unicycle_field(t + 0.5648654513822595 * dt, stage, k[8])
+    for i in range(y.shape[0]):
+        k[8, i] *= dt
+        stage[i] = y[i] + (
+            0.1835569968390454 * k[0, i]
+            + -2.4687680843155926 * k[3, i]
+            + -0.29128688781630047 * k[4, i]
+            + -0.026473020233117376 * k[5, i]
+            + 2.8478387641928005 * k[6, i]
+            + 0.2813873314698498 * k[7, i]
+            + 0.12374489986331466 * k[8, i]
+        )
+    _unicycle_field(t + 0.65 * dt, stage, k[9])
+    for i in range(y.shape[0]):
+        k[9, i] *= dt
+        stage[i] = y[i] + (
+            -1.2154248173958881 * k[0, i]
+            + 16.672608665945774 * k[3, i]
+            + 0.915741828416818 * k[4, i]
+            + -6.056605804357471 * k[5, i]
+            + -16.00357359415618 * k[6, i]
+            + 14.849303086297663 * k[7, i]
+            + -13.371575735289849 * k[8, i]
+            + 5.134182648179638 * k[9, i]
+        )
+    _unicycle_field(t + 0.9246562776405044 * dt, stage, k[10])
+    for i in range(y.shape[0]):
+        k[10, i] *= dt
+        stage[i] = y[i] + (
+            0.25886091643826425 * k[0, i]
+            + -4.774485785489205 * k[3, i]
+            + -0.4350930137770325 * k[4, i]
+            + -3.0494833320722416 * k[5, i]
+            + 5.5779200399360995 * k[6, i]
+            + 6.15583158986104 * k[7, i]
+            + -5.062104586736939 * k[8, i]
+            + 2.193926173180679 * k[9, i]
+            + 0.13462799865933495 * k[10, i]
+        )
+    _unicycle_field(t + 1.0 * dt, stage, k[11])
+    for i in range(y.shape[0]):
+        k[11, i] *= dt
+        stage[i] = y[i] + (
+            0.8224275996265075 * k[0, i]
+            + -11.658673257277664 * k[3, i]
+            + -0.7576221166909362 * k[4, i]
+            + 0.7139735881595816 * k[5, i]
+            + 12.075774986890057 * k[6, i]
+            + -2.127659113920403 * k[7, i]
+            + 1.9901662070489554 * k[8, i]
+            + -0.23428647154404028 * k[9, i]
+            + 0.17589857770794226 * k[10, i]
+        )
+    _unicycle_field(t + 1.0 * dt, stage, k[12])
+    for i in range(y.shape[0]):
+        k[12, i] *= dt
+        stage[i] = y[i] + (
+            0.041747491141530244 * k[0, i]
+            + -0.05545232861123931 * k[5, i]
+            + 0.2393128072011801 * k[6, i]
+            + 0.703510669403443 * k[7, i]
+            + -0.7597596138144609 * k[8, i]
+            + 0.6605630309222863 * k[9, i]
+            + 0.15818748251012332 * k[10, i]
+            + -0.2381095387528628 * k[11, i]
+            + 0.25 * k[12, i]
+        )
+    _unicycle_field(t + 1.0 * dt, stage, f_new)
+    for i in range(y.shape[0]):
+        k[13, i] = f_new[i] * dt
+
+
+@numba.njit(inline="always", **_JIT)
+def _dopri8_ball_step(t, dt, y, f, k, stage, f_new):
+    for i in range(y.shape[0]):
+        k[0, i] = f[i] * dt
+        stage[i] = y[i] + (0.05555555555555555 * k[0, i])
+    _ball_field(t + 0.05555555555555555 * dt, stage, k[1])
+    for i in range(y.shape[0]):
+        k[1, i] *= dt
+        stage[i] = y[i] + (0.020833333333333332 * k[0, i] + 0.0625 * k[1, i])
+    _ball_field(t + 0.08333333333333333 * dt, stage, k[2])
+    for i in range(y.shape[0]):
+        k[2, i] *= dt
+        stage[i] = y[i] + (0.03125 * k[0, i] + 0.09375 * k[2, i])
+    _ball_field(t + 0.125 * dt, stage, k[3])
+    for i in range(y.shape[0]):
+        k[3, i] *= dt
+        stage[i] = y[i] + (0.3125 * k[0, i] + -1.171875 * k[2, i] + 1.171875 * k[3, i])
+    _ball_field(t + 0.3125 * dt, stage, k[4])
+    for i in range(y.shape[0]):
+        k[4, i] *= dt
+        stage[i] = y[i] + (0.0375 * k[0, i] + 0.1875 * k[3, i] + 0.15 * k[4, i])
+    _ball_field(t + 0.375 * dt, stage, k[5])
+    for i in range(y.shape[0]):
+        k[5, i] *= dt
+        stage[i] = y[i] + (
+            0.04791013711111111 * k[0, i]
+            + 0.11224871277777777 * k[3, i]
+            + -0.02550567377777778 * k[4, i]
+            + 0.012846823888888888 * k[5, i]
+        )
+    _ball_field(t + 0.1475 * dt, stage, k[6])
+    for i in range(y.shape[0]):
+        k[6, i] *= dt
+        stage[i] = y[i] + (
+            0.01691798978729228 * k[0, i]
+            + 0.3878482784860432 * k[3, i]
+            + 0.03597736985150033 * k[4, i]
+            + 0.19697021421566607 * k[5, i]
+            + -0.17271385234050185 * k[6, i]
+        )
+    _ball_field(t + 0.465 * dt, stage, k[7])
+    for i in range(y.shape[0]):
+        k[7, i] *= dt
+        stage[i] = y[i] + (
+            0.0690957533591923 * k[0, i]
+            + -0.6342479767288541 * k[3, i]
+            + -0.16119757522460407 * k[4, i]
+            + 0.13865030945882525 * k[5, i]
+            + 0.9409286140357562 * k[6, i]
+            + 0.21163632648194397 * k[7, i]
+        )
+    _ball_field(t + 0.5648654513822595 * dt, stage, k[8])
+    for i in range(y.shape[0]):
+        k[8, i] *= dt
+        stage[i] = y[i] + (
+            0.1835569968390454 * k[0, i]
+            + -2.4687680843155926 * k[3, i]
+            + -0.29128688781630047 * k[4, i]
+            + -0.026473020233117376 * k[5, i]
+            + 2.8478387641928005 * k[6, i]
+            + 0.2813873314698498 * k[7, i]
+            + 0.12374489986331466 * k[8, i]
+        )
+    _ball_field(t + 0.65 * dt, stage, k[9])
+    for i in range(y.shape[0]):
+        k[9, i] *= dt
+        stage[i] = y[i] + (
+            -1.2154248173958881 * k[0, i]
+            + 16.672608665945774 * k[3, i]
+            + 0.915741828416818 * k[4, i]
+            + -6.056605804357471 * k[5, i]
+            + -16.00357359415618 * k[6, i]
+            + 14.849303086297663 * k[7, i]
+            + -13.371575735289849 * k[8, i]
+            + 5.134182648179638 * k[9, i]
+        )
+    _ball_field(t + 0.9246562776405044 * dt, stage, k[10])
+    for i in range(y.shape[0]):
+        k[10, i] *= dt
+        stage[i] = y[i] + (
+            0.25886091643826425 * k[0, i]
+            + -4.774485785489205 * k[3, i]
+            + -0.4350930137770325 * k[4, i]
+            + -3.0494833320722416 * k[5, i]
+            + 5.5779200399360995 * k[6, i]
+            + 6.15583158986104 * k[7, i]
+            + -5.062104586736939 * k[8, i]
+            + 2.193926173180679 * k[9, i]
+            + 0.13462799865933495 * k[10, i]
+        )
+    _ball_field(t + 1.0 * dt, stage, k[11])
+    for i in range(y.shape[0]):
+        k[11, i] *= dt
+        stage[i] = y[i] + (
+            0.8224275996265075 * k[0, i]
+            + -11.658673257277664 * k[3, i]
+            + -0.7576221166909362 * k[4, i]
+            + 0.7139735881595816 * k[5, i]
+            + 12.075774986890057 * k[6, i]
+            + -2.127659113920403 * k[7, i]
+            + 1.9901662070489554 * k[8, i]
+            + -0.23428647154404028 * k[9, i]
+            + 0.17589857770794226 * k[10, i]
+        )
+    _ball_field(t + 1.0 * dt, stage, k[12])
+    for i in range(y.shape[0]):
+        k[12, i] *= dt
+        stage[i] = y[i] + (
+            0.041747491141530244 * k[0, i]
+            + -0.05545232861123931 * k[5, i]
+            + 0.2393128072011801 * k[6, i]
+            + 0.703510669403443 * k[7, i]
+            + -0.7597596138144609 * k[8, i]
+            + 0.6605630309222863 * k[9, i]
+            + 0.15818748251012332 * k[10, i]
+            + -0.2381095387528628 * k[11, i]
+            + 0.25 * k[12, i]
+        )
+    _ball_field(t + 1.0 * dt, stage, f_new)
+    for i in range(y.shape[0]):
+        k[13, i] = f_new[i] * dt
+
+
 @numba.njit(parallel=True, **_JIT)
-def solve_members(x0s, t1, t1_floor, rtol, atol, max_steps, tol, finals, steps, accepted, success, converged):
-    """Every member (rows of `x0s`), in parallel over members: outputs into the arrays."""
+def _solve_tsit5_unicycle(
+    ball,
+    stages,
+    exponent,
+    angles,
+    x0s,
+    t1,
+    t1_floor,
+    rtol,
+    atol,
+    max_steps,
+    finals,
+    errors,
+    steps,
+    accepted,
+    success,
+):
     for member in numba.prange(x0s.shape[0]):
-        y = np.empty(DIM)
-        n, a, reached = solve_member(x0s[member], t1, t1_floor, rtol, atol, max_steps, y)
-        finite = True
-        for i in range(DIM):
-            finite = finite and math.isfinite(y[i])
-        for i in range(3):
-            finals[member, i] = y[i]
-        steps[member] = n
-        accepted[member] = a
-        success[member] = reached and finite
-        error = max(abs(y[0]), abs(y[1]), abs(_wrap_angle(y[2])))
-        converged[member] = reached and finite and error < tol
+        y = np.empty(x0s.shape[1] * 4)
+        n, taken, reached = _solve_member(
+            _tsit5_unicycle_step,
+            _tsit5_error,
+            ball,
+            stages,
+            exponent,
+            x0s[member],
+            t1,
+            t1_floor,
+            rtol,
+            atol,
+            max_steps,
+            y,
+        )
+        _record(member, y, n, taken, reached, angles, finals, errors, steps, accepted, success)
+
+
+@numba.njit(parallel=True, **_JIT)
+def _solve_tsit5_ball(
+    ball,
+    stages,
+    exponent,
+    angles,
+    x0s,
+    t1,
+    t1_floor,
+    rtol,
+    atol,
+    max_steps,
+    finals,
+    errors,
+    steps,
+    accepted,
+    success,
+):
+    for member in numba.prange(x0s.shape[0]):
+        y = np.empty(x0s.shape[1] * 4)
+        n, taken, reached = _solve_member(
+            _tsit5_ball_step, _tsit5_error, ball, stages, exponent, x0s[member], t1, t1_floor, rtol, atol, max_steps, y
+        )
+        _record(member, y, n, taken, reached, angles, finals, errors, steps, accepted, success)
+
+
+@numba.njit(parallel=True, **_JIT)
+def _solve_dopri8_unicycle(
+    ball,
+    stages,
+    exponent,
+    angles,
+    x0s,
+    t1,
+    t1_floor,
+    rtol,
+    atol,
+    max_steps,
+    finals,
+    errors,
+    steps,
+    accepted,
+    success,
+):
+    for member in numba.prange(x0s.shape[0]):
+        y = np.empty(x0s.shape[1] * 4)
+        n, taken, reached = _solve_member(
+            _dopri8_unicycle_step,
+            _dopri8_error,
+            ball,
+            stages,
+            exponent,
+            x0s[member],
+            t1,
+            t1_floor,
+            rtol,
+            atol,
+            max_steps,
+            y,
+        )
+        _record(member, y, n, taken, reached, angles, finals, errors, steps, accepted, success)
+
+
+@numba.njit(parallel=True, **_JIT)
+def _solve_dopri8_ball(
+    ball,
+    stages,
+    exponent,
+    angles,
+    x0s,
+    t1,
+    t1_floor,
+    rtol,
+    atol,
+    max_steps,
+    finals,
+    errors,
+    steps,
+    accepted,
+    success,
+):
+    for member in numba.prange(x0s.shape[0]):
+        y = np.empty(x0s.shape[1] * 4)
+        n, taken, reached = _solve_member(
+            _dopri8_ball_step,
+            _dopri8_error,
+            ball,
+            stages,
+            exponent,
+            x0s[member],
+            t1,
+            t1_floor,
+            rtol,
+            atol,
+            max_steps,
+            y,
+        )
+        _record(member, y, n, taken, reached, angles, finals, errors, steps, accepted, success)
+
+
+# END GENERATED STEPS
+
+
+@functools.cache
+def _check_generated() -> None:
+    with open(os.path.abspath(__file__)) as file:
+        text = file.read()
+    block = text.split(BEGIN, 1)[1].split(END, 1)[0]
+    # Compared as syntax trees: the formatter rewraps the generated lines.
+    if ast.dump(ast.parse(block)) != ast.dump(ast.parse(generated_steps())):
+        raise RuntimeError("benchmarks/numba_baseline.py's generated steps are stale: run it with --write-steps")
+
+
+def write_steps() -> None:
+    """Rewrite the generated block of this file from diffrax's tableaus."""
+    path = os.path.abspath(__file__)
+    with open(path) as file:
+        head, rest = file.read().split(BEGIN, 1)
+    tail = rest.split(END, 1)[1]
+    with open(path, "w") as file:
+        file.write(f"{head}{BEGIN}{generated_steps()}{END}{tail}")
 
 
 def _floor(t1: float, ulps: int = 100) -> float:
@@ -265,43 +847,55 @@ def _floor(t1: float, ulps: int = 100) -> float:
     return t1
 
 
-def solve(x0s, *, t1=T1, rtol=RTOL, atol=ATOL, tol=TOL, max_steps=MAX_STEPS) -> dict:
-    """Every member of `x0s` (shape `(n, 3)`): final states, steps, success, converged."""
+def solve(x0s, *, system="unicycle", method="tsit5", t1=T1, rtol=RTOL, atol=ATOL, tol=TOL, max_steps=MAX_STEPS) -> dict:
+    """Every member of `x0s` (shape `(n, m)`): final states and errors, steps, success, converged."""
+    _check_generated()
     x0s = np.ascontiguousarray(x0s, dtype=np.float64)
-    n = x0s.shape[0]
+    n, states = x0s.shape
+    if (states, states * 4) != SHAPES[system]:
+        raise ValueError(f"x0s must have {SHAPES[system][0]} columns for {system}, got {states}")
     out = dict(
-        final_state=np.empty((n, 3)),
+        final_state=np.empty((n, states)),
+        final_error=np.empty(n),
         num_steps=np.empty(n, np.int64),
         num_accepted_steps=np.empty(n, np.int64),
         successful=np.empty(n, np.bool_),
-        converged=np.empty(n, np.bool_),
     )
-    solve_members(
+    arrays = (out["final_state"], out["final_error"], out["num_steps"], out["num_accepted_steps"], out["successful"])
+    angles = np.array(ANGLES[system])
+    _entry(method, system)(
+        system == "rolling-ball",
+        len(METHODS[method].tableau.c) + 1,
+        EXPONENTS[method],
+        angles,
         x0s,
         float(t1),
         _floor(float(t1)),
         float(rtol),
         float(atol),
         int(max_steps),
-        float(tol),
-        out["final_state"],
-        out["num_steps"],
-        out["num_accepted_steps"],
-        out["successful"],
-        out["converged"],
+        *arrays,
     )
+    with np.errstate(invalid="ignore"):
+        out["converged"] = out["successful"] & (out["final_error"] < tol)
     return out
 
 
-def cache_state() -> dict:
-    """Whether the last `solve_members` call compiled or loaded from numba's cache."""
-    stats = solve_members.stats
+def _entry(method: str, system: str):
+    return globals()[f"_solve_{method}_{FIELDS[system][1:-6]}"]
+
+
+def cache_state(method: str, system: str) -> dict:
+    """Whether the calls so far of `method` on `system` compiled or loaded from numba's cache."""
+    stats = _entry(method, system).stats
     return {"cache_hits": sum(stats.cache_hits.values()), "cache_misses": sum(stats.cache_misses.values())}
 
 
-def statistics(out: dict, tol: float = TOL) -> dict:
-    """What `fatjax.statistics.summary(result)` says about these members (see `_common.unicycle_statistics`)."""
-    return _shared().unicycle_statistics(out["final_state"], out["successful"], out["num_steps"], tol, out["converged"])
+def statistics(out: dict, system: str = "unicycle", tol: float = TOL) -> dict:
+    """What `fatjax.statistics.summary(result)` says about these members (see `_common.member_statistics`)."""
+    return _shared().member_statistics(
+        system, out["final_state"], out["successful"], out["num_steps"], tol, out["converged"]
+    )
 
 
 def _shared():
@@ -311,11 +905,20 @@ def _shared():
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--system", choices=SYSTEMS, default="unicycle")
+    parser.add_argument("--method", choices=tuple(METHODS), default="tsit5")
+    parser.add_argument("--rtol", type=float, default=RTOL)
+    parser.add_argument("--atol", type=float, default=ATOL)
     parser.add_argument("--n", type=int, default=20_000, help="members (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="root random seed, as fatjax's --seed")
     parser.add_argument("--threads", type=int, help="numba threads (default: numba's, one per core)")
+    parser.add_argument("--errors", metavar="FILE", help="write every member's final error (.npy)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--write-steps", action="store_true", help="regenerate the stages from diffrax's tableaus")
     args = parser.parse_args(argv)
+    if args.write_steps:
+        write_steps()
+        return 0
     if args.threads:
         numba.set_num_threads(args.threads)
     import jax
@@ -324,21 +927,26 @@ def main(argv=None) -> int:
     import fatjax  # noqa: F401  (for the draw; timed as an import)
 
     imported = time.perf_counter()
-    x0s = _shared().draw_unicycle_x0s(args.n, args.seed)
+    x0s = _shared().draw_x0s(args.system, args.n, args.seed)
     drawn = time.perf_counter()
-    solve(x0s[:1])  # compile (or load from the cache) on one member
+    options = dict(system=args.system, method=args.method, rtol=args.rtol, atol=args.atol)
+    solve(x0s[:1], **options)  # compile (or load from the cache) on one member
     compiled = time.perf_counter()
-    out = solve(x0s)
+    out = solve(x0s, **options)
     done = time.perf_counter()
+    if args.errors:
+        np.save(args.errors, out["final_error"])
     threads = numba.get_num_threads()
     info = {
-        "system": "unicycle",
-        "solver": "numba Tsit5 (diffrax's tableau, PIDController defaults, dt0 = 0.01 as diffrax takes)",
+        "system": args.system,
+        "solver": f"numba {args.method} (diffrax's tableau, PIDController defaults, dt0 = 0.01 as diffrax takes)",
+        "rtol": args.rtol,
+        "atol": args.atol,
         "seed": args.seed,
         "threads": threads,
         "threading_layer": numba.threading_layer(),
-        **statistics(out),
-        **cache_state(),
+        **statistics(out, args.system),
+        **cache_state(args.method, args.system),
         "seconds": {
             "import_numba": _NUMBA_IMPORTED - _START,
             "import_jax_fatjax": imported - _NUMBA_IMPORTED,

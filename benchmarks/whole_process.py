@@ -1,35 +1,44 @@
-"""Whole-process times: what a user waits for, from typing the command to its answer.
+"""Whole-process times and accuracy: what a user waits for, from typing the command to its
+answer, and how right that answer is.
 
     python benchmarks/whole_process.py [--quick | --smoke] [--out DIR]
 
 Each row is one fresh interpreter, timed by wall clock from here (imports, JAX start-up or
-numba's JIT, compile, the run, printing), one after another on the same machine:
+numba's JIT, compile, the run, printing), one after another on the same machine, for each
+of the paper's plants (unicycle: 20,000 members; rolling ball: 4,000; `--quick` 4,000 and
+1,000, `--smoke` 64 and 32), all on the same members (`fatjax.initial_states`, seed 0):
 
-- (a) `fatjax montecarlo unicycle --n 20000 --json` with its defaults (one CPU device per
+- `fatjax montecarlo SYSTEM --n N --json --table F` with its defaults (one CPU device per
   core, lockstep, JAX's persistent compilation cache), twice on a fresh cache folder
-  (`FATJAX_CACHE_DIR`): the first run compiles and fills it, the second loads from it; and
-  once with `--cpu-devices 1 --no-lockstep`, the defaults before they changed.
-- (b) benchmarks/numba_baseline.py on the same 20,000 members (drawn with JAX by
-  `fatjax.initial_states`, imports included), twice: once with an empty numba cache
-  (`NUMBA_CACHE_DIR` a fresh folder: numba compiles), once with that cache filled
-  (`cache=True`: it loads the compiled code instead).
-- (c) `fatjax montecarlo unicycle --n 4000 --json` (with the cache (a) left, and without a
-  cache) against a plain
-  `jax.vmap(diffrax.diffeqsolve)` script of the same loop on the same 4,000 members:
-  benchmarks/baselines.py's `_plain_diffrax` (diffrax's Tsit5, PID, the 101-point save grid,
-  one call over all members on one device), run by this file as a child
-  (`--child-plain N`).
+  (`FATJAX_CACHE_DIR`): the first run compiles and fills it, the second loads from it;
+  then the same with `--solver tsit5 --rtol 1e-6 --atol 1e-8` (the method numba's script
+  hand-writes), twice;
+- benchmarks/numba_baseline.py (all cores, imports and the JAX draw of the members
+  included) with Tsit5 at rtol 1e-6, atol 1e-8, and with fatjax's default method and
+  tolerances, each twice: with an empty numba cache (it compiles) and with it filled;
+- the headline pairs again, in turn, three times (`--quick`, `--smoke`: once), and the
+  median of their ratios: one row of each is a single sample of a noisy machine.
 
-- (d) (a)'s second run and (b)'s second again, in turn, three times (`--quick`,
-  `--smoke`: once), with the ratio of each round and their median: one row of each is a
-  single sample of a noisy machine.
+Accuracy, as a study reports it: every member's final error `max_j |error_j(x(t1))|`
+(the study's own `--table`, numba's `--errors`) against a tight reference of the same
+members (numba's Dopri8 at rtol 1e-12, atol 1e-14, itself checked against diffrax's
+Dopri8 at the same tolerances on the first 64 members): the largest difference, and how
+many members a `tol = 1e-2` decision puts on the other side.
 
-The statistics each child reports (converged fraction, final-error quantiles) are checked
-against fatjax's for the same members. `--quick`: 4,000 and 1,000 members; `--smoke`: 64 and 32.
+The ratios the performance issue asks for (above 1: numba is faster):
+- fatjax's defaults against numba's Tsit5: the time to the same answer;
+- fatjax's defaults against numba running the same method and tolerances, and fatjax's
+  Tsit5 against numba's Tsit5: what the implementation costs.
+
+Also timed: a plain `jax.vmap(diffrax.diffeqsolve)` script of the unicycle loop (diffrax's
+Tsit5, PID, the 101-point save grid, one call over all members on one device,
+benchmarks/baselines.py's `_plain_diffrax`), run by this file as a child (`--child-plain
+N`), against `fatjax montecarlo unicycle` on the same members.
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import shutil
@@ -39,8 +48,19 @@ import sys
 import tempfile
 import time
 
+import numpy as np
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
+
+TOL = 1e-2
+TSIT5 = ("tsit5", 1e-6, 1e-8)  # what numba's script was first written for, and fatjax's old default
+
+
+def _defaults() -> tuple[str, float, float]:
+    from fatjax import _defaults
+
+    return _defaults.SOLVER, _defaults.RTOL, _defaults.ATOL
 
 
 def _fatjax_command() -> list[str]:
@@ -75,40 +95,115 @@ def _timed_process(label: str, command: list[str], env: dict | None = None, time
     return row
 
 
-def _fatjax_row(label, n, *extra, cache: str = "off") -> dict:
-    command = [*_fatjax_command(), "montecarlo", "unicycle", "--n", str(n), "--json", *extra]
+def _accuracy(errors: np.ndarray, reference: np.ndarray) -> dict:
+    """Final errors against the reference's: the largest difference over the members both
+    solved, the members a `TOL` decision puts on the other side, and the failed."""
+    ok = np.isfinite(errors)
+    difference = np.abs(errors[ok] - reference[ok])
+    return {
+        "max_final_error_difference": float(np.max(difference)) if ok.any() else None,
+        "misclassified": int(np.sum((errors < TOL) != (reference < TOL))),
+        "failed": int(np.sum(~ok)),
+    }
+
+
+def _table_errors(path: str) -> np.ndarray:
+    with open(path, newline="") as file:
+        rows = list(csv.DictReader(file))
+    return np.array([float(row["final_error"]) if row["final_error"] else np.nan for row in rows])
+
+
+def _fatjax_row(label, system, n, solver, reference, scratch, *, cache: str = "off") -> dict:
+    table = os.path.join(scratch, "table.csv")
+    name, rtol, atol = solver
+    command = [*_fatjax_command(), "montecarlo", system, "--n", str(n), "--json", "--table", table]
+    if solver != _defaults():
+        command += ["--solver", name, "--rtol", f"{rtol:g}", "--atol", f"{atol:g}"]
     row = _timed_process(label, command, env={"FATJAX_CACHE_DIR": cache})
-    row["compilation_cache"] = cache != "off"
     child = row.get("child")
     if child:
-        row["members"] = n
-        row["in_study_s"] = child.get("seconds", float("nan"))  # the montecarlo call: compile + run
-        row["compile_s"] = child.get("compile_seconds", float("nan"))
+        row |= {
+            "members": n,
+            "solver": list(solver),
+            "compilation_cache": cache != "off",
+            "in_study_s": child.get("seconds", float("nan")),  # the montecarlo call: compile + run
+            "compile_s": child.get("compile_seconds", float("nan")),
+            "traj_per_s_whole": n / row["wall_s"],
+        }
+        if reference is not None:
+            row["accuracy"] = _accuracy(_table_errors(table), reference)
         row["outside_study_s"] = row["wall_s"] - row["in_study_s"]  # imports, JAX start-up, printing
-        row["traj_per_s_whole"] = n / row["wall_s"]
     return row
 
 
-def _numba_row(label, n, cache_dir) -> dict:
+def _numba_command(system, n, solver, errors) -> list[str]:
+    name, rtol, atol = solver
     script = os.path.join(HERE, "numba_baseline.py")
-    row = _timed_process(label, [sys.executable, script, "--n", str(n), "--json"], env={"NUMBA_CACHE_DIR": cache_dir})
+    return [
+        *(sys.executable, script, "--system", system, "--n", str(n), "--method", name),
+        *("--rtol", repr(rtol), "--atol", repr(atol), "--errors", errors, "--json"),
+    ]
+
+
+def _numba_row(label, system, n, solver, reference, scratch, cache_dir) -> dict:
+    errors = os.path.join(scratch, "errors.npy")
+    row = _timed_process(label, _numba_command(system, n, solver, errors), env={"NUMBA_CACHE_DIR": cache_dir})
     child = row.get("child")
     if child:
-        row["members"] = n
-        row["compile_s"] = child["seconds"]["compile_or_cache_load"]
-        row["in_study_s"] = child["seconds"]["compile_or_cache_load"] + child["seconds"]["run"]
+        seconds = child["seconds"]
+        row |= {
+            "members": n,
+            "solver": list(solver),
+            "compile_s": seconds["compile_or_cache_load"],
+            "in_study_s": seconds["compile_or_cache_load"] + seconds["run"],
+            "traj_per_s_whole": n / row["wall_s"],
+            "accuracy": _accuracy(np.load(errors), reference),
+        }
         row["outside_study_s"] = row["wall_s"] - row["in_study_s"]
-        row["traj_per_s_whole"] = n / row["wall_s"]
     return row
+
+
+def _reference(system, n, scratch, cache_dir) -> tuple[np.ndarray, dict]:
+    """numba's Dopri8 at rtol 1e-12 on every member, and its check against diffrax's."""
+    path = os.path.join(scratch, "reference.npy")
+    row = _timed_process(
+        "reference", _numba_command(system, n, ("dopri8", 1e-12, 1e-14), path), env={"NUMBA_CACHE_DIR": cache_dir}
+    )
+    if "error" in row:
+        raise RuntimeError(f"the reference failed: {row['error']}")
+    reference = np.load(path)
+    check = _diffrax_check(system, reference[:64])
+    return reference, {"failed": int(np.sum(~np.isfinite(reference))), "vs_diffrax_dopri8": check}
+
+
+def _diffrax_check(system, reference) -> dict:
+    """The reference's first members against diffrax's Dopri8 (not unrolled) at the same
+    tolerances, solved by `fatjax.simulate` one by one: an independent solver of the same loop."""
+    import _common
+    import diffrax
+    import jax
+    import jax.numpy as jnp
+
+    import fatjax
+
+    setup = fatjax.zoo.SETUPS[system]()
+    x0s = jnp.asarray(_common.draw_x0s(system, len(reference)))
+    options = fatjax.SolveOptions(diffrax.Dopri8(), rtol=1e-12, atol=1e-14, max_steps=2_000_000)
+    final = jax.jit(
+        jax.vmap(lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, n_points=2, options=options))
+    )(x0s)
+    errors = np.max(np.abs(np.asarray(setup.system.error(final.final_state))), axis=-1)
+    return {"members": len(reference), "max_final_error_difference": float(np.max(np.abs(errors - reference)))}
 
 
 def _plain_row(label, n) -> dict:
     row = _timed_process(label, [sys.executable, os.path.abspath(__file__), "--child-plain", str(n)])
     child = row.get("child")
     if child:
+        seconds = child["seconds"]
         row["members"] = n
-        row["compile_s"] = child["seconds"]["compile"]
-        row["in_study_s"] = child["seconds"]["draw_x0"] + child["seconds"]["compile"] + child["seconds"]["run"]
+        row["compile_s"] = seconds["compile"]
+        row["in_study_s"] = seconds["draw_x0"] + seconds["compile"] + seconds["run"]
         row["outside_study_s"] = row["wall_s"] - row["in_study_s"]
         row["traj_per_s_whole"] = n / row["wall_s"]
     return row
@@ -124,10 +219,9 @@ def child_plain(n: int, seed: int = 0) -> dict:
     import _common
     import baselines  # sets one CPU device per core; the plain call runs on the first
     import jax.numpy as jnp
-    import numpy as np
 
     imported = time.perf_counter()
-    x0s = _common.draw_unicycle_x0s(n, seed)
+    x0s = _common.draw_x0s("unicycle", n, seed)
     drawn = time.perf_counter()
     jax_field, _ = baselines._unicycle_fields()
     plain = baselines._plain_diffrax(jax_field, 3)
@@ -137,7 +231,7 @@ def child_plain(n: int, seed: int = 0) -> dict:
     final, steps = np.asarray(final), np.asarray(steps)
     successful = np.all(np.isfinite(final), axis=1) & (steps < 20_000)
     return {
-        **_common.unicycle_statistics(final, successful, steps),
+        **_common.member_statistics("unicycle", final, successful, steps),
         "seconds": {
             "import": imported - start,
             "draw_x0": drawn - imported,
@@ -148,97 +242,59 @@ def child_plain(n: int, seed: int = 0) -> dict:
     }
 
 
-def _agreement(mine: dict, theirs: dict) -> dict:
-    """One child's statistics against fatjax's on the same members."""
-    rel, outside = 0.0, 0
-    for state, qs in theirs["final_abs_quantiles"].items():
-        for q, value in qs.items():
-            difference = abs(mine["final_abs_quantiles"][state][q] - value)
-            rel = max(rel, difference / max(abs(value), 1e-6))
-            # fatjax's default (lockstep) moves each member within the solver's tolerance,
-            # which the closed loop amplifies to about 1e-5 in the final state.
-            outside += difference > 1e-3 * abs(value) + 1e-4
-    n = theirs["n"]
-    converged_diff = abs(mine["n_converged"] - theirs["n_converged"])
-    return {
-        "converged_fraction": {"fatjax": theirs["converged_fraction"], "other": mine["converged_fraction"]},
-        "n_converged_diff": converged_diff,
-        "failed": {"fatjax": theirs["n_failed"], "other": mine["n_failed"]},
-        "final_abs_quantiles_max_rel_diff": rel,
-        # The same members: only the solvers' rounding separates them.
-        "agree": bool(converged_diff <= max(1, n // 1000) and not outside and mine["n_failed"] == theirs["n_failed"]),
-    }
-
-
-def run(quick: bool = False, smoke: bool = False) -> dict:
-    import _common
-
-    big, small = (64, 32) if smoke else (4000, 1000) if quick else (20_000, 4000)
-    rows, alternating = {}, None
+def _plant(system, n, rounds, scratch) -> dict:
+    """Every row of one plant, and its ratios."""
+    default = _defaults()
+    numba_methods = ("tsit5", "dopri8")
     with (
         tempfile.TemporaryDirectory(prefix="fatjax-cache-") as cache,
         tempfile.TemporaryDirectory(prefix="numba-cache-") as numba_cache,
     ):
-        rows["fatjax CLI, run 1"] = _fatjax_row("fatjax run 1", big, cache=cache)
-        rows["fatjax CLI, run 2 (warm caches)"] = _fatjax_row("fatjax run 2", big, cache=cache)
-        # The same compiled chunk program: what a user's second study of another size costs.
-        rows[f"fatjax CLI, n = {small}"] = _fatjax_row(f"fatjax n={small}", small, cache=cache)
-        rows["fatjax CLI --cpu-devices 1 --no-lockstep"] = _fatjax_row(
-            "fatjax old defaults", big, "--cpu-devices", "1", "--no-lockstep"
+        reference, reference_check = _reference(system, n, scratch, numba_cache)
+        fat = lambda label, solver: _fatjax_row(label, system, n, solver, reference, scratch, cache=cache)  # noqa: E731
+        peer = lambda label, solver: _numba_row(label, system, n, solver, reference, scratch, numba_cache)  # noqa: E731
+        name = "/".join(f"{v:g}" if isinstance(v, float) else v for v in default)
+        rows = {
+            f"fatjax defaults ({name}), run 1": fat("fatjax defaults, run 1", default),
+            f"fatjax defaults ({name}), run 2 (warm caches)": fat("fatjax defaults, run 2", default),
+        }
+        if default != TSIT5:
+            fat("fatjax tsit5, fills the cache", TSIT5)
+            rows["fatjax --solver tsit5 --rtol 1e-6 --atol 1e-8 (warm caches)"] = fat("fatjax tsit5", TSIT5)
+        rows["numba tsit5 1e-6/1e-8, empty cache (compiles)"] = peer("numba tsit5 cold", TSIT5)
+        rows["numba tsit5 1e-6/1e-8, cache filled"] = peer("numba tsit5 warm", TSIT5)
+        if default != TSIT5 and default[0] in numba_methods:
+            peer(f"numba {name}, fills the cache", default)
+            rows[f"numba {name}, cache filled"] = peer(f"numba {name}", default)
+        alternating = _alternate(
+            lambda: fat("alternating: fatjax", default), lambda: peer("alternating: numba", TSIT5), rounds
         )
-        if _common.have("numba"):
-            rows["numba script, empty cache (compiles)"] = _numba_row("numba cold", big, numba_cache)
-            rows["numba script, cache filled (cache=True)"] = _numba_row("numba warm", big, numba_cache)
-        else:
-            rows["numba script"] = _common.skipped("numba")
-        rows[f"fatjax CLI, n = {small}, no cache"] = _fatjax_row(f"fatjax n={small}, no cache", small)
-        rows[f"plain vmap(diffeqsolve) script, n = {small}"] = _plain_row(f"plain n={small}", small)
-        if _common.have("numba"):
-            alternating = _alternate(big, cache, numba_cache, rounds=1 if quick or smoke else 3)
-
-    out = {"members": big, "members_small": small, "machine": _common.machine(), "rows": rows}
-    fat1, fat2 = rows["fatjax CLI, run 1"], rows["fatjax CLI, run 2 (warm caches)"]
-    warm = rows.get("numba script, cache filled (cache=True)", {})
-    cold = rows.get("numba script, empty cache (compiles)", {})
+    warm = rows[f"fatjax defaults ({name}), run 2 (warm caches)"]
     ratios = {}
-    if "child" in fat2 and "child" in warm:
-        ratios["wall of fatjax run 2 / numba, cache filled"] = fat2["wall_s"] / warm["wall_s"]
-        ratios["wall of fatjax run 2 / numba, empty cache"] = fat2["wall_s"] / cold["wall_s"]
-        ratios["wall of fatjax run 1 / numba, empty cache"] = fat1["wall_s"] / cold["wall_s"]
-        old = rows["fatjax CLI --cpu-devices 1 --no-lockstep"]
-        if "child" in old:
-            ratios["wall of fatjax old defaults / numba, cache filled"] = old["wall_s"] / warm["wall_s"]
-        out["numba_vs_fatjax"] = _agreement(warm["child"], fat2["child"])
-    small_fat, plain = rows[f"fatjax CLI, n = {small}"], rows[f"plain vmap(diffeqsolve) script, n = {small}"]
-    if "child" in small_fat and "child" in plain:
-        ratios[f"wall of plain diffrax script / fatjax, n = {small}"] = plain["wall_s"] / small_fat["wall_s"]
-        cold_small = rows[f"fatjax CLI, n = {small}, no cache"]
-        if "child" in cold_small:
-            ratios[f"wall of plain diffrax script / fatjax without cache, n = {small}"] = (
-                plain["wall_s"] / cold_small["wall_s"]
-            )
-        out["plain_vs_fatjax"] = _agreement(plain["child"], small_fat["child"])
-    if "child" in fat1 and "child" in fat2:
-        out["fatjax_run_1_vs_2_same_statistics"] = (
-            fat1["child"]["final_abs_quantiles"] == fat2["child"]["final_abs_quantiles"]
-            and fat1["child"]["n_converged"] == fat2["child"]["n_converged"]
-        )
-    if alternating is not None:
-        out["alternating"] = alternating
-        ratios["median over alternating rounds of fatjax warm / numba cached"] = alternating["median_ratio"]
-    out["ratios"] = ratios
-    return out
+    pairs = {
+        "fatjax defaults, run 2 / numba tsit5 (the time to the answer)": (warm, "numba tsit5 1e-6/1e-8, cache filled"),
+        f"fatjax defaults, run 2 / numba {name} (the same method)": (warm, f"numba {name}, cache filled"),
+        "fatjax tsit5 / numba tsit5 (the same method)": (
+            rows.get("fatjax --solver tsit5 --rtol 1e-6 --atol 1e-8 (warm caches)", warm),
+            "numba tsit5 1e-6/1e-8, cache filled",
+        ),
+    }
+    for label, (mine, theirs) in pairs.items():
+        other = rows.get(theirs, {})
+        if "child" in mine and "child" in other:
+            ratios[label] = mine["wall_s"] / other["wall_s"]
+    ratios["median over alternating rounds of fatjax defaults / numba tsit5"] = alternating["median_ratio"]
+    return {"members": n, "reference": reference_check, "rows": rows, "alternating": alternating, "ratios": ratios}
 
 
-def _alternate(n: int, cache: str, numba_cache: str, rounds: int) -> dict:
-    """The headline pair again, `rounds` times in turn (fatjax with its warm cache, then
-    numba from its cache): one run of each moved by 1.3x to 2.3x between two whole runs
-    of this script on this shared machine, so the ratio is also given as the median of
-    rounds a few seconds apart."""
+def _alternate(fatjax_run, numba_run, rounds: int) -> dict:
+    """The headline pair again, `rounds` times in turn: one run of each moved by 1.3x to
+    2.3x between two whole runs of this script on this shared machine, so the ratio is
+    also given as the median of rounds a few seconds apart."""
     fatjax_s, numba_s = [], []
-    for r in range(rounds):
-        fatjax_s.append(_fatjax_row(f"alternating {r + 1}: fatjax", n, cache=cache)["wall_s"])
-        numba_s.append(_numba_row(f"alternating {r + 1}: numba", n, numba_cache)["wall_s"])
+    for _ in range(rounds):
+        fatjax_s.append(fatjax_run()["wall_s"])
+        numba_s.append(numba_run()["wall_s"])
     ratios = [f / m for f, m in zip(fatjax_s, numba_s)]
     return {
         "fatjax_wall_s": fatjax_s,
@@ -248,36 +304,84 @@ def _alternate(n: int, cache: str, numba_cache: str, rounds: int) -> dict:
     }
 
 
+def run(quick: bool = False, smoke: bool = False) -> dict:
+    import _common
+
+    sizes = {"unicycle": 64, "rolling-ball": 32} if smoke else {"unicycle": 4000, "rolling-ball": 1000}
+    if not (quick or smoke):
+        sizes = {"unicycle": 20_000, "rolling-ball": 4000}
+    if not _common.have("numba"):
+        return {"machine": _common.machine(), "skipped": _common.skipped("numba")["skipped"]}
+    rounds = 1 if quick or smoke else 3
+    out = {"machine": _common.machine(), "defaults": list(_defaults()), "tol": TOL, "plants": {}}
+    with tempfile.TemporaryDirectory(prefix="whole-process-") as scratch:
+        for system, n in sizes.items():
+            out["plants"][system] = _plant(system, n, rounds, scratch)
+        small = sizes["rolling-ball"]
+        with tempfile.TemporaryDirectory(prefix="fatjax-cache-") as cache:
+            # The plain script is compared by its statistics, not against a reference.
+            fat = _fatjax_row("fatjax, plain's members", "unicycle", small, _defaults(), None, scratch, cache=cache)
+        plain = _plain_row(f"plain n={small}", small)
+    if "child" in fat and "child" in plain:
+        out["plain_diffrax"] = {
+            "members": small,
+            "fatjax": fat,
+            "plain": plain,
+            "ratio": plain["wall_s"] / fat["wall_s"],
+            "agreement": _agreement(plain["child"], fat["child"]),
+        }
+    return out
+
+
+def _agreement(mine: dict, theirs: dict) -> dict:
+    """The plain script's statistics against fatjax's on the same members."""
+    rel = 0.0
+    for state, qs in theirs["final_abs_quantiles"].items():
+        for q, value in qs.items():
+            rel = max(rel, abs(mine["final_abs_quantiles"][state][q] - value) / max(abs(value), 1e-6))
+    return {
+        "converged_fraction": {"fatjax": theirs["converged_fraction"], "plain": mine["converged_fraction"]},
+        "n_converged_diff": abs(mine["n_converged"] - theirs["n_converged"]),
+        "final_abs_quantiles_max_rel_diff": rel,
+    }
+
+
 def print_table(results: dict) -> None:
     m = results["machine"]
+    if "skipped" in results:
+        print(results["skipped"])
+        return
     print(
         f"whole process, wall clock, fresh interpreters one after another ({m['cores']} cores, load average "
-        f"{m.get('load_average', float('nan')):.1f} at the start)"
+        f"{m.get('load_average', float('nan')):.1f} at the start); accuracy against numba's Dopri8 at rtol 1e-12"
     )
-    print(
-        f"  {'what':<46} {'members':>7} {'wall s':>7} {'in study s':>10} {'compile s':>9} {'traj/s whole':>12} "
-        f"{'load':>5}"
-    )
-    for label, row in results["rows"].items():
-        if "skipped" in row or "error" in row:
-            print(f"  {label:<46} {row.get('skipped') or row.get('error')}")
-            continue
+    for system, plant in results["plants"].items():
+        check = plant["reference"]["vs_diffrax_dopri8"]
         print(
-            f"  {label:<46} {row['members']:>7} {row['wall_s']:>7.1f} {row['in_study_s']:>10.1f} "
-            f"{row['compile_s']:>9.2f} {row['traj_per_s_whole']:>12.0f} {row['load_average_before'] or 0:>5.1f}"
+            f"{system}, {plant['members']} members (reference vs diffrax's Dopri8 on {check['members']}: "
+            f"{check['max_final_error_difference']:.1e})"
         )
-    for label, ratio in results["ratios"].items():
-        print(f"  {label}: {ratio:.2f} (above 1: the second is faster)")
-    for name in ("numba_vs_fatjax", "plain_vs_fatjax"):
-        if name in results:
-            check = results[name]
-            fractions = check["converged_fraction"]
+        print(
+            f"  {'what':<62} {'wall s':>7} {'in run s':>8} {'compile s':>9} {'max |de|':>9} {'miscl.':>6} {'failed':>6}"
+        )
+        for label, row in plant["rows"].items():
+            if "error" in row:
+                print(f"  {label:<62} {row['error']}")
+                continue
+            accuracy = row["accuracy"]
+            diff = accuracy["max_final_error_difference"]
             print(
-                f"  statistics, {name.replace('_', ' ')}: converged {fractions['other']:.4f} against "
-                f"{fractions['fatjax']:.4f} ({check['n_converged_diff']} members apart), final-error quantiles "
-                f"within {check['final_abs_quantiles_max_rel_diff']:.1e} relative: "
-                f"{'agree' if check['agree'] else 'DISAGREE'}"
+                f"  {label:<62} {row['wall_s']:>7.1f} {row['in_study_s']:>8.1f} {row['compile_s']:>9.2f} "
+                f"{'-' if diff is None else f'{diff:.1e}':>9} {accuracy['misclassified']:>6} {accuracy['failed']:>6}"
             )
+        for label, ratio in plant["ratios"].items():
+            print(f"  {label}: {ratio:.2f}")
+    if "plain_diffrax" in results:
+        plain = results["plain_diffrax"]
+        print(
+            f"plain vmap(diffeqsolve) script / fatjax, unicycle, {plain['members']} members: {plain['ratio']:.2f} "
+            f"(converged {plain['agreement']['n_converged_diff']} members apart)"
+        )
 
 
 def main():
