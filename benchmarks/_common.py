@@ -13,7 +13,6 @@ import subprocess
 import sys
 import time
 
-import jax
 import numpy as np
 
 
@@ -31,6 +30,8 @@ def use_cpu_cores(k: int | None = None) -> None:
 
 def timed(function):
     """`(value, seconds)` of one call, waiting for every array it returns."""
+    import jax
+
     start = time.perf_counter()
     value = jax.block_until_ready(function())
     return value, time.perf_counter() - start
@@ -71,6 +72,8 @@ def skipped(package: str) -> dict:
 def machine() -> dict:
     """The CPU model, core count, memory, the device that ran the benchmarks and library
     versions, for the README's table."""
+    import jax
+
     info = {
         "python": platform.python_version(),
         "jax": jax.__version__,
@@ -168,6 +171,8 @@ def draw_x0s(system: str, n: int, seed: int = 0) -> np.ndarray:
     """Members 0..n-1's initial states exactly as `fatjax montecarlo SYSTEM --seed S` draws
     them (`fatjax.initial_states` of the default box), in float64 (JAX's x64 must be on),
     so that baselines run the same members."""
+    import jax
+
     import fatjax
 
     box = fatjax.Box.default(_system(system))
@@ -181,14 +186,17 @@ def quantiles(values: np.ndarray, qs) -> dict[str, float]:
     return {f"p{100 * q:g}": float(np.quantile(values, q, method="inverted_cdf")) for q in qs}
 
 
-def member_statistics(system: str, final_state, successful, num_steps, tol: float = 1e-2, converged=None) -> dict:
+def member_statistics(
+    state_names, angles, final_state, successful, num_steps, tol: float = 1e-2, converged=None
+) -> dict:
     """What `fatjax.statistics.summary(result)` (`fatjax montecarlo SYSTEM --json`) says about
-    members solved elsewhere: counts, the converged fraction (`max_j |error_j(x(t1))| < tol`,
-    the angles wrapped into [-pi, pi) as `AbstractSystem.error` does; `converged` if the
-    solver computed it), quantiles of `|error_j(x(t1))|` and of the steps over successful members."""
-    plant = _system(system)
+    members solved elsewhere (states `state_names`, `angles` flagging the angles, as the
+    plant's units say): counts, the converged fraction (`max_j |error_j(x(t1))| < tol`, the
+    angles wrapped into [-pi, pi) as `AbstractSystem.error` does; `converged` if the solver
+    computed it), quantiles of `|error_j(x(t1))|` and of the steps over successful members.
+    Needs no JAX: the numba script computes it alone."""
     final_state, successful = np.asarray(final_state), np.asarray(successful, bool)
-    angles = np.array([unit == "rad" for unit in plant.state_units])
+    angles = np.asarray(angles, bool)
     inside = (final_state >= -np.pi) & (final_state < np.pi)
     wrapped = np.where(inside, final_state, np.mod(final_state + np.pi, 2 * np.pi) - np.pi)
     error = np.abs(np.where(angles, wrapped, final_state))
@@ -203,7 +211,7 @@ def member_statistics(system: str, final_state, successful, num_steps, tol: floa
         "converged_fraction": float(np.sum(converged) / ok) if ok else float("nan"),
         "tol": tol,
         "final_abs_quantiles": {
-            name: quantiles(error[successful, j], (0.5, 0.9, 0.99)) for j, name in enumerate(plant.state_names)
+            name: quantiles(error[successful, j], (0.5, 0.9, 0.99)) for j, name in enumerate(state_names)
         },
         "num_steps_quantiles": quantiles(np.asarray(num_steps)[successful].astype(float), (0.5, 0.99, 1.0)),
         "num_steps_total": int(np.sum(num_steps)),

@@ -40,10 +40,11 @@ batching overhead, scalar float64 code that LLVM compiles for this CPU. What it 
 Members run in a `numba.prange` loop (`parallel=True`): one member per thread at a time,
 all threads (numba's default: one per core). The initial states are the ones
 `fatjax.montecarlo`'s default sampler draws (uniform on the plant's default box, member
-`i` from `fold_in(key(seed), i)`), drawn with JAX by `fatjax.initial_states`, so the
-members are the same. Compiled functions are cached on disk (`cache=True`, in
-benchmarks/__pycache__ or `NUMBA_CACHE_DIR`): a second process loads them instead of
-compiling. IEEE arithmetic (no fastmath).
+`i` from `fold_in(key(seed), i)`), so that the members are the same: drawn here with JAX by
+`fatjax.initial_states`, or given as a file (`--x0s`, what benchmarks/whole_process.py
+does, so that the numba process imports no JAX, as a numba user's would not). Compiled
+functions are cached on disk (`cache=True`, in benchmarks/__pycache__ or
+`NUMBA_CACHE_DIR`): a second process loads them instead of compiling. IEEE arithmetic (no fastmath).
 
 Run alone it prints what `fatjax montecarlo SYSTEM --n N --json` prints about the
 statistics (converged fraction, final-error quantiles, steps) and a breakdown of the
@@ -59,110 +60,28 @@ import time
 _START = time.perf_counter()
 
 import argparse  # noqa: E402
-import ast  # noqa: E402
-import functools  # noqa: E402
 import importlib  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import os  # noqa: E402
 import sys  # noqa: E402
 
-import diffrax  # noqa: E402
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _tableaus  # noqa: E402
+from _tableaus import METHODS, SYSTEMS  # noqa: E402
 
 _NUMBA_IMPORTED = time.perf_counter()
 
 T1, RTOL, ATOL, TOL, MAX_STEPS = 10.0, 1e-6, 1e-8, 1e-2, 20_000
-SYSTEMS = ("unicycle", "rolling-ball")
 # (states, augmented dimension: the states and dhat, 3 basis functions x the states)
 SHAPES = {"unicycle": (3, 12), "rolling-ball": (5, 20)}
-# Which states are angles (wrapped into [-pi, pi) in the error), by plant.
+# The plants' states (as fatjax names them), and which are angles (wrapped into [-pi, pi)
+# in the error), by plant.
+NAMES = {"unicycle": ("x", "y", "theta"), "rolling-ball": ("u_b", "v_b", "u_o", "v_o", "psi")}
 ANGLES = {"unicycle": (False, False, True), "rolling-ball": (False, False, True, True, True)}
-
-
-def _tableau(method):
-    """`(a, c, b_error, 1 / error order)` of a diffrax method, `a` square with a zero first
-    row, `c` with the first stage's 0: what the generated steps are written from."""
-    tableau = method.tableau
-    stages = len(tableau.c) + 1
-    a = np.zeros((stages, stages))
-    for i, row in enumerate(tableau.a_lower):
-        a[i + 1, : len(row)] = row
-    # The last row of a is the solution's weights (first same as last): the last stage is
-    # the field at the solution, which the next step reuses.
-    assert tableau.fsal and np.array_equal(a[-1, :-1], np.asarray(tableau.b_sol)[:-1]), method
-    c = np.concatenate([[0.0], np.asarray(tableau.c, dtype=float)])
-    return a, c, np.asarray(tableau.b_error, dtype=float), 1.0 / float(method.error_order(None))
-
-
-def _step_source(method_name: str, system: str) -> str:
-    """numba source of one step of a method on a closed loop, its stages written out with
-    the tableau's coefficients as literals, as one would write them by hand: the stages
-    (each `f dt`) into `k`, the candidate `y1` into `stage`, its field into `f_new`."""
-    a, c, _, _ = _tableau(METHODS[method_name])
-    field, stages = FIELDS[system], a.shape[0]
-    lines = [
-        '@numba.njit(inline="always", **_JIT)',
-        f"def _{method_name}_{field[1:-6]}_step(t, dt, y, f, k, stage, f_new):",
-        "    for i in range(y.shape[0]):",
-        "        k[0, i] = f[i] * dt",
-    ]
-    for s in range(1, stages):
-        terms = " + ".join(f"{float(a[s, j])!r} * k[{j}, i]" for j in range(s) if a[s, j] != 0.0)
-        if s > 1:
-            lines += ["    for i in range(y.shape[0]):", f"        k[{s - 1}, i] *= dt"]
-        lines.append(f"        stage[i] = y[i] + ({terms})")
-        target = "f_new" if s == stages - 1 else f"k[{s}]"
-        lines.append(f"    {field}(t + {float(c[s])!r} * dt, stage, {target})")
-    lines += ["    for i in range(y.shape[0]):", f"        k[{stages - 1}, i] = f_new[i] * dt"]
-    return "\n".join(lines)
-
-
-def _error_source(method_name: str) -> str:
-    """numba source of a method's error estimate of component `i`, `sum_j b_error_j k_ji`."""
-    _, _, b_error, _ = _tableau(METHODS[method_name])
-    terms = " + ".join(f"{float(b)!r} * k[{j}, i]" for j, b in enumerate(b_error) if b != 0.0)
-    return f'@numba.njit(inline="always", **_JIT)\ndef _{method_name}_error(k, i):\n    return {terms}'
-
-
-def _entry_source(method_name: str, system: str) -> str:
-    """numba source of the parallel loop over members of one method on one closed loop:
-    its step and error estimate named as globals, so that numba compiles the pair as one
-    program of its own (as if written alone) and caches it on disk."""
-    name = f"{method_name}_{FIELDS[system][1:-6]}"
-    return "\n".join(
-        [
-            "@numba.njit(parallel=True, **_JIT)",
-            f"def _solve_{name}(",
-            "    ball, stages, exponent, angles, x0s, t1, t1_floor, rtol, atol, max_steps,",
-            "    finals, errors, steps, accepted, success,",
-            "):",
-            "    for member in numba.prange(x0s.shape[0]):",
-            "        y = np.empty(x0s.shape[1] * 4)",
-            "        n, taken, reached = _solve_member(",
-            f"            _{name}_step, _{method_name}_error, ball, stages, exponent, x0s[member], t1, t1_floor, rtol,",
-            "            atol, max_steps, y",
-            "        )",
-            "        _record(member, y, n, taken, reached, angles, finals, errors, steps, accepted, success)",
-        ]
-    )
-
-
-def generated_steps() -> str:
-    """The block between the markers below, as the tableaus give it: every method's error
-    estimate, its step on every closed loop, and the loop over members of each pair."""
-    parts = [_error_source(name) for name in METHODS]
-    parts += [_step_source(name, system) for name, system in KINDS]
-    parts += [_entry_source(name, system) for name, system in KINDS]
-    return "\n\n\n".join(parts) + "\n"
-
-
-METHODS = {"tsit5": diffrax.Tsit5(), "dopri8": diffrax.Dopri8()}
-EXPONENTS = {name: _tableau(method)[3] for name, method in METHODS.items()}
-FIELDS = {"unicycle": "_unicycle_field", "rolling-ball": "_ball_field"}
-BEGIN, END = "# BEGIN " + "GENERATED STEPS\n", "# END " + "GENERATED STEPS"  # the block's markers
-KINDS = tuple((name, system) for name in METHODS for system in SYSTEMS)  # the generated steps
 
 
 # diffrax's PIDController defaults.
@@ -225,17 +144,9 @@ def _ball_field(t, y, out):
 
 
 @numba.njit(inline="always", **_JIT)
-def _field(ball, t, y, out):
-    if ball:
-        _ball_field(t, y, out)
-    else:
-        _unicycle_field(t, y, out)
-
-
-@numba.njit(inline="always", **_JIT)
-def _solve_member(step, step_error, ball, stages, exponent, x0, t1, t1_floor, rtol, atol, max_steps, y):
+def _solve_member(field, step, step_error, stages, exponent, x0, t1, t1_floor, rtol, atol, max_steps, y):
     """One member from `(x0, dhat = 0)` at t = 0 to `t1` by a method's generated `step` and
-    `step_error` on one closed loop, the method of `stages` stages: the final augmented state into `y`;
+    `step_error` on the closed loop `field`, the method of `stages` stages: the final augmented state into `y`;
     returns `(num_steps, num_accepted, reached_t1)`."""
     dim = y.shape[0]
     k = np.empty((stages, dim))
@@ -245,7 +156,7 @@ def _solve_member(step, step_error, ball, stages, exponent, x0, t1, t1_floor, rt
     y[:] = 0.0
     y[: x0.shape[0]] = x0
     tprev = 0.0
-    _field(ball, tprev, y, f)
+    field(tprev, y, f)
     tnext = min(tprev + DT0, t1)
     steps, accepted = 0, 0
     while tprev < t1 and steps < max_steps:
@@ -307,9 +218,13 @@ def _record(member, y, n, taken, reached, angles, finals, errors, steps, accepte
     errors[member] = error if reached and finite else math.nan
 
 
-# Generated by `python benchmarks/numba_baseline.py --write-steps` from diffrax's tableaus;
-# `solve` checks it against them before its first solve.
+# Generated from diffrax's tableaus by benchmarks/_tableaus.py (`python
+# benchmarks/numba_baseline.py --write-steps`); tests/test_benchmarks.py checks it is current.
 # BEGIN GENERATED STEPS
+STAGES = {"tsit5": 7, "dopri8": 14}
+EXPONENTS = {"tsit5": 0.2, "dopri8": 0.125}
+
+
 @numba.njit(inline="always", **_JIT)
 def _tsit5_error(k, i):
     return (
@@ -682,7 +597,6 @@ def _dopri8_ball_step(t, dt, y, f, k, stage, f_new):
 
 @numba.njit(parallel=True, **_JIT)
 def _solve_tsit5_unicycle(
-    ball,
     stages,
     exponent,
     angles,
@@ -701,9 +615,9 @@ def _solve_tsit5_unicycle(
     for member in numba.prange(x0s.shape[0]):
         y = np.empty(x0s.shape[1] * 4)
         n, taken, reached = _solve_member(
+            _unicycle_field,
             _tsit5_unicycle_step,
             _tsit5_error,
-            ball,
             stages,
             exponent,
             x0s[member],
@@ -719,7 +633,6 @@ def _solve_tsit5_unicycle(
 
 @numba.njit(parallel=True, **_JIT)
 def _solve_tsit5_ball(
-    ball,
     stages,
     exponent,
     angles,
@@ -738,14 +651,24 @@ def _solve_tsit5_ball(
     for member in numba.prange(x0s.shape[0]):
         y = np.empty(x0s.shape[1] * 4)
         n, taken, reached = _solve_member(
-            _tsit5_ball_step, _tsit5_error, ball, stages, exponent, x0s[member], t1, t1_floor, rtol, atol, max_steps, y
+            _ball_field,
+            _tsit5_ball_step,
+            _tsit5_error,
+            stages,
+            exponent,
+            x0s[member],
+            t1,
+            t1_floor,
+            rtol,
+            atol,
+            max_steps,
+            y,
         )
         _record(member, y, n, taken, reached, angles, finals, errors, steps, accepted, success)
 
 
 @numba.njit(parallel=True, **_JIT)
 def _solve_dopri8_unicycle(
-    ball,
     stages,
     exponent,
     angles,
@@ -764,9 +687,9 @@ def _solve_dopri8_unicycle(
     for member in numba.prange(x0s.shape[0]):
         y = np.empty(x0s.shape[1] * 4)
         n, taken, reached = _solve_member(
+            _unicycle_field,
             _dopri8_unicycle_step,
             _dopri8_error,
-            ball,
             stages,
             exponent,
             x0s[member],
@@ -782,7 +705,6 @@ def _solve_dopri8_unicycle(
 
 @numba.njit(parallel=True, **_JIT)
 def _solve_dopri8_ball(
-    ball,
     stages,
     exponent,
     angles,
@@ -801,9 +723,9 @@ def _solve_dopri8_ball(
     for member in numba.prange(x0s.shape[0]):
         y = np.empty(x0s.shape[1] * 4)
         n, taken, reached = _solve_member(
+            _ball_field,
             _dopri8_ball_step,
             _dopri8_error,
-            ball,
             stages,
             exponent,
             x0s[member],
@@ -820,26 +742,6 @@ def _solve_dopri8_ball(
 # END GENERATED STEPS
 
 
-@functools.cache
-def _check_generated() -> None:
-    with open(os.path.abspath(__file__)) as file:
-        text = file.read()
-    block = text.split(BEGIN, 1)[1].split(END, 1)[0]
-    # Compared as syntax trees: the formatter rewraps the generated lines.
-    if ast.dump(ast.parse(block)) != ast.dump(ast.parse(generated_steps())):
-        raise RuntimeError("benchmarks/numba_baseline.py's generated steps are stale: run it with --write-steps")
-
-
-def write_steps() -> None:
-    """Rewrite the generated block of this file from diffrax's tableaus."""
-    path = os.path.abspath(__file__)
-    with open(path) as file:
-        head, rest = file.read().split(BEGIN, 1)
-    tail = rest.split(END, 1)[1]
-    with open(path, "w") as file:
-        file.write(f"{head}{BEGIN}{generated_steps()}{END}{tail}")
-
-
 def _floor(t1: float, ulps: int = 100) -> float:
     """`t1` less 100 ULPs: where diffrax rounds the next step's end to `t1`."""
     for _ in range(ulps):
@@ -849,7 +751,6 @@ def _floor(t1: float, ulps: int = 100) -> float:
 
 def solve(x0s, *, system="unicycle", method="tsit5", t1=T1, rtol=RTOL, atol=ATOL, tol=TOL, max_steps=MAX_STEPS) -> dict:
     """Every member of `x0s` (shape `(n, m)`): final states and errors, steps, success, converged."""
-    _check_generated()
     x0s = np.ascontiguousarray(x0s, dtype=np.float64)
     n, states = x0s.shape
     if (states, states * 4) != SHAPES[system]:
@@ -864,8 +765,7 @@ def solve(x0s, *, system="unicycle", method="tsit5", t1=T1, rtol=RTOL, atol=ATOL
     arrays = (out["final_state"], out["final_error"], out["num_steps"], out["num_accepted_steps"], out["successful"])
     angles = np.array(ANGLES[system])
     _entry(method, system)(
-        system == "rolling-ball",
-        len(METHODS[method].tableau.c) + 1,
+        STAGES[method],
         EXPONENTS[method],
         angles,
         x0s,
@@ -882,7 +782,7 @@ def solve(x0s, *, system="unicycle", method="tsit5", t1=T1, rtol=RTOL, atol=ATOL
 
 
 def _entry(method: str, system: str):
-    return globals()[f"_solve_{method}_{FIELDS[system][1:-6]}"]
+    return globals()[f"_solve_{method}_{_tableaus.FIELDS[system][1:-6]}"]
 
 
 def cache_state(method: str, system: str) -> dict:
@@ -894,7 +794,7 @@ def cache_state(method: str, system: str) -> dict:
 def statistics(out: dict, system: str = "unicycle", tol: float = TOL) -> dict:
     """What `fatjax.statistics.summary(result)` says about these members (see `_common.member_statistics`)."""
     return _shared().member_statistics(
-        system, out["final_state"], out["successful"], out["num_steps"], tol, out["converged"]
+        NAMES[system], ANGLES[system], out["final_state"], out["successful"], out["num_steps"], tol, out["converged"]
     )
 
 
@@ -911,23 +811,33 @@ def main(argv=None) -> int:
     parser.add_argument("--atol", type=float, default=ATOL)
     parser.add_argument("--n", type=int, default=20_000, help="members (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="root random seed, as fatjax's --seed")
+    parser.add_argument(
+        "--x0s",
+        metavar="FILE",
+        help="the members' initial states (.npy, n x m; --n and --seed then unused): no JAX in this process",
+    )
     parser.add_argument("--threads", type=int, help="numba threads (default: numba's, one per core)")
     parser.add_argument("--errors", metavar="FILE", help="write every member's final error (.npy)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--write-steps", action="store_true", help="regenerate the stages from diffrax's tableaus")
     args = parser.parse_args(argv)
     if args.write_steps:
-        write_steps()
+        _tableaus.write(os.path.abspath(__file__))
         return 0
     if args.threads:
         numba.set_num_threads(args.threads)
-    import jax
+    if args.x0s:
+        # The members as a file: what a numba user's process does, no JAX in it.
+        imported = time.perf_counter()
+        x0s = np.load(args.x0s)
+    else:
+        import jax
 
-    jax.config.update("jax_enable_x64", True)
-    import fatjax  # noqa: F401  (for the draw; timed as an import)
+        jax.config.update("jax_enable_x64", True)
+        import fatjax  # noqa: F401  (for the draw; timed as an import)
 
-    imported = time.perf_counter()
-    x0s = _shared().draw_x0s(args.system, args.n, args.seed)
+        imported = time.perf_counter()
+        x0s = _shared().draw_x0s(args.system, args.n, args.seed)
     drawn = time.perf_counter()
     options = dict(system=args.system, method=args.method, rtol=args.rtol, atol=args.atol)
     solve(x0s[:1], **options)  # compile (or load from the cache) on one member
@@ -950,12 +860,12 @@ def main(argv=None) -> int:
         "seconds": {
             "import_numba": _NUMBA_IMPORTED - _START,
             "import_jax_fatjax": imported - _NUMBA_IMPORTED,
-            "draw_x0": drawn - imported,
+            "draw_x0": drawn - imported,  # or loading them (--x0s)
             "compile_or_cache_load": compiled - drawn,
             "run": done - compiled,
             "in_process_total": done - _START,
         },
-        "throughput_traj_per_s": args.n / (done - compiled),
+        "throughput_traj_per_s": len(x0s) / (done - compiled),
         "us_per_member_step": (done - compiled) * threads / max(int(np.sum(out["num_steps"])), 1) * 1e6,
         "numba": numba.__version__,
         "cache_dir": os.environ.get("NUMBA_CACHE_DIR", "benchmarks/__pycache__"),

@@ -11,13 +11,16 @@ of the paper's plants (unicycle: 20,000 members; rolling ball: 4,000; `--quick` 
 - `fatjax montecarlo SYSTEM --n N --json --table F` with its defaults (one CPU device per
   core, lockstep, JAX's persistent compilation cache), twice on a fresh cache folder
   (`FATJAX_CACHE_DIR`): the first run compiles and fills it, the second loads from it;
-  then the same with `--solver tsit5 --rtol 1e-6 --atol 1e-8` (the method numba's script
-  hand-writes), twice;
-- benchmarks/numba_baseline.py (all cores, imports and the JAX draw of the members
-  included) with Tsit5 at rtol 1e-6, atol 1e-8, and with fatjax's default method and
-  tolerances, each twice: with an empty numba cache (it compiles) and with it filled;
-- the headline pairs again, in turn, three times (`--quick`, `--smoke`: once), and the
-  median of their ratios: one row of each is a single sample of a noisy machine.
+  then the same with `--solver NAME --rtol R --atol A` for Tsit5 at 1e-6 (the method
+  numba's script was first written for) and the plant's candidate from the work-precision
+  diagram (`CANDIDATES`), where they differ from the defaults;
+- benchmarks/numba_baseline.py (all cores; the members drawn here and handed over as a
+  file, so that its process imports numba and numpy, not JAX, as a numba user's would)
+  with each of those methods and tolerances that it has (Tsit5, Dopri8), each twice: with
+  an empty numba cache (it compiles) and with it filled;
+- the best fatjax configuration and numba's Tsit5 again, in turn, three times (`--quick`,
+  `--smoke`: once), and the median of their ratios: one row of each is a single sample of
+  a noisy machine.
 
 Accuracy, as a study reports it: every member's final error `max_j |error_j(x(t1))|`
 (the study's own `--table`, numba's `--errors`) against a tight reference of the same
@@ -25,10 +28,10 @@ members (numba's Dopri8 at rtol 1e-12, atol 1e-14, itself checked against diffra
 Dopri8 at the same tolerances on the first 64 members): the largest difference, and how
 many members a `tol = 1e-2` decision puts on the other side.
 
-The ratios the performance issue asks for (above 1: numba is faster):
-- fatjax's defaults against numba's Tsit5: the time to the same answer;
-- fatjax's defaults against numba running the same method and tolerances, and fatjax's
-  Tsit5 against numba's Tsit5: what the implementation costs.
+The ratios (above 1: numba is faster), for each fatjax configuration:
+- against numba's Tsit5 at 1e-6: the time to an answer at least as accurate (compare the
+  rows' accuracy);
+- against numba running the same method and tolerances: what the implementation costs.
 
 Also timed: a plain `jax.vmap(diffrax.diffeqsolve)` script of the unicycle loop (diffrax's
 Tsit5, PID, the 101-point save grid, one call over all members on one device,
@@ -54,7 +57,13 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 TOL = 1e-2
-TSIT5 = ("tsit5", 1e-6, 1e-8)  # what numba's script was first written for, and fatjax's old default
+TSIT5 = ("tsit5", 1e-6, 1e-8)  # what numba's script was first written for, and fatjax's default
+NUMBA_METHODS = ("tsit5", "dopri8")
+# Per plant, the cheapest configuration the CLI can name (--solver/--rtol/--atol) that the
+# work-precision diagram (benchmarks/work_precision.py) found at least as accurate as Tsit5
+# at 1e-6: Dopri8 at 1e-5 on the unicycle; on the rolling ball, only a PI step controller
+# beat the defaults, which no flag selects.
+CANDIDATES = {"unicycle": [("dopri8", 1e-5, 1e-7)]}
 
 
 def _defaults() -> tuple[str, float, float]:
@@ -136,18 +145,21 @@ def _fatjax_row(label, system, n, solver, reference, scratch, *, cache: str = "o
     return row
 
 
-def _numba_command(system, n, solver, errors) -> list[str]:
+def _numba_command(system, x0s, solver, errors) -> list[str]:
+    """The numba script on the members in the file `x0s` (drawn here, so that its process
+    imports no JAX)."""
     name, rtol, atol = solver
     script = os.path.join(HERE, "numba_baseline.py")
     return [
-        *(sys.executable, script, "--system", system, "--n", str(n), "--method", name),
+        *(sys.executable, script, "--system", system, "--x0s", x0s, "--method", name),
         *("--rtol", repr(rtol), "--atol", repr(atol), "--errors", errors, "--json"),
     ]
 
 
 def _numba_row(label, system, n, solver, reference, scratch, cache_dir) -> dict:
     errors = os.path.join(scratch, "errors.npy")
-    row = _timed_process(label, _numba_command(system, n, solver, errors), env={"NUMBA_CACHE_DIR": cache_dir})
+    x0s = os.path.join(scratch, "x0s.npy")
+    row = _timed_process(label, _numba_command(system, x0s, solver, errors), env={"NUMBA_CACHE_DIR": cache_dir})
     child = row.get("child")
     if child:
         seconds = child["seconds"]
@@ -163,23 +175,23 @@ def _numba_row(label, system, n, solver, reference, scratch, cache_dir) -> dict:
     return row
 
 
-def _reference(system, n, scratch, cache_dir) -> tuple[np.ndarray, dict]:
-    """numba's Dopri8 at rtol 1e-12 on every member, and its check against diffrax's."""
+def _reference(system, n, scratch) -> tuple[np.ndarray, dict]:
+    """numba's Dopri8 at rtol 1e-12 on every member, and its check against diffrax's (its
+    numba cache apart, so that the timed rows' first runs compile)."""
     path = os.path.join(scratch, "reference.npy")
-    row = _timed_process(
-        "reference", _numba_command(system, n, ("dopri8", 1e-12, 1e-14), path), env={"NUMBA_CACHE_DIR": cache_dir}
-    )
+    with tempfile.TemporaryDirectory(prefix="numba-cache-") as cache:
+        command = _numba_command(system, os.path.join(scratch, "x0s.npy"), ("dopri8", 1e-12, 1e-14), path)
+        row = _timed_process("reference", command, env={"NUMBA_CACHE_DIR": cache})
     if "error" in row:
         raise RuntimeError(f"the reference failed: {row['error']}")
     reference = np.load(path)
-    check = _diffrax_check(system, reference[:64])
+    check = _diffrax_check(system, reference[:64], scratch)
     return reference, {"failed": int(np.sum(~np.isfinite(reference))), "vs_diffrax_dopri8": check}
 
 
-def _diffrax_check(system, reference) -> dict:
+def _diffrax_check(system, reference, scratch) -> dict:
     """The reference's first members against diffrax's Dopri8 (not unrolled) at the same
     tolerances, solved by `fatjax.simulate` one by one: an independent solver of the same loop."""
-    import _common
     import diffrax
     import jax
     import jax.numpy as jnp
@@ -187,7 +199,7 @@ def _diffrax_check(system, reference) -> dict:
     import fatjax
 
     setup = fatjax.zoo.SETUPS[system]()
-    x0s = jnp.asarray(_common.draw_x0s(system, len(reference)))
+    x0s = jnp.asarray(np.load(os.path.join(scratch, "x0s.npy"))[: len(reference)])
     options = fatjax.SolveOptions(diffrax.Dopri8(), rtol=1e-12, atol=1e-14, max_steps=2_000_000)
     final = jax.jit(
         jax.vmap(lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, n_points=2, options=options))
@@ -231,7 +243,7 @@ def child_plain(n: int, seed: int = 0) -> dict:
     final, steps = np.asarray(final), np.asarray(steps)
     successful = np.all(np.isfinite(final), axis=1) & (steps < 20_000)
     return {
-        **_common.member_statistics("unicycle", final, successful, steps),
+        **_common.member_statistics(("x", "y", "theta"), (False, False, True), final, successful, steps),
         "seconds": {
             "import": imported - start,
             "draw_x0": drawn - imported,
@@ -242,49 +254,57 @@ def child_plain(n: int, seed: int = 0) -> dict:
     }
 
 
+def _name(solver) -> str:
+    return "/".join(f"{v:g}" if isinstance(v, float) else v for v in solver)
+
+
 def _plant(system, n, rounds, scratch) -> dict:
-    """Every row of one plant, and its ratios."""
+    """Every row of one plant, and its ratios: for each configuration (the defaults,
+    Tsit5 at 1e-6, the plant's candidate from the work-precision diagram), fatjax against
+    numba's Tsit5 and against numba running the same method and tolerances."""
+    import _common
+
     default = _defaults()
-    numba_methods = ("tsit5", "dopri8")
+    solvers = list(dict.fromkeys([default, TSIT5, *CANDIDATES.get(system, ())]))
     with (
         tempfile.TemporaryDirectory(prefix="fatjax-cache-") as cache,
         tempfile.TemporaryDirectory(prefix="numba-cache-") as numba_cache,
     ):
-        reference, reference_check = _reference(system, n, scratch, numba_cache)
+        np.save(os.path.join(scratch, "x0s.npy"), _common.draw_x0s(system, n))  # fatjax's members 0..n-1
+        reference, reference_check = _reference(system, n, scratch)
         fat = lambda label, solver: _fatjax_row(label, system, n, solver, reference, scratch, cache=cache)  # noqa: E731
         peer = lambda label, solver: _numba_row(label, system, n, solver, reference, scratch, numba_cache)  # noqa: E731
-        name = "/".join(f"{v:g}" if isinstance(v, float) else v for v in default)
-        rows = {
-            f"fatjax defaults ({name}), run 1": fat("fatjax defaults, run 1", default),
-            f"fatjax defaults ({name}), run 2 (warm caches)": fat("fatjax defaults, run 2", default),
-        }
-        if default != TSIT5:
-            fat("fatjax tsit5, fills the cache", TSIT5)
-            rows["fatjax --solver tsit5 --rtol 1e-6 --atol 1e-8 (warm caches)"] = fat("fatjax tsit5", TSIT5)
-        rows["numba tsit5 1e-6/1e-8, empty cache (compiles)"] = peer("numba tsit5 cold", TSIT5)
-        rows["numba tsit5 1e-6/1e-8, cache filled"] = peer("numba tsit5 warm", TSIT5)
-        if default != TSIT5 and default[0] in numba_methods:
-            peer(f"numba {name}, fills the cache", default)
-            rows[f"numba {name}, cache filled"] = peer(f"numba {name}", default)
+        rows, mine, theirs = {}, {}, {}
+        for solver in solvers:
+            label = f"fatjax {_name(solver)}{' (the defaults)' if solver == default else ''}"
+            rows[f"{label}, run 1 (compiles, fills the cache)"] = fat(f"{label}, run 1", solver)
+            mine[solver] = rows[f"{label}, run 2 (warm caches)"] = fat(f"{label}, run 2", solver)
+        for solver in solvers:
+            if solver[0] in NUMBA_METHODS:
+                label = f"numba {_name(solver)}"
+                rows[f"{label}, empty cache (compiles)"] = peer(f"{label}, cold", solver)
+                theirs[solver] = rows[f"{label}, cache filled"] = peer(f"{label}, warm", solver)
+        best = solvers[-1]  # the candidate if there is one, else Tsit5 or the defaults
         alternating = _alternate(
-            lambda: fat("alternating: fatjax", default), lambda: peer("alternating: numba", TSIT5), rounds
+            lambda: fat(f"alternating: fatjax {_name(best)}", best), lambda: peer("alternating: numba", TSIT5), rounds
         )
-    warm = rows[f"fatjax defaults ({name}), run 2 (warm caches)"]
     ratios = {}
-    pairs = {
-        "fatjax defaults, run 2 / numba tsit5 (the time to the answer)": (warm, "numba tsit5 1e-6/1e-8, cache filled"),
-        f"fatjax defaults, run 2 / numba {name} (the same method)": (warm, f"numba {name}, cache filled"),
-        "fatjax tsit5 / numba tsit5 (the same method)": (
-            rows.get("fatjax --solver tsit5 --rtol 1e-6 --atol 1e-8 (warm caches)", warm),
-            "numba tsit5 1e-6/1e-8, cache filled",
-        ),
+    for solver, row in mine.items():
+        pairs = {"numba tsit5/1e-06/1e-08 (the time to the answer)": theirs.get(TSIT5)}
+        if solver != TSIT5:
+            pairs[f"numba {_name(solver)} (the same method)"] = theirs.get(solver)
+        for label, other in pairs.items():
+            if other is not None and "child" in row and "child" in other:
+                ratios[f"fatjax {_name(solver)}, run 2 / {label}"] = row["wall_s"] / other["wall_s"]
+    ratios[f"median over alternating rounds of fatjax {_name(best)} / numba tsit5"] = alternating["median_ratio"]
+    return {
+        "members": n,
+        "solvers": [list(solver) for solver in solvers],
+        "reference": reference_check,
+        "rows": rows,
+        "alternating": alternating,
+        "ratios": ratios,
     }
-    for label, (mine, theirs) in pairs.items():
-        other = rows.get(theirs, {})
-        if "child" in mine and "child" in other:
-            ratios[label] = mine["wall_s"] / other["wall_s"]
-    ratios["median over alternating rounds of fatjax defaults / numba tsit5"] = alternating["median_ratio"]
-    return {"members": n, "reference": reference_check, "rows": rows, "alternating": alternating, "ratios": ratios}
 
 
 def _alternate(fatjax_run, numba_run, rounds: int) -> dict:
@@ -306,6 +326,9 @@ def _alternate(fatjax_run, numba_run, rounds: int) -> dict:
 
 def run(quick: bool = False, smoke: bool = False) -> dict:
     import _common
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # the members are drawn here, in float64
 
     sizes = {"unicycle": 64, "rolling-ball": 32} if smoke else {"unicycle": 4000, "rolling-ball": 1000}
     if not (quick or smoke):
@@ -320,15 +343,22 @@ def run(quick: bool = False, smoke: bool = False) -> dict:
         small = sizes["rolling-ball"]
         with tempfile.TemporaryDirectory(prefix="fatjax-cache-") as cache:
             # The plain script is compared by its statistics, not against a reference.
-            fat = _fatjax_row("fatjax, plain's members", "unicycle", small, _defaults(), None, scratch, cache=cache)
+            cold = _fatjax_row(
+                "fatjax, plain's members, no cache", "unicycle", small, _defaults(), None, scratch, cache=cache
+            )
+            warm = _fatjax_row(
+                "fatjax, plain's members, warm cache", "unicycle", small, _defaults(), None, scratch, cache=cache
+            )
         plain = _plain_row(f"plain n={small}", small)
-    if "child" in fat and "child" in plain:
+    if "child" in warm and "child" in plain:
         out["plain_diffrax"] = {
             "members": small,
-            "fatjax": fat,
+            "fatjax_no_cache": cold,
+            "fatjax": warm,
             "plain": plain,
-            "ratio": plain["wall_s"] / fat["wall_s"],
-            "agreement": _agreement(plain["child"], fat["child"]),
+            "ratio": plain["wall_s"] / warm["wall_s"],
+            "ratio_no_cache": plain["wall_s"] / cold["wall_s"],
+            "agreement": _agreement(plain["child"], warm["child"]),
         }
     return out
 
@@ -380,7 +410,10 @@ def print_table(results: dict) -> None:
         plain = results["plain_diffrax"]
         print(
             f"plain vmap(diffeqsolve) script / fatjax, unicycle, {plain['members']} members: {plain['ratio']:.2f} "
-            f"(converged {plain['agreement']['n_converged_diff']} members apart)"
+            f"with fatjax's cache warm, {plain['ratio_no_cache']:.2f} without "
+            f"(plain {plain['plain']['wall_s']:.1f} s, fatjax {plain['fatjax']['wall_s']:.1f} s and "
+            f"{plain['fatjax_no_cache']['wall_s']:.1f} s; "
+            f"converged {plain['agreement']['n_converged_diff']} members apart)"
         )
 
 

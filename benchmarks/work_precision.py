@@ -3,6 +3,9 @@ at the least cost.
 
     python benchmarks/work_precision.py [--quick] [--smoke] [--out DIR]
 
+Rows are written to `DIR/work_precision.json` as they are measured; a run started again
+measures only the configurations missing there.
+
 For each plant of the paper (t1 = 10), `n` members from the default box (the same for every
 configuration: `fatjax.initial_states`, key 0) are solved by `fatjax.montecarlo` (lockstep,
 as a study runs) with each explicit method unrolled (`fatjax.Unrolled`: Tsit5, Dopri5,
@@ -13,12 +16,17 @@ of every member alone (Dopri8 at rtol 1e-12): the largest difference of the memb
 final errors `max_j |e_j(t1)|`, and how many members a `tol = 1e-2` decision puts on the
 other side. Work is the study's time per member, compile apart (the median of repeats).
 
+Then the cheapest configurations as accurate as the default on each plant are timed again
+against it in paired rounds (`--rounds`, 5): the median ratio is what the choice rests on.
+
 Writes `work_precision.json` and `work_precision.png` (time per member against the
-largest final-error difference, a line per method and step control, one panel a plant).
+largest final-error difference, a line per method and step control, one panel a plant; the
+default starred, left of its dotted line the configurations at least as accurate).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import statistics
 import sys
@@ -56,26 +64,22 @@ def _reference(setup, x0s) -> np.ndarray:
     return _final_errors(setup.system, final.final_state)
 
 
-def _configuration(setup, n, method, control, rtol, reference, repeats) -> dict:
+def _study(setup, n, method, control, rtol):
+    """The study of one configuration, as a function of nothing (each call solves it again)."""
     options = fatjax.SolveOptions(
         fatjax.Unrolled(METHODS[method]()),
         diffrax.PIDController(rtol=rtol, atol=rtol / 100, **CONTROLS[control]),
         max_steps=200_000,
     )
     execution = fatjax.Execution(progress=False)
+    key = jax.random.key(0)
+    return lambda: fatjax.montecarlo(
+        setup.system, setup.controller, None, n, key=key, t1=setup.t1, options=options, execution=execution
+    )
 
-    def study():
-        return fatjax.montecarlo(
-            setup.system,
-            setup.controller,
-            None,
-            n,
-            key=jax.random.key(0),
-            t1=setup.t1,
-            options=options,
-            execution=execution,
-        )
 
+def _configuration(setup, n, method, control, rtol, reference, repeats) -> dict:
+    study = _study(setup, n, method, control, rtol)
     first = study()  # compiles
     times = [study() for _ in range(repeats)]
     seconds = statistics.median(r.seconds - r.compile_seconds for r in times)
@@ -97,24 +101,94 @@ def _configuration(setup, n, method, control, rtol, reference, repeats) -> dict:
     }
 
 
-def run(quick: bool = False, smoke: bool = False) -> dict:
+def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dict:
+    """Every configuration on both plants. With `out`, the rows are written as they are
+    measured and a run started again with the same size measures only those missing."""
     n = 16 if smoke else 128 if quick else 1024
     repeats = 1 if smoke else 3
     rtols = (1e-6,) if smoke else (1e-4, 1e-5, 1e-6, 1e-7, 1e-8)
     methods = ("Tsit5", "Dopri8") if smoke else tuple(METHODS)
     results = {"machine": _common.machine(), "n": n, "tol": TOL, "default": list(DEFAULT), "rows": []}
+    path = None if out is None else os.path.join(out, "work_precision.json")
+    if path is not None and os.path.exists(path):
+        with open(path) as file:
+            earlier = json.load(file)
+        if earlier.get("n") == n:
+            results["rows"], results["machine"] = earlier["rows"], earlier["machine"]
+            if "confirm" in earlier:
+                results["confirm"] = earlier["confirm"]
+    done = {(r["system"], r["method"], r["control"], r["rtol"]) for r in results["rows"]}
     for name, make in (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball)):
         setup = make()
         x0s = fatjax.initial_states(fatjax.Box.default(setup.system), jax.random.key(0), n)
-        reference = _reference(setup, x0s)
+        reference = None
         for method in methods:
             for control in CONTROLS:
                 for rtol in rtols:
+                    if (name, method, control, rtol) in done:
+                        continue
+                    if reference is None:
+                        reference = _reference(setup, x0s)
+                    results.pop("confirm", None)  # a new row: the confirmation is done again
+                    results["machine"] = _common.machine()
                     row = _configuration(setup, n, method, control, rtol, reference, repeats)
                     results["rows"].append({"system": name, **row})
                     print(_line(results["rows"][-1]), file=sys.stderr, flush=True)
+                    _common.save(out, "work_precision.json", results)
     results["choice"] = choose(results["rows"])
     return results
+
+
+def confirm(results: dict, rounds: int = 5, candidates: int = 3) -> dict:
+    """The cheapest configurations as accurate as the default, timed again against it in
+    rounds (each round every configuration once, the order rotated): the median over
+    rounds of each one's time over the default's in the same round. One timing of each
+    configuration, minutes apart, moves by 10-20 % on a shared machine; a paired ratio less."""
+    out = {}
+    both = results["choice"]["both"]
+    for name, make in (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball)):
+        rows = [r for r in results["rows"] if r["system"] == name]
+        default = next(r for r in rows if (r["method"], r["control"], r["rtol"]) == DEFAULT)
+        good = sorted((r for r in rows if _as_good(r, default)), key=lambda r: r["us_per_member"])
+        keys = [(r["method"], r["control"], r["rtol"]) for r in good[:candidates]]
+        if both is not None and (both["method"], both["control"], both["rtol"]) not in keys:
+            keys.append((both["method"], both["control"], both["rtol"]))
+        keys = [DEFAULT, *(k for k in keys if k != DEFAULT)]
+        setup = make()
+        studies = {key: _study(setup, results["n"], *key) for key in keys}
+        for study in studies.values():
+            study()  # compiles
+        ratios = {key: [] for key in keys[1:]}
+        for r in range(rounds):
+            order = keys[r % len(keys) :] + keys[: r % len(keys)]
+            seconds = {}
+            for key in order:
+                result = studies[key]()
+                seconds[key] = result.seconds - result.compile_seconds
+            for key in keys[1:]:
+                ratios[key].append(seconds[key] / seconds[DEFAULT])
+        out[name] = [
+            {"method": k[0], "control": k[1], "rtol": k[2], "ratios": v, "median_ratio": statistics.median(v)}
+            for k, v in ratios.items()
+        ]
+        for row in out[name]:
+            print(
+                f"{name:<13} {row['method']:<7} {row['control']:<3} rtol {row['rtol']:.0e}: "
+                f"{row['median_ratio']:.2f}x the default's time (median of {rounds} paired rounds)",
+                file=sys.stderr,
+                flush=True,
+            )
+    return out
+
+
+def _as_good(row, default) -> bool:
+    """Whether `row` is at least as accurate as the default's row of its plant, by both measures."""
+    return (
+        row["failed"] == 0
+        and row["max_final_error_difference"] is not None
+        and row["max_final_error_difference"] <= default["max_final_error_difference"]
+        and row["misclassified"] <= default["misclassified"]
+    )
 
 
 def choose(rows) -> dict:
@@ -122,19 +196,10 @@ def choose(rows) -> dict:
     measures of accuracy no worse), and the cheapest that is so on both plants."""
     default = {row["system"]: row for row in rows if (row["method"], row["control"], row["rtol"]) == DEFAULT}
 
-    def as_good(row):
-        base = default[row["system"]]
-        return (
-            row["failed"] == 0
-            and row["max_final_error_difference"] is not None
-            and row["max_final_error_difference"] <= base["max_final_error_difference"]
-            and row["misclassified"] <= base["misclassified"]
-        )
-
     key = lambda row: (row["method"], row["control"], row["rtol"])  # noqa: E731
     good = {}
     for row in rows:
-        good.setdefault(key(row), {})[row["system"]] = row if as_good(row) else None
+        good.setdefault(key(row), {})[row["system"]] = row if _as_good(row, default[row["system"]]) else None
     both = [k for k, by in good.items() if len(by) == len(default) and all(by.values())]
     cost = lambda k: sum(good[k][s]["us_per_member"] / default[s]["us_per_member"] for s in default)  # noqa: E731
     best = min(both, key=cost) if both else None
@@ -158,6 +223,12 @@ def print_table(results: dict) -> None:
     for row in results["rows"]:
         print(_line(row))
     print("cheapest as accurate as the default on both plants:", results["choice"])
+    for system, rows in results.get("confirm", {}).items():
+        for row in rows:
+            print(
+                f"confirmed, {system}: {row['method']} {row['control']} rtol {row['rtol']:.0e} takes "
+                f"{row['median_ratio']:.2f}x the default's time (median of {len(row['ratios'])} paired rounds)"
+            )
 
 
 def plot(results: dict, path: str) -> None:
@@ -185,6 +256,13 @@ def plot(results: dict, path: str) -> None:
                         marker="o",
                         label=f"{method}, {control}",
                     )
+        default = next(
+            r for r in results["rows"] if r["system"] == system and (r["method"], r["control"], r["rtol"]) == DEFAULT
+        )
+        axis.axvline(default["max_final_error_difference"], color="grey", linestyle=":", linewidth=1)
+        axis.plot(
+            default["max_final_error_difference"], default["us_per_member"], "k*", markersize=14, label="the default"
+        )
         axis.set(
             xlabel="largest final-error difference to the reference",
             ylabel="time per member [us]",
@@ -203,8 +281,16 @@ def main():
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--smoke", action="store_true")
     parser.add_argument("--out", default="benchmarks/results")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=5,
+        help="paired rounds of the confirmation, when it is not already measured (0: none)",
+    )
     args = parser.parse_args()
-    results = run(args.quick, args.smoke)
+    results = run(args.quick, args.smoke, args.out)
+    if args.rounds and "confirm" not in results:
+        results["confirm"] = confirm(results, args.rounds)
     print_table(results)
     _common.save(args.out, "work_precision.json", results)
     os.makedirs(args.out, exist_ok=True)

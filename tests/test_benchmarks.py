@@ -64,3 +64,20 @@ def test_noise_script_runs_and_plots_the_published_sweep(tmp_path):
     assert agreement["n"] == 32 and len(agreement["rows"]) == 5
     assert all(0 <= row["fatjax"] <= 1 and 0 <= row["reference"] <= 1 for row in agreement["rows"])
     assert (tmp_path / "noise.png").stat().st_size > 0
+
+
+def test_numba_steps_are_what_diffrax_tableaus_give(tmp_path):
+    """The numba baseline's steps are written out from diffrax's tableaus (a generated block
+    in the script, so that it runs without diffrax): the block is current, and a stale
+    coefficient would be seen."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import _tableaus
+
+    path = os.path.join(ROOT, "benchmarks", "numba_baseline.py")
+    assert _tableaus.is_current(path)
+    block = _tableaus.generated_block(path)
+    assert "0.161 * k[0, i]" in block  # Tsit5's a_10, as a literal
+    stale = tmp_path / "numba_baseline.py"
+    with open(path) as file:
+        stale.write_text(file.read().replace("0.161 * k[0, i]", "0.162 * k[0, i]", 1))
+    assert not _tableaus.is_current(str(stale))
