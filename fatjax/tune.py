@@ -568,6 +568,15 @@ def _train(run: TuningRun, steps: int, optimizer, objective, batch_at, callbacks
             run.theta, opt_state, run.start, run.controller, objective, optimizer, x0s, biases, mesh
         )
         loss, failed = np.asarray(loss, dtype=float), np.asarray(failed)
+        if step == 0 and np.all(failed == x0s.shape[0]):
+            # A failed rollout costs a constant penalty and has no gradient: from here the
+            # loss is flat and no optimiser step can move.
+            raise ValueError(
+                f"every rollout of the first batch failed ({x0s.shape[0]} members, every restart): the solver ran "
+                f"out of steps or diverged, so the loss is flat and tuning cannot move; raise the step budget "
+                f"(options=SolveOptions(max_steps=...), --max-steps; now {objective.options.max_steps}) or "
+                "shorten the horizon"
+            )
         skipped += ~np.asarray(finite)
         better = run.record(run.theta, loss, failed)
         # Every callback sees every step (none is skipped because another asked to stop).

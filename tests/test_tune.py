@@ -288,6 +288,16 @@ def _restart_setup():
     return objective, controller, sampler(jax.random.key(0)), sampler(jax.random.key(1))
 
 
+def test_a_first_batch_that_fails_entirely_stops_tuning_with_what_to_change():
+    # Five steps cannot reach t1 = 1: every rollout fails, the loss is a flat penalty.
+    system = fatjax.Unicycle()
+    objective = Objective(system, Cost(1.0, 0.01, 10.0), 1.0, n_points=3, options=fatjax.SolveOptions(max_steps=5))
+    batch = fatjax.box_batches([-2.0, -2.0, -1.0], [2.0, 2.0, 1.0], 4)(jax.random.key(0))
+    controller = fatjax.paper.unicycle().controller
+    with pytest.raises(ValueError, match="every rollout of the first batch failed.*max_steps.*now 5"):
+        tuning.tune(objective, controller, "a,b,gamma", batch, steps=3, progress=False)
+
+
 def test_restarts_run_side_by_side_in_one_program_and_the_validation_batch_picks_the_winner(tmp_path):
     objective, controller, batch, validation = _restart_setup()
     tune = functools.partial(
