@@ -15,8 +15,14 @@ import numpy as np
 SYSTEMS = ("unicycle", "rolling-ball")
 METHODS = ("tsit5", "dopri8")
 FIELDS = {"unicycle": "_unicycle_field", "rolling-ball": "_ball_field"}  # numba_baseline's closed loops
+SHORT = {"unicycle": "unicycle", "rolling-ball": "ball"}  # in the generated functions' names
 KINDS = tuple((name, system) for name in METHODS for system in SYSTEMS)  # the generated steps
 BEGIN, END = "# BEGIN " + "GENERATED STEPS\n", "# END " + "GENERATED STEPS"  # the block's markers
+
+
+def kind_name(method_name: str, system: str) -> str:
+    """`method_name` on `system` as the generated functions name it (`_{kind}_step`, `_solve_{kind}`)."""
+    return f"{method_name}_{SHORT[system]}"
 
 
 def _method(name: str):
@@ -48,7 +54,7 @@ def _step_source(method_name: str, system: str) -> str:
     field, stages = FIELDS[system], a.shape[0]
     lines = [
         '@numba.njit(inline="always", **_JIT)',
-        f"def _{method_name}_{field[1:-6]}_step(t, dt, y, f, k, stage, f_new):",
+        f"def _{kind_name(method_name, system)}_step(t, dt, y, f, k, stage, f_new):",
         "    for i in range(y.shape[0]):",
         "        k[0, i] = f[i] * dt",
     ]
@@ -74,7 +80,7 @@ def _entry_source(method_name: str, system: str) -> str:
     """numba source of the parallel loop over members of one method on one closed loop:
     its step and error estimate named as globals, so that numba compiles the pair as one
     program of its own (as if written alone) and caches it on disk."""
-    name = f"{method_name}_{FIELDS[system][1:-6]}"
+    name = kind_name(method_name, system)
     return "\n".join(
         [
             "@numba.njit(parallel=True, **_JIT)",

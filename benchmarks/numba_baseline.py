@@ -22,8 +22,8 @@ batching overhead, scalar float64 code that LLVM compiles for this CPU. What it 
   error estimate (`b_error`) and first-same-as-last reuse of the last stage. Each method's
   step is written out stage by stage with its coefficients as literals, as one writes it by
   hand: the block of generated code below, which `--write-steps` writes from the tableaus
-  and `solve` checks against them (the same code as the hand-written Tsit5 this script
-  had before, within 1 % in time, and the same steps);
+  (benchmarks/_tableaus.py) and tests/test_benchmarks.py checks is current (the same
+  steps as the hand-written Tsit5 this script had before, and within noise in time);
 - with diffrax's `PIDController` defaults (an I controller; safety 0.9, factors clipped to
   [0.2, 10], at most 0.9 after a reject, the method's error order: 5 for Tsit5, 8 for
   Dopri8), the RMS norm over the whole augmented state `(x, dhat)` of
@@ -782,7 +782,7 @@ def solve(x0s, *, system="unicycle", method="tsit5", t1=T1, rtol=RTOL, atol=ATOL
 
 
 def _entry(method: str, system: str):
-    return globals()[f"_solve_{method}_{_tableaus.FIELDS[system][1:-6]}"]
+    return globals()[f"_solve_{_tableaus.kind_name(method, system)}"]
 
 
 def cache_state(method: str, system: str) -> dict:
