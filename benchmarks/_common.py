@@ -1,9 +1,11 @@
 """Helpers shared by the benchmark scripts: timing (warm-up, repeats, median and spread),
-the machine's description, and writing results. Not part of the fatjax package."""
+the machine's description, and writing results in the one shape every script's JSON
+has. Not part of the fatjax package."""
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
 import platform
@@ -14,6 +16,8 @@ import sys
 import time
 
 import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def use_cpu_cores(k: int | None = None) -> None:
@@ -29,19 +33,29 @@ def use_cpu_cores(k: int | None = None) -> None:
 
 
 def timed(function):
-    """`(value, seconds)` of one call, waiting for every array it returns."""
-    import jax
-
+    """`(value, seconds)` of one call, waiting for every array it returns (when JAX is in
+    the process: the numba script times itself without it)."""
     start = time.perf_counter()
-    value = jax.block_until_ready(function())
+    value = function()
+    if "jax" in sys.modules:
+        value = sys.modules["jax"].block_until_ready(value)
     return value, time.perf_counter() - start
+
+
+def repeat(function, repeats: int):
+    """`(value, first_s, times)`: the first call's value and seconds (it compiles, where
+    there is anything to compile), then `repeats` more calls' seconds."""
+    value, first = timed(function)
+    return value, first, [timed(function)[1] for _ in range(repeats)]
 
 
 def measure(function, repeats: int, *, warmup: bool = True) -> dict:
     """Time `function` `repeats` times after one warm-up call (whose time, less the
     median, is reported as `compile_s` when the warm-up compiles). Seconds."""
-    first = timed(function)[1] if warmup else None
-    times = [timed(function)[1] for _ in range(repeats)]
+    if warmup:
+        _, first, times = repeat(function, repeats)
+    else:
+        first, times = None, [timed(function)[1] for _ in range(repeats)]
     median = statistics.median(times)
     out = {
         "median_s": median,
@@ -117,14 +131,61 @@ def machine() -> dict:
     return info
 
 
-def save(out: str | None, name: str, results) -> None:
+# Every benchmark's JSON: what ran and where, with the script's own numbers under "results".
+SCHEMA = "fatjax-benchmark/1"
+RECORD_KEYS = ("schema", "benchmark", "command", "date", "commit", "machine", "seconds", "results")
+
+
+def record(benchmark: str, results, seconds: float | None = None) -> dict:
+    """`results` in the shape every benchmark writes: the benchmark's name, the command that
+    ran (this process's), the date, the commit, the machine, the whole run's wall clock
+    (`seconds`, None where not timed) and the script's own numbers under `results`."""
+    return {
+        "schema": SCHEMA,
+        "benchmark": benchmark,
+        "command": " ".join(["python", os.path.relpath(sys.argv[0], ROOT), *sys.argv[1:]]),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "commit": commit(),
+        "machine": machine(),
+        "seconds": seconds,
+        "results": results,
+    }
+
+
+def save(out: str | None, name: str, results, seconds: float | None = None) -> None:
+    """Write `record(name, results, seconds)` to `out/name.json` atomically (nothing if
+    `out` is None)."""
     if out is None:
         return
     os.makedirs(out, exist_ok=True)
-    path = os.path.join(out, name)
+    path = os.path.join(out, f"{name}.json")
     with open(f"{path}.tmp", "w") as file:
-        json.dump(results, file, indent=2, default=_plain)
+        json.dump(record(name, results, seconds), file, indent=2, default=_plain)
+        file.write("\n")
     os.replace(f"{path}.tmp", path)
+
+
+def load(path: str) -> dict:
+    """The record a benchmark wrote to `path` (ValueError if it is not one)."""
+    with open(path) as file:
+        data = json.load(file)
+    if not isinstance(data, dict) or data.get("schema") != SCHEMA or set(data) != set(RECORD_KEYS):
+        raise ValueError(f"{path}: not a benchmark record of schema {SCHEMA!r} (keys {', '.join(RECORD_KEYS)})")
+    return data
+
+
+def commit() -> str:
+    """The checkout's commit, with `+` when it has uncommitted changes (`unknown` outside git)."""
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, cwd=ROOT
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return sha + ("+" if dirty else "")
 
 
 def _plain(value):
@@ -146,9 +207,9 @@ def child(code: str, env: dict | None = None, timeout: float = 1800) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def script_main(doc: str, run, print_table, filename: str, *, smoke: bool = True) -> None:
+def script_main(doc: str, run, print_table, name: str, *, smoke: bool = True) -> None:
     """The command line every part shares: `[--quick] [--smoke] [--out DIR]`, a table on
-    stdout, the results as JSON in `DIR/filename`. `smoke=False` for a part that has no
+    stdout, the results recorded in `DIR/name.json`. `smoke=False` for a part that has no
     smoke size: no `--smoke`, and `run(quick)`."""
     parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
@@ -156,9 +217,9 @@ def script_main(doc: str, run, print_table, filename: str, *, smoke: bool = True
         parser.add_argument("--smoke", action="store_true")
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
-    results = run(args.quick, args.smoke) if smoke else run(args.quick)
+    results, seconds = timed(lambda: run(args.quick, args.smoke) if smoke else run(args.quick))
     print_table(results)
-    save(args.out, filename, results)
+    save(args.out, name, results, seconds)
 
 
 def _system(name: str):

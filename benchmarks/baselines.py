@@ -124,8 +124,7 @@ SETUPS = {
 
 
 def _steady(function, repeats):
-    value, first = _common.timed(function)
-    times = [_common.timed(function)[1] for _ in range(repeats)]
+    value, first, times = _common.repeat(function, repeats)
     return value, {
         "first_call_s": first,
         "run_s": times,
@@ -436,7 +435,7 @@ def print_table(results: dict) -> None:
 
 
 def main():
-    _common.script_main(__doc__, run, print_table, "baselines.json")
+    _common.script_main(__doc__, run, print_table, "baselines")
 
 
 if __name__ == "__main__":

@@ -182,7 +182,7 @@ def print_table(results: dict) -> None:
 
 
 def main():
-    _common.script_main(__doc__, run, print_table, "compile.json")
+    _common.script_main(__doc__, run, print_table, "compile")
 
 
 if __name__ == "__main__":

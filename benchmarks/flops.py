@@ -261,7 +261,7 @@ def print_table(results: dict) -> None:
 
 
 def main():
-    _common.script_main(__doc__, run, print_table, "flops.json")
+    _common.script_main(__doc__, run, print_table, "flops")
 
 
 if __name__ == "__main__":

@@ -24,7 +24,6 @@ from __future__ import annotations
 import os
 import statistics
 import sys
-import time
 
 import jax
 
@@ -61,9 +60,7 @@ ADJOINTS = {
 def _compile(jitted, args) -> dict:
     """Compile (lowering included), timed; the first run's value (that run also
     allocates, so it is not timed); the compiled program's peak temporary memory."""
-    start = time.perf_counter()
-    compiled = jitted.lower(*args).compile()
-    compile_s = time.perf_counter() - start
+    compiled, compile_s = _common.timed(lambda: jitted.lower(*args).compile())
     value, _ = _common.timed(lambda: compiled(*args))
     memory = compiled.memory_analysis()
     return {
@@ -181,7 +178,7 @@ def print_table(results: dict) -> None:
 
 
 def main():
-    _common.script_main(__doc__, run, print_table, "gradients.json", smoke=False)
+    _common.script_main(__doc__, run, print_table, "gradients", smoke=False)
 
 
 if __name__ == "__main__":

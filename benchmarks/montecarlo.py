@@ -24,7 +24,6 @@ one per core); it must be decided before JAX starts, so it applies to the whole 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -151,8 +150,7 @@ def run(quick: bool = False) -> dict:
         return np.concatenate(finals), None
 
     for name, function in (("plain vmap, one call", plain_all), (f"plain vmap, chunks of {chunk}", plain_chunked)):
-        (final, _), first = _common.timed(function)
-        times = [_common.timed(function)[1] for _ in range(repeats)]
+        (final, _), first, times = _common.repeat(function, repeats)
         rows[name] = dict(members=n, first_call_s=first, compile_s=first - statistics.median(times), run_s=times)
         np.testing.assert_allclose(final, reference.final_state, rtol=1e-7, atol=1e-9, err_msg=name)
 
@@ -185,12 +183,6 @@ def run(quick: bool = False) -> dict:
     steps = reference.num_steps
     return {
         "setup": dict(system="unicycle", t1=t1, rtol=rtol, atol=atol, n_points=n_points, n=n, chunk=chunk, quick=quick),
-        "machine": dict(
-            cpus=os.cpu_count(),
-            devices=[str(d) for d in jax.local_devices()],
-            jax=jax.__version__,
-            diffrax=diffrax.__version__,
-        ),
         "steps": dict(min=int(steps.min()), median=float(np.median(steps)), max=int(steps.max())),
         "rows": rows,
         "ratios": ratios,
@@ -201,11 +193,11 @@ def run(quick: bool = False) -> dict:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer members and repeats")
-    parser.add_argument("--out", default="benchmarks/results", help="folder for montecarlo.json")
+    parser.add_argument("--out", default="benchmarks/results", help="folder for montecarlo_script.json")
     parser.add_argument("--cpu-devices", type=int, help="JAX CPU devices (default: one per core)")
     args = parser.parse_args(argv)
     _configure(args.cpu_devices)
-    results = run(args.quick)
+    results, seconds = _common.timed(lambda: run(args.quick))
     print(
         f"unicycle, t1 = {results['setup']['t1']:g} s, {results['setup']['n']} members, steps per member "
         f"{results['steps']['min']}..{results['steps']['max']} (median {results['steps']['median']:g})"
@@ -218,9 +210,7 @@ def main(argv=None):
         )
     for name, ratio in results["ratios"].items():
         print(f"{name}: {ratio['steady']:.1f}x steady, {ratio['whole']:.1f}x with compile")
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "montecarlo.json"), "w") as file:
-        json.dump(results, file, indent=2)
+    _common.save(args.out, "montecarlo_script", results, seconds)
     return 0
 
 

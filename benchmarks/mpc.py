@@ -24,7 +24,6 @@ from __future__ import annotations
 import os
 import statistics
 import sys
-import time
 
 import jax
 
@@ -61,12 +60,12 @@ def fat(repeats: int) -> dict:
 
     t = jnp.asarray(1.0)
     jax.block_until_ready(law(t, x0, dhat))
-    calls = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+
+    def thousand_calls():
         for _ in range(1000):
             jax.block_until_ready(law(t, x0, dhat))
-        calls.append((time.perf_counter() - start) / 1000)
+
+    calls = [_common.timed(thousand_calls)[1] / 1000 for _ in range(repeats)]
 
     @jax.jit
     def many(x):
@@ -145,9 +144,10 @@ def mpc(horizon: int, bounds, steps: int) -> dict:
     lam_x, lam_g = np.zeros(variables.shape[0]), np.zeros(3 * (horizon + 1))
     ts, xs, us, solve_s, iterations, statuses = [0.0], [x.copy()], [], [], [], []
     for k in range(steps):
-        start = time.perf_counter()
-        sol = solver(x0=guess, p=x, lbx=lbx, ubx=ubx, lbg=zeros, ubg=zeros, lam_x0=lam_x, lam_g0=lam_g)
-        solve_s.append(time.perf_counter() - start)
+        sol, seconds = _common.timed(
+            lambda: solver(x0=guess, p=x, lbx=lbx, ubx=ubx, lbg=zeros, ubg=zeros, lam_x0=lam_x, lam_g0=lam_g)
+        )
+        solve_s.append(seconds)
         stats = solver.stats()
         iterations.append(int(stats.get("iter_count", -1)))
         statuses.append(stats.get("return_status", "?"))
@@ -230,7 +230,7 @@ def print_table(results: dict) -> None:
 
 
 def main():
-    _common.script_main(__doc__, run, print_table, "mpc.json")
+    _common.script_main(__doc__, run, print_table, "mpc")
 
 
 if __name__ == "__main__":

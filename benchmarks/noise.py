@@ -22,12 +22,14 @@ import argparse
 import json
 import os
 import sys
-import time
 
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))  # tests/reference.py, the independent loop
+sys.path.insert(0, HERE)
+
+import _common  # noqa: E402
 
 THRESHOLDS = (0.01, 0.03, 0.1, 0.3, 1.0)
 
@@ -48,25 +50,17 @@ def agreement(n: int, sigma: float = 0.05, t1: float = 10.0) -> dict:
 
     jax.config.update("jax_enable_x64", True)
     setup = fatjax.paper.unicycle()
-    began = time.perf_counter()
-    study = fatjax.montecarlo(
-        setup.system,
-        setup.controller,
-        None,
-        n,
-        key=jax.random.key(0),
-        t1=t1,
-        noise=ProcessNoise(sigma),
-        execution=fatjax.Execution(progress=False),
+    quiet, noise = fatjax.Execution(progress=False), ProcessNoise(sigma)
+    study, ours_s = _common.timed(
+        lambda: fatjax.montecarlo(*setup[:2], None, n, key=jax.random.key(0), t1=t1, noise=noise, execution=quiet)
     )
-    ours_s = time.perf_counter() - began
     ours = np.max(study.final_error, axis=1)[study.successful]
     x0s = np.random.default_rng(1).uniform([-5, -5, -np.pi], [5, 5, np.pi], size=(n, 3))
-    began = time.perf_counter()
-    final = reference.unicycle_fat_euler_maruyama(
-        x0s, setup.controller.basis.order, t1, sigma, 1.25e-4, np.random.default_rng(2)
+    final, reference_s = _common.timed(
+        lambda: reference.unicycle_fat_euler_maruyama(
+            x0s, setup.controller.basis.order, t1, sigma, 1.25e-4, np.random.default_rng(2)
+        )
     )
-    reference_s = time.perf_counter() - began
     theirs = reference.unicycle_final_error(final)
     rows = []
     for threshold in THRESHOLDS:
@@ -111,15 +105,12 @@ def main() -> None:
     )
     parser.add_argument("--out", default=os.path.join(HERE, "results"), help="folder for noise.json and noise.png")
     args = parser.parse_args()
-    results = {"command": "python benchmarks/noise.py " + " ".join(sys.argv[1:])}
-    results["agreement"] = agreement(args.check_n)
+    results, seconds = _common.timed(lambda: {"agreement": agreement(args.check_n)})
     print(f"1. fatjax (ShARK, dt 1e-3) against Euler-Maruyama (dt 1.25e-4), sigma 0.05, n {args.check_n}:")
     for row in results["agreement"]["rows"]:
         print(f"  final error < {row['threshold']:<5g} fatjax {100 * row['fatjax']:5.1f} %  "
               f"reference {100 * row['reference']:5.1f} %  z {row['z']:+.2f}")  # fmt: skip
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "noise.json"), "w") as handle:
-        json.dump(results, handle, indent=1)
+    _common.save(args.out, "noise", results, seconds)
     with open(os.path.join(HERE, "results", "claims.json")) as handle:
         published = json.load(handle)["noise"]
     print(

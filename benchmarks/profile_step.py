@@ -149,7 +149,7 @@ def print_table(results: dict) -> None:
 
 
 def main():
-    _common.script_main(__doc__, run, print_table, "profile_step.json")
+    _common.script_main(__doc__, run, print_table, "profile_step")
 
 
 if __name__ == "__main__":

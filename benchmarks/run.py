@@ -23,7 +23,6 @@ import io
 import json
 import os
 import sys
-import time
 import traceback
 
 import jax
@@ -44,27 +43,22 @@ GOALS = {
 }
 
 
-def _part(name: str, function, log):
-    start = time.perf_counter()
+def _part(name: str, function, log, seconds: dict):
+    """`function()`, its output in the log and its wall clock in `seconds[name]`; a part
+    that raises gives `{"error": ...}`."""
     print(f"[{name}] ...", file=log, flush=True)
     try:
         # The scripts' own progress output goes to the log, not to the JSON on stdout.
         with contextlib.redirect_stdout(log):
-            value = function()
+            value, seconds[name] = _common.timed(function)
     except Exception as error:  # one broken part must not hide the others' numbers
         traceback.print_exc(file=log)
-        value = {"error": f"{type(error).__name__}: {error}"}
-    seconds = time.perf_counter() - start
-    print(f"[{name}] {seconds:.0f} s", file=log, flush=True)
-    if isinstance(value, dict):
-        value["benchmark_seconds"] = seconds
+        value, seconds[name] = {"error": f"{type(error).__name__}: {error}"}, None
+    print(f"[{name}] {seconds[name] or 0:.0f} s", file=log, flush=True)
     return value
 
 
 def _gradient(quick: bool, smoke: bool) -> dict:
-    script = os.path.join(HERE, "gradients.py")
-    if not os.path.exists(script):
-        return {"grad_over_forward": None, "skipped": "benchmarks/gradients.py not present"}
     if smoke:
         return {
             "grad_over_forward": None,
@@ -139,13 +133,17 @@ def run(quick: bool = False, smoke: bool = False, log=sys.stderr) -> dict:
     import mpc
     import scaling
 
-    results = {"mode": "smoke" if smoke else "quick" if quick else "full", "machine": _common.machine()}
-    results["montecarlo"] = _part("montecarlo", lambda: _montecarlo(quick, smoke), log)
-    results["scaling"] = _part("scaling", lambda: scaling.run(quick, smoke), log)
-    results["gradient"] = _part("gradient", lambda: _gradient(quick, smoke), log)
-    results["compile"] = _part("compile", lambda: compile_benchmark.run(quick, smoke), log)
-    results["mpc"] = _part("mpc", lambda: mpc.run(quick, smoke), log)
-    results["flops"] = _part("flops", lambda: flops.run(quick, smoke), log)
+    results = {"mode": "smoke" if smoke else "quick" if quick else "full", "seconds": {}}
+    parts = {
+        "montecarlo": lambda: _montecarlo(quick, smoke),
+        "scaling": lambda: scaling.run(quick, smoke),
+        "gradient": lambda: _gradient(quick, smoke),
+        "compile": lambda: compile_benchmark.run(quick, smoke),
+        "mpc": lambda: mpc.run(quick, smoke),
+        "flops": lambda: flops.run(quick, smoke),
+    }
+    for name, part in parts.items():
+        results[name] = _part(name, part, log, results["seconds"])
     results["goals"] = goals(results)
     return results
 
@@ -168,7 +166,7 @@ def print_table(results: dict, out=sys.stdout) -> None:
     import scaling
 
     with contextlib.redirect_stdout(out):
-        m = results["machine"]
+        m = _common.machine()
         print(
             f"machine: {m['cpu_model']}, {m['cores']} cores, {m['memory_gib']} GiB, {m['simd']}; jax {m['jax']}, "
             f"{m['devices']} devices; mode {results['mode']}"
@@ -268,20 +266,18 @@ def main(argv=None) -> int:
         "--out", default=None, help="folder for results.json, each script's JSON and (full run) the plots"
     )
     args = parser.parse_args(argv)
-    start = time.perf_counter()
-    results = run(args.quick, args.smoke)
-    results["total_seconds"] = time.perf_counter() - start
+    results, seconds = _common.timed(lambda: run(args.quick, args.smoke))
     if args.out is not None:
-        for name in ("montecarlo", "scaling", "gradient", "compile", "mpc", "flops"):
-            _common.save(args.out, f"{name}.json", results[name])
+        for name, part_seconds in results["seconds"].items():
+            _common.save(args.out, name, results[name], part_seconds)
         if not (args.quick or args.smoke):
             results["plots"] = [os.path.basename(path) for path in plots(results, args.out)]
-        _common.save(args.out, "results.json", results)
+        _common.save(args.out, "results", results, seconds)
     table = io.StringIO()
     print_table(results, table)
     if args.json:
         sys.stderr.write(table.getvalue())
-        json.dump(results, sys.stdout, default=_common._plain)
+        json.dump(_common.record("results", results, seconds), sys.stdout, default=_common._plain)
         sys.stdout.write("\n")
     else:
         sys.stdout.write(table.getvalue())

@@ -315,7 +315,7 @@ def print_table(results: dict) -> None:
 
 
 def main():
-    _common.script_main(__doc__, run, print_table, "scaling.json")
+    _common.script_main(__doc__, run, print_table, "scaling")
 
 
 if __name__ == "__main__":

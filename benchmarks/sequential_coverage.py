@@ -77,4 +77,4 @@ def print_table(results: dict) -> None:
 
 
 if __name__ == "__main__":
-    script_main(__doc__, run, print_table, "sequential_coverage.json")
+    script_main(__doc__, run, print_table, "sequential_coverage")

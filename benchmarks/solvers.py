@@ -71,7 +71,7 @@ def print_table(results: dict) -> None:
 
 
 def main():
-    _common.script_main(__doc__, run, print_table, "solvers.json", smoke=False)
+    _common.script_main(__doc__, run, print_table, "solvers", smoke=False)
 
 
 if __name__ == "__main__":

@@ -56,6 +56,8 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
+import _common  # noqa: E402  (no JAX: the numba rows' members come from a file)
+
 TOL = 1e-2
 TSIT5 = ("tsit5", 1e-6, 1e-8)  # what numba's script was first written for, and fatjax's default
 NUMBA_METHODS = ("tsit5", "dopri8")
@@ -86,9 +88,9 @@ def _timed_process(label: str, command: list[str], env: dict | None = None, time
     environment = dict(os.environ, **(env or {}))
     print(f"[whole_process] {label}: {' '.join(command)}", file=sys.stderr, flush=True)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    start = time.perf_counter()
-    done = subprocess.run(command, capture_output=True, text=True, env=environment, timeout=timeout, cwd=HERE)
-    wall = time.perf_counter() - start
+    done, wall = _common.timed(
+        lambda: subprocess.run(command, capture_output=True, text=True, env=environment, timeout=timeout, cwd=HERE)
+    )
     shown = ["python" if c == sys.executable else os.path.basename(c) if os.path.isabs(c) else c for c in command]
     row = {"command": " ".join(shown), "wall_s": wall, "load_average_before": load}
     if done.returncode != 0:
@@ -228,7 +230,6 @@ def child_plain(n: int, seed: int = 0) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import _common
     import baselines  # sets one CPU device per core; the plain call runs on the first
     import jax.numpy as jnp
 
@@ -262,7 +263,6 @@ def _plant(system, n, rounds, scratch) -> dict:
     """Every row of one plant, and its ratios: for each configuration (the defaults,
     Tsit5 at 1e-6, the plant's candidate from the work-precision diagram), fatjax against
     numba's Tsit5 and against numba running the same method and tolerances."""
-    import _common
 
     default = _defaults()
     solvers = list(dict.fromkeys([default, TSIT5, *CANDIDATES.get(system, ())]))
@@ -325,7 +325,6 @@ def _alternate(fatjax_run, numba_run, rounds: int) -> dict:
 
 
 def run(quick: bool = False, smoke: bool = False) -> dict:
-    import _common
     import jax
 
     jax.config.update("jax_enable_x64", True)  # the members are drawn here, in float64
@@ -334,9 +333,9 @@ def run(quick: bool = False, smoke: bool = False) -> dict:
     if not (quick or smoke):
         sizes = {"unicycle": 20_000, "rolling-ball": 4000}
     if not _common.have("numba"):
-        return {"machine": _common.machine(), "skipped": _common.skipped("numba")["skipped"]}
+        return _common.skipped("numba")
     rounds = 1 if quick or smoke else 3
-    out = {"machine": _common.machine(), "defaults": list(_defaults()), "tol": TOL, "plants": {}}
+    out = {"load_average_before": os.getloadavg()[0], "defaults": list(_defaults()), "tol": TOL, "plants": {}}
     with tempfile.TemporaryDirectory(prefix="whole-process-") as scratch:
         for system, n in sizes.items():
             out["plants"][system] = _plant(system, n, rounds, scratch)
@@ -377,13 +376,12 @@ def _agreement(mine: dict, theirs: dict) -> dict:
 
 
 def print_table(results: dict) -> None:
-    m = results["machine"]
     if "skipped" in results:
         print(results["skipped"])
         return
     print(
-        f"whole process, wall clock, fresh interpreters one after another ({m['cores']} cores, load average "
-        f"{m.get('load_average', float('nan')):.1f} at the start); accuracy against numba's Dopri8 at rtol 1e-12"
+        f"whole process, wall clock, fresh interpreters one after another ({os.cpu_count()} cores, load average "
+        f"{results['load_average_before']:.1f} at the start); accuracy against numba's Dopri8 at rtol 1e-12"
     )
     for system, plant in results["plants"].items():
         check = plant["reference"]["vs_diffrax_dopri8"]
@@ -422,9 +420,8 @@ def main():
         json.dump(child_plain(int(sys.argv[2])), sys.stdout)
         sys.stdout.write("\n")
         return
-    import _common
 
-    _common.script_main(__doc__, run, print_table, "whole_process.json")
+    _common.script_main(__doc__, run, print_table, "whole_process")
 
 
 if __name__ == "__main__":

@@ -26,7 +26,6 @@ default starred, left of its dotted line the configurations at least as accurate
 
 from __future__ import annotations
 
-import json
 import os
 import statistics
 import sys
@@ -108,13 +107,12 @@ def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dic
     repeats = 1 if smoke else 3
     rtols = (1e-6,) if smoke else (1e-4, 1e-5, 1e-6, 1e-7, 1e-8)
     methods = ("Tsit5", "Dopri8") if smoke else tuple(METHODS)
-    results = {"machine": _common.machine(), "n": n, "tol": TOL, "default": list(DEFAULT), "rows": []}
+    results = {"n": n, "tol": TOL, "default": list(DEFAULT), "rows": []}
     path = None if out is None else os.path.join(out, "work_precision.json")
     if path is not None and os.path.exists(path):
-        with open(path) as file:
-            earlier = json.load(file)
+        earlier = _common.load(path)["results"]
         if earlier.get("n") == n:
-            results["rows"], results["machine"] = earlier["rows"], earlier["machine"]
+            results["rows"] = earlier["rows"]
             if "confirm" in earlier:
                 results["confirm"] = earlier["confirm"]
     done = {(r["system"], r["method"], r["control"], r["rtol"]) for r in results["rows"]}
@@ -130,11 +128,10 @@ def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dic
                     if reference is None:
                         reference = _reference(setup, x0s)
                     results.pop("confirm", None)  # a new row: the confirmation is done again
-                    results["machine"] = _common.machine()
                     row = _configuration(setup, n, method, control, rtol, reference, repeats)
                     results["rows"].append({"system": name, **row})
                     print(_line(results["rows"][-1]), file=sys.stderr, flush=True)
-                    _common.save(out, "work_precision.json", results)
+                    _common.save(out, "work_precision", results)
     results["choice"] = choose(results["rows"])
     return results
 
@@ -292,7 +289,7 @@ def main():
     if args.rounds and "confirm" not in results:
         results["confirm"] = confirm(results, args.rounds)
     print_table(results)
-    _common.save(args.out, "work_precision.json", results)
+    _common.save(args.out, "work_precision", results)
     os.makedirs(args.out, exist_ok=True)
     plot(results, os.path.join(args.out, "work_precision.png"))
 

@@ -1,5 +1,6 @@
 """The benchmark suite as a smoke test: `benchmarks/run.py --smoke --json` runs to the end
-and prints one JSON object with the keys the README and the issue name. It checks that
+and prints one record (the shape every benchmark's JSON has) with the keys the README and
+the issue name. It checks that
 the benchmarks run, not how fast (the numbers of a smoke run mean nothing). Parts whose
 optional packages (the `bench` extra) are missing must say so instead of failing.
 
@@ -13,6 +14,10 @@ import sys
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+import _common  # noqa: E402
+
+RESULTS = os.path.join(ROOT, "benchmarks", "results")
 
 
 @pytest.mark.skipif(os.environ.get("FATJAX_SKIP_BENCHMARK_SMOKE") == "1", reason="FATJAX_SKIP_BENCHMARK_SMOKE=1")
@@ -26,8 +31,11 @@ def test_run_smoke_json(tmp_path):
         env=dict(os.environ, JAX_PLATFORMS="cpu"),
     )
     assert done.returncode == 0, done.stderr[-4000:]
-    results = json.loads(done.stdout)
-    for section in ("machine", "montecarlo", "scaling", "gradient", "compile", "mpc", "flops", "goals"):
+    record = json.loads(done.stdout)
+    assert record["schema"] == _common.SCHEMA and record["benchmark"] == "results"
+    assert record["machine"]["cores"] >= 1 and record["seconds"] > 0
+    results = record["results"]
+    for section in ("montecarlo", "scaling", "gradient", "compile", "mpc", "flops", "goals"):
         assert section in results, section
         assert "error" not in results[section], (section, results[section].get("error"), done.stderr[-4000:])
     montecarlo = results["montecarlo"]
@@ -47,7 +55,10 @@ def test_run_smoke_json(tmp_path):
         "montecarlo.speedup_vs_plain_diffrax",
         "gradient.grad_over_forward",
     }
-    assert os.path.exists(tmp_path / "results.json")
+    for name in ("results", "montecarlo", "scaling", "gradient", "compile", "mpc", "flops"):
+        written = _common.load(str(tmp_path / f"{name}.json"))
+        assert written["benchmark"] == name and written["command"].startswith("python benchmarks/run.py --smoke")
+    assert _common.load(str(tmp_path / "results.json"))["results"]["goals"] == results["goals"]
 
 
 def test_noise_script_runs_and_plots_the_published_sweep(tmp_path):
@@ -60,7 +71,7 @@ def test_noise_script_runs_and_plots_the_published_sweep(tmp_path):
         env=dict(os.environ, JAX_PLATFORMS="cpu"),
     )
     assert done.returncode == 0, done.stderr[-4000:]
-    agreement = json.loads((tmp_path / "noise.json").read_text())["agreement"]
+    agreement = _common.load(str(tmp_path / "noise.json"))["results"]["agreement"]
     assert agreement["n"] == 32 and len(agreement["rows"]) == 5
     assert all(0 <= row["fatjax"] <= 1 and 0 <= row["reference"] <= 1 for row in agreement["rows"])
     assert (tmp_path / "noise.png").stat().st_size > 0
@@ -70,7 +81,6 @@ def test_numba_steps_are_what_diffrax_tableaus_give(tmp_path):
     """The numba baseline's steps are written out from diffrax's tableaus (a generated block
     in the script, so that it runs without diffrax): the block is current, and a stale
     coefficient would be seen."""
-    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import _tableaus
 
     path = os.path.join(ROOT, "benchmarks", "numba_baseline.py")
@@ -81,3 +91,24 @@ def test_numba_steps_are_what_diffrax_tableaus_give(tmp_path):
     with open(path) as file:
         stale.write_text(file.read().replace("0.161 * k[0, i]", "0.162 * k[0, i]", 1))
     assert not _tableaus.is_current(str(stale))
+
+
+@pytest.mark.parametrize("name", sorted(f for f in os.listdir(RESULTS) if f.endswith(".json") and f != "claims.json"))
+def test_every_published_benchmark_file_is_one_record(name):
+    """Every benchmark's JSON has one shape: what ran, where, when, at which commit, and its
+    numbers under "results" (claims.json is the claims' own, each claim with its command,
+    date and commit)."""
+    record = _common.load(os.path.join(RESULTS, name))
+    assert record["benchmark"] == name.removesuffix(".json")
+    assert record["command"].startswith("python benchmarks/") and record["date"][:4] == "2026"
+    assert isinstance(record["results"], dict) and record["results"]
+
+
+def test_a_file_of_another_shape_is_refused(tmp_path):
+    loose = tmp_path / "loose.json"
+    loose.write_text(json.dumps({"machine": {}, "rows": []}))
+    with pytest.raises(ValueError, match="not a benchmark record"):
+        _common.load(str(loose))
+    record = _common.record("loose", {"rows": []}, 1.0)
+    loose.write_text(json.dumps(record))
+    assert _common.load(str(loose)) == record
