@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import statistics
+from . import _defaults, statistics
 from ._checks import check_finite
 from ._montecarlo import MonteCarloResult, montecarlo
 from ._options import COMPARE_OPTIONS, SolveOptions
@@ -79,8 +79,8 @@ def compare(
     x0s,
     t1,
     *,
-    tol: float = 1e-2,
-    n_points: int = 201,
+    tol: float = _defaults.TOL,
+    n_points: int = _defaults.COMPARE_N_POINTS,
     options: SolveOptions | None = None,
     solving: AbstractSolving | None = None,
     execution: Execution | None = None,

@@ -35,11 +35,21 @@ STUDY_MAX_STEPS = 20_000  # fatjax.montecarlo, fatjax.worst_case
 TUNING_MAX_STEPS = 4096  # fatjax.loss.Objective (its memory, with the stored-steps adjoint)
 NOISE_DT = 1e-3  # s, fatjax.ProcessNoise's fixed step: stable for the paper's unicycle to t1 = 10
 
-# Studies: members a device solves together (in lockstep, one group).
+# Studies, comparisons and worst-case searches: what converged means (max_j |e_j(t1)| < TOL,
+# the paper's figures' scale), the save grids, the members a device solves together (in
+# lockstep, one group) and the search's rollouts.
+TOL = 1e-2
+N_POINTS = 101  # fatjax.montecarlo
+COMPARE_N_POINTS = 201  # fatjax.compare: its trajectories are plotted
 CHUNK_SIZE = 1024
+WORST_CASE_BUDGET = 512
 
 # Tuning: the horizon (past it the e^t gains make the loop stiff) and the restarts (one
 # restart in three reached >= 95 % held out on the tuning guide's command, 12 of 36 tried:
 # all of 8 miss about one time in 25, all of 4 one time in 5).
 TUNING_T1 = 5.0
 TUNING_RESTARTS = 8
+TUNING_STEPS = 100
+LEARNING_RATE = 0.05  # Adam's
+CLIP = 1.0  # the gradient's global norm
+SPREAD = 0.5  # the restarts' perturbations, in the unconstrained parameters

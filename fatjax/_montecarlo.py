@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import statistics
+from . import _defaults, statistics
 from ._checks import as_key, check_int, check_positive
 from ._engine import LANE_MULTIPLE, Engine, Study, chunk_length, fingerprint
 from ._options import MONTECARLO_OPTIONS, SolveOptions
@@ -339,8 +339,8 @@ def montecarlo(
     *,
     key,
     t1,
-    tol: float = 1e-2,
-    n_points: int = 101,
+    tol: float = _defaults.TOL,
+    n_points: int = _defaults.N_POINTS,
     perturbations=(),
     options: SolveOptions | None = None,
     solving: AbstractSolving | None = None,

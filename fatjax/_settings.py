@@ -13,7 +13,7 @@ import dataclasses
 import os
 from collections.abc import Sequence
 
-from . import statistics
+from . import _defaults, statistics
 from ._checks import check_int
 from ._options import SolveOptions
 
@@ -40,7 +40,7 @@ class Execution:
     - `progress`: a progress bar on stderr.
     """
 
-    chunk_size: int = 1024
+    chunk_size: int = _defaults.CHUNK_SIZE
     devices: Sequence | None = None
     out: str | os.PathLike | None = None
     progress: bool = True

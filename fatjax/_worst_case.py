@@ -67,6 +67,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _defaults
 from ._checks import as_key, check_finite, check_int, check_nonnegative, check_positive
 from ._options import MONTECARLO_OPTIONS, SolveOptions
 from ._simulate import Rollout, simulate
@@ -472,13 +473,13 @@ def worst_case(
     controller: AbstractController,
     *,
     key,
-    budget: int = 512,
+    budget: int = _defaults.WORST_CASE_BUDGET,
     starts: int | None = None,
     steps: int | None = None,
-    t1=10.0,
+    t1=_defaults.T1,
     box=None,
     disturbance_bound=None,
-    tol: float = 1e-2,
+    tol: float = _defaults.TOL,
     compare_random: bool = True,
     options: SolveOptions | None = None,
 ) -> WorstCaseResult:

@@ -56,6 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from . import _defaults
 from ._checks import check_finite, check_int, check_nonnegative, check_positive, concrete
 from ._options import OBJECTIVE_OPTIONS, SolveOptions
 from ._simulate import simulate
@@ -195,7 +196,7 @@ class Cost(eqx.Module):
         dhat_weight=0.0,
         failure_penalty=None,
         kind: str | AbstractCriterion = "running",
-        tol=1e-2,
+        tol=_defaults.TOL,
         scale=1.0,
         floor=None,
         sharpness=8.0,

@@ -42,7 +42,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, PartitionSpec
 
-from . import statistics
+from . import _defaults, statistics
 from ._checks import as_key, check_int, check_nonnegative, check_positive
 from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
 from .constraints import Tunable
@@ -465,13 +465,13 @@ def tune(
     names,
     batch,
     *,
-    steps: int = 100,
+    steps: int = _defaults.TUNING_STEPS,
     optimizer: optax.GradientTransformation | None = None,
-    learning_rate: float = 0.05,
-    clip: float | None = 1.0,
+    learning_rate: float = _defaults.LEARNING_RATE,
+    clip: float | None = _defaults.CLIP,
     key=None,
     restarts: int = 1,
-    spread: float = 0.5,
+    spread: float = _defaults.SPREAD,
     validation=None,
     callbacks=(),
     progress: bool = True,

@@ -140,6 +140,46 @@ def test_the_shared_names_are_the_registries():
         assert _common_setup(name) is zoo.SETUPS[name]
 
 
+@pytest.mark.parametrize(
+    ("command", "flag", "function", "parameter"),
+    [
+        ("montecarlo", "tol", "montecarlo", "tol"),
+        ("montecarlo", "n_points", "montecarlo", "n_points"),
+        ("montecarlo", "chunk", "Execution", "chunk_size"),
+        ("montecarlo", "max_steps", None, "STUDY_MAX_STEPS"),
+        ("compare", "tol", "compare", "tol"),
+        ("worst-case", "budget", "worst_case", "budget"),
+        ("worst-case", "tol", "worst_case", "tol"),
+        ("tune", "steps", "tune", "steps"),
+        ("tune", "lr", "tune", "learning_rate"),
+        ("tune", "clip", "tune", "clip"),
+        ("tune", "spread", "tune", "spread"),
+        ("tune", "max_steps", None, "TUNING_MAX_STEPS"),
+    ],
+)
+def test_a_default_the_cli_and_the_library_share_is_one_value(command, flag, function, parameter):
+    """The parser's default is the library's (its signature's, or the options it builds from
+    `fatjax._defaults`), so that the two cannot drift."""
+    import dataclasses
+    import inspect
+
+    import fatjax
+    from fatjax import _defaults
+    from fatjax.cli import _parser
+
+    parser, _ = _parser(command)
+    subparser = parser._subparsers._group_actions[0].choices[command]
+    cli_default = subparser.get_default(flag)
+    if function is None:
+        library_default = getattr(_defaults, parameter)
+    elif function == "Execution":
+        library_default = {f.name: f.default for f in dataclasses.fields(fatjax.Execution)}[parameter]
+    else:
+        where = fatjax.tune if function == "tune" else fatjax  # fatjax.tune is the module
+        library_default = inspect.signature(getattr(where, function)).parameters[parameter].default
+    assert cli_default == library_default
+
+
 def _applies_to_unicycle(zoo, name, setup) -> bool:
     try:
         zoo.controller(name, setup)

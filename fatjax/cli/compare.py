@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from .. import _defaults
 from ._common import (
     CONTROLLER_NAMES,
     UsageError,
@@ -43,7 +44,7 @@ def add_parser(subparsers):
     parser.add_argument(
         "--tol",
         type=positive_float,
-        default=1e-2,
+        default=_defaults.TOL,
         help="converged: |x(t1)|_inf < tol, angles wrapped (default %(default)s)",
     )
     parser.add_argument(

@@ -64,10 +64,16 @@ def _add_size_arguments(parser):
     )
     parser.add_argument("--seed", type=nonnegative_int, default=0, help="root random seed (default %(default)s)")
     parser.add_argument(
-        "--chunk", type=positive_int, default=1024, help="members per compiled chunk (default %(default)s)"
+        "--chunk",
+        type=positive_int,
+        default=_defaults.CHUNK_SIZE,
+        help="members per compiled chunk (default %(default)s)",
     )
     parser.add_argument(
-        "--tol", type=positive_float, default=1e-2, help="converged means max_j |x_j(t1)| < tol (default %(default)s)"
+        "--tol",
+        type=positive_float,
+        default=_defaults.TOL,
+        help="converged means max_j |x_j(t1)| < tol (default %(default)s)",
     )
 
 
@@ -78,13 +84,13 @@ def _add_solving_arguments(parser):
     parser.add_argument(
         "--n-points",
         type=positive_int,
-        default=101,
+        default=_defaults.N_POINTS,
         help="save times over [0, t1] for settling time and peaks (default %(default)s)",
     )
     parser.add_argument(
         "--max-steps",
         type=positive_int,
-        default=20_000,
+        default=_defaults.STUDY_MAX_STEPS,
         help="solver steps per member before it counts as failed (default %(default)s)",
     )
     parser.add_argument(

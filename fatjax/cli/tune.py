@@ -107,14 +107,21 @@ def add_parser(subparsers):
 
 def _add_optimiser_arguments(parser):
     """The optimisation: steps, batches, Adam, early stopping, restarts, the seed."""
-    parser.add_argument("--steps", type=positive_int, default=100, help="optimiser steps (default %(default)s)")
+    parser.add_argument(
+        "--steps", type=positive_int, default=_defaults.TUNING_STEPS, help="optimiser steps (default %(default)s)"
+    )
     parser.add_argument("--batch", type=positive_int, default=32, help="initial states per step (default %(default)s)")
     parser.add_argument(
         "--heldout", type=positive_int, default=256, help="held-out initial states (default %(default)s)"
     )
-    parser.add_argument("--lr", type=positive_float, default=0.05, help="Adam learning rate (default %(default)s)")
     parser.add_argument(
-        "--clip", type=positive_float, default=1.0, help="gradient clipping, global norm (default %(default)s)"
+        "--lr", type=positive_float, default=_defaults.LEARNING_RATE, help="Adam learning rate (default %(default)s)"
+    )
+    parser.add_argument(
+        "--clip",
+        type=positive_float,
+        default=_defaults.CLIP,
+        help="gradient clipping, global norm (default %(default)s)",
     )
     parser.add_argument(
         "--patience",
@@ -133,7 +140,7 @@ def _add_optimiser_arguments(parser):
     parser.add_argument(
         "--spread",
         type=positive_float,
-        default=0.5,
+        default=_defaults.SPREAD,
         help="the restarts' perturbations: standard deviation in the unconstrained parameters "
         "(log of a positive one) (default %(default)s)",
     )
@@ -171,7 +178,7 @@ def _add_objective_arguments(parser):
     parser.add_argument(
         "--max-steps",
         type=positive_int,
-        default=4096,
+        default=_defaults.TUNING_MAX_STEPS,
         help="solver steps per rollout before it counts as failed (default %(default)s)",
     )
     parser.add_argument(

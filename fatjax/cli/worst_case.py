@@ -5,6 +5,7 @@ trajectory and of the search's progress."""
 
 from __future__ import annotations
 
+from .. import _defaults
 from ._common import (
     UsageError,
     add_setup_arguments,
@@ -29,7 +30,10 @@ def add_parser(subparsers):
     add_setup_arguments(parser, x0=False)
     add_solve_arguments(parser)
     parser.add_argument(
-        "--budget", type=positive_int, default=512, help="rollouts the search may use (default %(default)s)"
+        "--budget",
+        type=positive_int,
+        default=_defaults.WORST_CASE_BUDGET,
+        help="rollouts the search may use (default %(default)s)",
     )
     parser.add_argument(
         "--starts",
@@ -47,7 +51,10 @@ def add_parser(subparsers):
         help="also search a constant disturbance in [-B, B] per state",
     )
     parser.add_argument(
-        "--tol", type=positive_float, default=1e-2, help="converged means max_j |e_j(t1)| < tol (default %(default)s)"
+        "--tol",
+        type=positive_float,
+        default=_defaults.TOL,
+        help="converged means max_j |e_j(t1)| < tol (default %(default)s)",
     )
     parser.add_argument(
         "--plot",
