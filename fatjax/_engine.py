@@ -9,7 +9,8 @@ of members (a sequential study) or any subset has its exact statistics. The engi
 owns everything else, once:
 
 - fixed-shape chunks (the last padded with copies of its own first member, masked out),
-  one compiled program per study whatever `n`, kept for a second study of the same shape;
+  one compiled program per study whatever `n`, kept for a second study of the same shape
+  (and, traced, for the next process: `_programs`);
 - a `Mesh` of the local devices (`shard_map`: each device runs its own share), and with
   `jax.distributed`, chunk `k` on process `k % process_count`;
 - the study folder (`Store`): `config.json` and one `.npz` per finished chunk, written
@@ -38,6 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from . import _programs
 
 __all__ = ["Engine", "Fallback", "Records", "Study", "StudyFolderWarning", "fingerprint"]
 
@@ -78,7 +81,7 @@ def chunk_length(size: int, devices: int, lanes: int = LANE_MULTIPLE) -> int:
     return devices * -(-per_device // lanes) * lanes
 
 
-def _write_atomically(path: str, writer) -> None:
+def write_atomically(path: str, writer) -> None:
     temporary = f"{path}.{os.getpid()}.tmp"
     try:
         with open(temporary, "wb") as file:
@@ -127,11 +130,11 @@ class Store:
                 )
         else:
             document = json.dumps({"config_hash": config_hash, "config": config}, indent=2).encode()
-            _write_atomically(path, lambda file: file.write(document))
+            write_atomically(path, lambda file: file.write(document))
 
     def save(self, stage: str, first: int, arrays: dict) -> None:
         path = os.path.join(self.folder, f"{stage}-{first:010d}.npz")
-        _write_atomically(path, lambda file: np.savez(file, config_hash=np.asarray(self.config_hash), **arrays))
+        write_atomically(path, lambda file: np.savez(file, config_hash=np.asarray(self.config_hash), **arrays))
 
     def load(self, stage: str, expected: dict[str, tuple[tuple, np.dtype]], n: int) -> list[dict]:
         """The chunks of `stage` that are whole and belong to this study. `expected` gives
@@ -313,7 +316,8 @@ class Engine:
                 records.put(chunk)
 
     def _program(self, study: Study, chunk: int) -> _Program:
-        """The chunk program of `study`: traced here, compiled when first run."""
+        """The chunk program of `study`: traced here (or read back from the programs kept
+        across processes, see `_programs`), compiled when first run."""
         mesh, members = self.mesh, study.members
         dynamic, static = eqx.partition(study.problem, eqx.is_array)
         leaves, treedef = jax.tree_util.tree_flatten(dynamic)
@@ -324,8 +328,9 @@ class Engine:
         if signature in _COMPILED:
             return _COMPILED[signature]
 
-        def run(dynamic, key, indices):
-            return members(eqx.combine(dynamic, static), key, indices)
+        # Flat array leaves in, a dict of arrays out: what an exported program can take.
+        def run(leaves, key, indices):
+            return members(eqx.combine(jax.tree_util.tree_unflatten(treedef, leaves), static), key, indices)
 
         if study.split_by_device:
             run = jax.shard_map(
@@ -340,8 +345,12 @@ class Engine:
         replicated, batched = NamedSharding(mesh, PartitionSpec()), NamedSharding(mesh, PartitionSpec(_AXIS))
         start = time.perf_counter()
         index = jax.ShapeDtypeStruct((chunk,), jnp.result_type(int))
-        jitted = jax.jit(run, in_shardings=(replicated, replicated, batched), out_shardings=batched)
-        traced = jitted.trace(dynamic, study.key, index)
+        shardings = dict(in_shardings=(replicated, replicated, batched), out_shardings=batched)
+        name = _programs.key(members, study.problem, study.key, chunk, self.devices, study.split_by_device)
+        stored = _programs.load(name)
+        if stored is None:
+            stored = _programs.save(name, jax.jit(run, **shardings), leaves, study.key, index)
+        traced = jax.jit(stored.call if stored else run, **shardings).trace(leaves, study.key, index)
         _COMPILED[signature] = _Program(traced.out_info, traced, time.perf_counter() - start)
         return _COMPILED[signature]
 
@@ -356,9 +365,10 @@ class Engine:
         compiled = program.compiled
         replicated = NamedSharding(self.mesh, PartitionSpec())
         batched = NamedSharding(self.mesh, PartitionSpec(_AXIS))
-        dynamic, key = jax.device_put((eqx.filter(study.problem, eqx.is_array), study.key), replicated)
+        leaves = jax.tree_util.tree_leaves(eqx.filter(study.problem, eqx.is_array))
+        leaves, key = jax.device_put((leaves, study.key), replicated)
         index_dtype = jnp.result_type(int)
-        return lambda indices: compiled(dynamic, key, jax.device_put(indices.astype(index_dtype), batched))
+        return lambda indices: compiled(leaves, key, jax.device_put(indices.astype(index_dtype), batched))
 
     def run(
         self,

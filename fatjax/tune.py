@@ -31,7 +31,6 @@ import functools
 import json
 import os
 import sys
-import tempfile
 from collections.abc import Mapping
 from typing import Any
 
@@ -44,6 +43,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from . import _defaults, statistics
 from ._checks import as_key, check_int, check_nonnegative, check_positive
+from ._engine import write_atomically
 from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
 from .constraints import Tunable
 from .controller import (
@@ -696,15 +696,8 @@ def save_params(path: str | os.PathLike, values: Mapping[str, Any], **meta) -> N
     a non-finite parameter value raises `ValueError`."""
     document = {"format": _FORMAT, "version": 1, "params": {name: np.asarray(v).tolist() for name, v in values.items()}}
     document.update(jsonable(meta))
-    folder = os.path.dirname(os.path.abspath(path))
-    descriptor, temporary = tempfile.mkstemp(dir=folder, prefix=".params-", suffix=".json")
-    try:
-        with os.fdopen(descriptor, "w") as file:
-            json.dump(document, file, indent=2, allow_nan=False)
-        os.replace(temporary, path)
-    except BaseException:
-        os.unlink(temporary)
-        raise
+    text = json.dumps(document, indent=2, allow_nan=False)
+    write_atomically(os.fspath(path), lambda file: file.write(text.encode()))
 
 
 def read_params(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict]:

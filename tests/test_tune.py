@@ -537,7 +537,7 @@ def test_saved_params_load_into_simulate_and_the_cli(tmp_path, capsys):
     path = tmp_path / "params.json"
     weight = np.array([[2.0, 0.5, 0.0], [0.5, 1.0, 0.0], [0.0, 0.0, 1.0]])
     tuning.save_params(path, {"a": [4.0, 6.0, 0.0], "gamma": [0.5, 0.5, 2.0], "weight": weight}, system="unicycle")
-    assert not list(tmp_path.glob(".params-*"))  # the temporary file was renamed, not left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["params.json"]  # the temporary file was renamed
     # A failed held-out member's final error is inf: the file stores it as null, it does not fail.
     tuning.save_params(tmp_path / "meta.json", {"a": [4.0, 6.0, 0.0]}, heldout={"final_errors": [0.5, np.inf]})
     assert tuning.read_params(tmp_path / "meta.json")[1]["heldout"] == {"final_errors": [0.5, None]}
