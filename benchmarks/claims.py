@@ -417,6 +417,13 @@ TUNING_ROWS = {
         ("--basis", "state-fourier"),
         ("--objective", "converged", "--tune", "a,b,gamma,period,dhat0"),
     ),
+    # The state basis with the heading gain's growth tuned too (the stall guide's argument:
+    # a state feedback through the basis is divided by a gain that grows like e^t).
+    "converged, a, b, gamma, rate, period, dhat0 (state-fourier basis)": (
+        "unicycle",
+        ("--basis", "state-fourier"),
+        ("--objective", "converged", "--tune", "a,b,gamma,rate,period,dhat0"),
+    ),
 }
 HEADLINE = "converged, a, b, gamma, dhat0"
 PARAMS = os.path.join(HERE, "results", "tuned")
@@ -716,6 +723,7 @@ STALL_TUNED = (
     "converged, a, b, gamma, dhat0",
     "converged, a, b, gamma, rate",
     "converged, a, b, gamma, period, dhat0 (state-fourier basis)",
+    "converged, a, b, gamma, rate, period, dhat0 (state-fourier basis)",
 )
 
 
