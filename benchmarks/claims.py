@@ -39,6 +39,10 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+
+import _common  # noqa: E402
+
 PUBLISHED = os.path.join(HERE, "results", "claims.json")
 # Where published tables are: the README and the documentation site's pages.
 DOCUMENTS = (
@@ -924,15 +928,6 @@ RENDERINGS = {
 # --- the command line ---------------------------------------------------------------------
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT, check=True
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def load_published(path: str = PUBLISHED) -> dict:
     if not os.path.exists(path):
         return {}
@@ -1033,7 +1028,7 @@ def main(argv=None) -> int:
             if claim.name not in failures:
                 print(f"holds {claim.name}")
         return 1 if failures or stale else 0
-    stamp = {"date": datetime.date.today().isoformat(), "commit": _commit()}
+    stamp = {"date": datetime.date.today().isoformat(), "commit": _common.commit()}
     for claim in claims:
         values = claim.measure()
         print(f"{claim.name}: {claim.command}", flush=True)

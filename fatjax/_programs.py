@@ -148,15 +148,16 @@ def load(name: str | None):
 def save(name: str | None, jitted, *args):
     """Export `jitted` at `args`, store it as `name` and return it (what this process then
     compiles, so that the next one finds that compile in JAX's cache too). False for a
-    study with no name, and for a program that cannot be exported (host callbacks), which
-    leaves a marker; a folder that cannot be written stores nothing."""
+    study with no name, and for a program that cannot be exported (host callbacks, or
+    anything else export refuses: the study is then traced as always), which leaves a
+    marker; a folder that cannot be written stores nothing."""
     if name is None:
         return False
     from ._engine import write_atomically
 
     try:
         exported = jax.export.export(jitted)(*args)
-    except NotImplementedError:  # "serialization of host_callbacks is not yet implemented"
+    except Exception:  # noqa: BLE001 - host callbacks ("not yet implemented"), or anything export refuses
         exported = False
     try:
         os.makedirs(os.path.dirname(_path(name)), exist_ok=True)

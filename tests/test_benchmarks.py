@@ -8,6 +8,7 @@ Set FATJAX_SKIP_BENCHMARK_SMOKE=1 to skip it (it takes a minute or two)."""
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -100,7 +101,7 @@ def test_every_published_benchmark_file_is_one_record(name):
     date and commit)."""
     record = _common.load(os.path.join(RESULTS, name))
     assert record["benchmark"] == name.removesuffix(".json")
-    assert record["command"].startswith("python benchmarks/") and record["date"][:4] == "2026"
+    assert record["command"].startswith("python benchmarks/") and re.fullmatch(r"\d{4}-\d\d-\d\dT.*", record["date"])
     assert isinstance(record["results"], dict) and record["results"]
 
 
