@@ -428,6 +428,13 @@ TUNING_ROWS = {
         ("--basis", "state-fourier"),
         ("--objective", "converged", "--tune", "a,b,gamma,rate,period,dhat0"),
     ),
+    # A bounded state basis (Gaussian bumps on a grid over the default box, 3 a state),
+    # its centres and radius tuned with the gains and dhat0.
+    "converged, a, b, gamma, centers, radius, dhat0 (radial basis)": (
+        "unicycle",
+        ("--basis", "radial"),
+        ("--objective", "converged", "--tune", "a,b,gamma,centers,radius,dhat0"),
+    ),
 }
 HEADLINE = "converged, a, b, gamma, dhat0"
 PARAMS = os.path.join(HERE, "results", "tuned")
