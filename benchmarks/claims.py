@@ -729,7 +729,7 @@ STALL_BASELINES = {
 
 
 # The tuning rows studied: the best of each kind (a time basis with and without dhat0 and
-# the gain's rate; each state basis tuned), not every objective.
+# the gain's rate; each state basis), not every objective.
 STALL_TUNED = (
     "converged, a, b, gamma, dhat0",
     "converged, a, b, gamma, rate",
