@@ -179,8 +179,8 @@ class AbstractSystem(eqx.Module):
     ) -> Float[Array, " m"]:
         """`P(x) v`, the closed loop's `xdot` for `u* = v` (eq. 4): from the closed form's
         nonzero entries where there is one, so that no matrix is built. In a lockstep
-        batch, `P`'s stacked matrix and its product were most of a step's kernels; written
-        out, the unicycle's whole step is about one fused kernel (benchmarks/README.md)."""
+        batch, the stacked matrix and its product were kernels of their own; written out, a
+        unicycle member's field is one fused kernel per stage (benchmarks/README.md)."""
         if weight is None:
             closed = self._closed_form(lambda system, x, v: _times(system.closed_form_projector(x), v), x, v)
             if closed is not None:
