@@ -1,7 +1,7 @@
 """Every result the README states, computed: one entry a result, with the command that
 gives it and how it is checked. Results, not timings (those are the benchmarks').
 
-    python benchmarks/claims.py [--check | --update] [--quick] [--only NAME ...] [--list]
+    python benchmarks/claims.py [--check | --update] [--quick] [--only NAME ...] [--jobs N] [--list]
 
 - no flag: measure the claims and print what they give;
 - `--check`: measure them again and compare with what is published, exit 1 naming each
@@ -13,7 +13,8 @@ gives it and how it is checked. Results, not timings (those are the benchmarks')
 - `--update`: measure, write `claims.json`, and rewrite the tables; `--render` only
   rewrites them from `claims.json` (after a change to how one is drawn);
 - `--quick`: only the claims marked quick (a few minutes: what CI checks); `--only`
-  names claims; `--list` lists them with their commands.
+  names claims; `--jobs N` measures N claims at once (each tuning run takes one core:
+  `--jobs 2` on two cores about halves a full check); `--list` lists them with their commands.
 
 A claim is measured as a user would get it: through the CLI where the README gives a
 command (a fresh process, as the user's), in process where it names a function. The
@@ -24,6 +25,7 @@ changes pass, a different answer does not) and, for a fraction, the stated 95 % 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import datetime
 import functools
@@ -980,23 +982,33 @@ def stale_documents(published: dict, documents=DOCUMENTS) -> list[str]:
     return problems
 
 
-def check(claims, published: dict) -> dict[str, list[str]]:
-    """Each claim measured again against its published numbers: `{name: problems}` for
-    those that no longer hold (a claim never published, or one that fails to run, fails)."""
-    failures = {}
-    for claim in claims:
-        if claim.name not in published:
-            failures[claim.name] = ["not published: run --update"]
-            continue
+def measured(claims, jobs: int = 1):
+    """`(claim, values or the exception it raised)` for each claim, as each finishes, with
+    up to `jobs` measured at once. Why: a claim's work is mostly `fatjax tune` processes,
+    one CPU core each, so on two cores two claims take about the time of one."""
+
+    def measure(claim):
         try:
-            measured = claim.measure()
-        except Exception as error:  # a claim that cannot be measured does not hold
-            failures[claim.name] = [f"could not be measured: {type(error).__name__}: {error}"]
-            continue
-        problems = claim.check(published[claim.name]["values"], measured)
-        if problems:
+            return claim, claim.measure()
+        except Exception as error:  # reported by the caller: a claim that cannot be measured
+            return claim, error
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
+        for future in concurrent.futures.as_completed([pool.submit(measure, claim) for claim in claims]):
+            yield future.result()
+
+
+def check(claims, published: dict, jobs: int = 1) -> dict[str, list[str]]:
+    """Each claim measured again against its published numbers: `{name: problems}` for
+    those that no longer hold (a claim never published, or one that fails to run, fails),
+    in the order of `claims`."""
+    failures = {claim.name: ["not published: run --update"] for claim in claims if claim.name not in published}
+    for claim, values in measured([c for c in claims if c.name in published], jobs):
+        if isinstance(values, Exception):  # a claim that cannot be measured does not hold
+            failures[claim.name] = [f"could not be measured: {type(values).__name__}: {values}"]
+        elif problems := claim.check(published[claim.name]["values"], values):
             failures[claim.name] = problems
-    return failures
+    return {claim.name: failures[claim.name] for claim in claims if claim.name in failures}
 
 
 def main(argv=None) -> int:
@@ -1008,7 +1020,11 @@ def main(argv=None) -> int:
     mode.add_argument("--list", action="store_true", help="list the claims and their commands")
     parser.add_argument("--quick", action="store_true", help="only the quick claims (what CI checks)")
     parser.add_argument("--only", nargs="+", metavar="NAME", help="only these claims")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N", help="claims measured at once (default 1)")
     args = parser.parse_args(argv)
+    if args.jobs < 1:
+        print(f"claims.py: --jobs must be a positive integer, got {args.jobs}", file=sys.stderr)
+        return 2
     claims = [c for c in CLAIMS if (not args.quick or c.quick) and (not args.only or c.name in args.only)]
     if args.only and len(claims) != len(set(args.only)):
         known = ", ".join(c.name for c in CLAIMS)
@@ -1026,7 +1042,7 @@ def main(argv=None) -> int:
         global _params_folder
         _params_folder = tempfile.mkdtemp(prefix="fatjax-claims-")
     if args.check:
-        failures = check(claims, published)
+        failures = check(claims, published, args.jobs)
         stale = stale_documents(published)
         for name, problems in failures.items():
             print(f"FAILS {name}:", *problems, sep="\n  ")
@@ -1037,8 +1053,12 @@ def main(argv=None) -> int:
                 print(f"holds {claim.name}")
         return 1 if failures or stale else 0
     stamp = {"date": datetime.date.today().isoformat(), "commit": _common.commit()}
-    for claim in claims:
-        values = claim.measure()
+    unmeasured = []
+    for claim, values in measured(claims, args.jobs):
+        if isinstance(values, Exception):
+            print(f"FAILS {claim.name}: could not be measured: {type(values).__name__}: {values}", flush=True)
+            unmeasured.append(claim.name)
+            continue
         print(f"{claim.name}: {claim.command}", flush=True)
         print(json.dumps(values, indent=1) if claim.render is None else claim.render(values), flush=True)
         if args.update:
@@ -1050,7 +1070,7 @@ def main(argv=None) -> int:
                 json.dump(published, file, indent=1)
                 file.write("\n")
             _write_documents(published)
-    return 0
+    return 1 if unmeasured else 0
 
 
 def _write_documents(published: dict) -> None:

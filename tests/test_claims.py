@@ -6,6 +6,7 @@ import dataclasses
 import importlib.util
 import os
 import sys
+import threading
 
 import equinox as eqx
 import numpy as np
@@ -108,3 +109,23 @@ def test_a_result_broken_on_purpose_fails_the_check_by_name(claims, monkeypatch,
 def test_only_names_known_claims(claims, capsys):
     assert claims.main(["--list", "--only", "no-such-claim"]) == 2
     assert "--only names claims of paper" in capsys.readouterr().err
+
+
+def test_jobs_measure_claims_at_once_and_report_them_in_order(claims):
+    def pair(barrier):
+        # Each measurement returns only once both are under way (or breaks the barrier).
+        def claim(name, value):
+            def measure():
+                barrier.wait()
+                return {"x": value}
+
+            return claims.Claim(name, "", measure, lambda published, measured: claims.close(published, measured))
+
+        return [claim("b", 2.0), claim("a", 1.0)]
+
+    published = {"a": {"values": {"x": 1.0}}, "b": {"values": {"x": 1.0}}}
+    failures = claims.check(pair(threading.Barrier(2, timeout=60)), published, jobs=2)
+    assert list(failures) == ["b"] and "measured 2" in " ".join(failures["b"])
+    # One at a time, the first waits for a second that never starts: both fail, named.
+    failures = claims.check(pair(threading.Barrier(2, timeout=0.5)), published, jobs=1)
+    assert list(failures) == ["b", "a"] and all("could not be measured" in f[0] for f in failures.values())
