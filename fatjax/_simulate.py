@@ -66,22 +66,19 @@ def _flat(unravel):
     solver's own work per step (stage sums, error estimate, dense output) and its
     transpose are then one array operation where they were one per leaf of `(x, z)` (and
     of the tuning cost's extra state): under `vmap`, batch 32, the rolling ball's tuning
-    loss 31.6 -> 23.0 ms and its gradient 167 -> 102 ms; the unicycle's loss unchanged."""
+    loss 31.6 -> 23.0 ms and its gradient 167 -> 102 ms; the unicycle's loss unchanged.
+    Not for lockstep batches, whose `(B, ...)` leaves would become strided slices of one
+    `(B, D)` array: 4.7 -> 6.6 s for 1,024 balls there."""
     return lambda t, y, args: ravel_pytree(_vector_field(t, unravel(y), args))[0]
 
 
-def _lockstep_vector_field(batch_system: bool, unravel, t, y, args):
-    """The closed loop of a lockstep batch, on its members' flat states as the rows of one
-    `(B, D)` array. With the field written entry by entry (`AbstractSystem.project`), XLA
-    fuses a member's whole field into about one kernel per stage: against the batch as a
-    pytree of `(B, ...)` leaves, 1,024 unicycles 0.66 -> 0.30 us per member-step, 1,024
-    rolling balls 1.95 -> 1.33 (one core, benchmarks/README.md)."""
+def _lockstep_vector_field(batch_system: bool, t, state, args):
     system, controller = args
-    field = _flat(unravel)
-    return eqx.filter_vmap(
-        lambda member, y: field(t, y, (member, controller)),
+    vmapped = eqx.filter_vmap(
+        lambda member, y: _vector_field(t, y, (member, controller)),
         in_axes=(eqx.if_array(0) if batch_system else None, 0),
-    )(system, y)
+    )
+    return vmapped(system, state)
 
 
 def _largest_member_rms(error) -> Array:
@@ -131,10 +128,8 @@ def _simulate(system, controller, x0, t0, t1, ts, n_points, options, throw, lock
         y0, unravel = ravel_pytree((x0, controller.init(system, x0)))
         term, stepsize_controller = diffrax.ODETerm(_flat(unravel)), options.stepsize_controller
     else:
-        z0 = jax.vmap(lambda x: controller.init(system, x))(x0)
-        unravel = ravel_pytree(jax.tree.map(lambda leaf: leaf[0], (x0, z0)))[1]
-        y0 = jax.vmap(lambda x, z: ravel_pytree((x, z))[0])(x0, z0)
-        term = diffrax.ODETerm(functools.partial(_lockstep_vector_field, lockstep, unravel))
+        y0 = (x0, jax.vmap(lambda x: controller.init(system, x))(x0))
+        term, unravel = diffrax.ODETerm(functools.partial(_lockstep_vector_field, lockstep)), None
         stepsize_controller = _lockstep_controller(options.stepsize_controller)
     if noise is not None:
         term = noise.terms(term.vector_field, key, y0.shape[0], x0.shape[0], x0.dtype)
@@ -159,7 +154,7 @@ def _simulate(system, controller, x0, t0, t1, ts, n_points, options, throw, lock
         adjoint=adjoint,
         max_steps=options.max_steps,
     )
-    xs, zs = jax.vmap(unravel if lockstep is None else jax.vmap(unravel))(saved.ys)
+    xs, zs = saved.ys if unravel is None else jax.vmap(unravel)(saved.ys)
     inputs = jax.vmap(lambda s, t, x, z: controller(t, x, z, s), in_axes=(None, 0, 0, 0))
     result, num_steps = RESULTS.promote(saved.result), saved.num_steps
     if lockstep is None:

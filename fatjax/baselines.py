@@ -88,7 +88,7 @@ class ProjectedFeedback(AbstractController):
     def __call__(self, t, x, z, system):
         ustar = -self.gain(t) * x
         return Feedback(
-            u=system.pseudoinverse(x) @ ustar, ustar=ustar, xdot=system.project(x, ustar), zdot=_no_state(x)
+            u=system.pseudoinverse(x) @ ustar, ustar=ustar, xdot=system.projector(x) @ ustar, zdot=_no_state(x)
         )
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-import functools
 import operator
 from collections.abc import Mapping
 from typing import Any, ClassVar, NamedTuple
@@ -171,12 +170,9 @@ class FATController(AbstractController):
 
     def __call__(self, t, x, dhat, system):
         psi = self.basis(t, x)
-        # `sum_i psi_i dhat_i` (eq. 11) term by term, not as `psi @ dhat`: the product is a
-        # dot kernel of its own in a lockstep batch, the terms fuse with the rest of the field.
-        estimate = functools.reduce(jnp.add, [psi[i] * dhat[i] for i in range(dhat.shape[0])])
-        ustar = -self.gain(t) * x - estimate - self.delta * self.robust(x)
+        ustar = -self.gain(t) * x - psi @ dhat - self.delta * self.robust(x)
         u = system.pseudoinverse(x, self.weight) @ ustar
-        xdot = system.project(x, ustar, self.weight)
+        xdot = system.projector(x, self.weight) @ ustar
         dhat_dot = self.gamma * psi[:, None] * x[None, :]
         return Feedback(u=u, ustar=ustar, xdot=xdot, zdot=dhat_dot)
 

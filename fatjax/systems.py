@@ -18,7 +18,6 @@ Systems know nothing of controllers.
 from __future__ import annotations
 
 import abc
-import functools
 from collections.abc import Callable
 from typing import ClassVar
 
@@ -43,9 +42,6 @@ __all__ = [
     "wrap_angle",
     "wrap_angles",
 ]
-
-# A matrix as its rows of entries, a constant entry as a Python number (a closed form's).
-Rows = list[list[Array | float]]
 
 
 @jax.custom_jvp
@@ -128,11 +124,8 @@ class AbstractSystem(eqx.Module):
         `pseudoinverse` solves the normal equations)."""
 
     @abc.abstractmethod
-    def closed_form_projector(self, x: Float[Array, " m"]) -> Float[Array, "m m"] | Rows | None:
-        """`P(x) = G G*` for `W = I` in closed form, or `None` (then `projector` uses `G G*`).
-
-        The closed form may be a matrix or its rows, lists of entries in which a constant is
-        a Python number: `project` then multiplies out only the entries that are not zero."""
+    def closed_form_projector(self, x: Float[Array, " m"]) -> Float[Array, "m m"] | None:
+        """`P(x) = G G*` for `W = I` in closed form, or `None` (then `projector` uses `G G*`)."""
 
     @abc.abstractmethod
     def default_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -147,8 +140,8 @@ class AbstractSystem(eqx.Module):
     def input_dim(self) -> int:
         return len(self.input_names)
 
-    def _closed_form(self, method, *args):
-        """`method(self, *args)` (of a `closed_form_*`), rematerialised under reverse mode: its
+    def _closed_form(self, method, x):
+        """`method(self, x)` (a `closed_form_*`), rematerialised under reverse mode: its
         entries are then recomputed inside their own transpose, where XLA fuses them,
         instead of each being stored for it as an array of its own. Under `vmap` this
         halves the kernels of the rolling ball's field's `jax.vjp` (36 to 22 at batch
@@ -156,7 +149,7 @@ class AbstractSystem(eqx.Module):
         (benchmarks/gradients.py); a pass with no reverse mode is unchanged."""
         # Only the arrays are arguments: a plant may hold functions (a user's field).
         arrays, rest = eqx.partition(self, eqx.is_array)
-        return jax.checkpoint(lambda a, *args: method(eqx.combine(a, rest), *args))(arrays, *args)
+        return jax.checkpoint(lambda a, x: method(eqx.combine(a, rest), x))(arrays, x)
 
     def pseudoinverse(self, x: Float[Array, " m"], weight: Float[Array, "m m"] | None = None) -> Float[Array, "n m"]:
         """`G*(x)` of eq. (3): the closed form where `W = I` and the plant has one."""
@@ -169,23 +162,10 @@ class AbstractSystem(eqx.Module):
     def projector(self, x: Float[Array, " m"], weight: Float[Array, "m m"] | None = None) -> Float[Array, "m m"]:
         """`P(x) = G G*`: the rank-n projection the restructured plant (4) moves along."""
         if weight is None:
-            closed = self._closed_form(lambda system, x: _as_matrix(system.closed_form_projector(x)), x)
+            closed = self._closed_form(type(self).closed_form_projector, x)
             if closed is not None:
                 return closed
         return self.input_matrix(x) @ self.pseudoinverse(x, weight)
-
-    def project(
-        self, x: Float[Array, " m"], v: Float[Array, " m"], weight: Float[Array, "m m"] | None = None
-    ) -> Float[Array, " m"]:
-        """`P(x) v`, the closed loop's `xdot` for `u* = v` (eq. 4): from the closed form's
-        nonzero entries where there is one, so that no matrix is built. In a lockstep
-        batch, the stacked matrix and its product were kernels of their own; written out, a
-        unicycle member's field is one fused kernel per stage (benchmarks/README.md)."""
-        if weight is None:
-            closed = self._closed_form(lambda system, x, v: _times(system.closed_form_projector(x), v), x, v)
-            if closed is not None:
-                return closed
-        return self.projector(x, weight) @ v
 
     def error(self, x: Float[Array, "... m"]) -> Float[Array, "... m"]:
         """The deviation from the goal `x = 0` that costs and convergence tests measure:
@@ -306,7 +286,7 @@ class Unicycle(AbstractSystem):
         # a kernel of its own, forward and (twice) in reverse.
         c, s = jnp.cos(x[2]), jnp.sin(x[2])
         cs = c * s
-        return [[c * c, cs, 0.0], [cs, s * s, 0.0], [0.0, 0.0, 1.0]]
+        return _stack_rows([[c * c, cs, 0.0], [cs, s * s, 0.0], [0.0, 0.0, 1.0]])
 
 
 class RollingBall(AbstractSystem):
@@ -395,41 +375,32 @@ class RollingBall(AbstractSystem):
     def closed_form_projector(self, x):
         R, sp, cp, s, c, _, inv_g, inv_e = self._trig(x)
         inv_D = inv_g * inv_e
+        zero, one = jnp.zeros_like(sp), jnp.ones_like(sp)
         off = R**2 * sp * cp * s**2 * inv_D
         p13, p23 = -R * cp * c * inv_e, R * sp * c * inv_e
         p14, p24 = R * sp * inv_g, R * cp * inv_g
         # P is symmetric (an orthogonal projection for W = I): rows equal columns g_i*.
-        return [
-            [R**2 * (R**2 * c**2 + sp**2 + cp**2 * c**2) * inv_D, off, p13, p14, 0.0],
-            [off, R**2 * (1 + R**2 - R**2 * s**2 - sp**2 * s**2) * inv_D, p23, p24, 0.0],
-            [p13, p23, inv_e, 0.0, 0.0],
-            [p14, p24, 0.0, inv_g, 0.0],
-            [0.0, 0.0, 0.0, 0.0, 1.0],
-        ]
+        return jnp.stack(
+            [
+                jnp.stack([R**2 * (R**2 * c**2 + sp**2 + cp**2 * c**2) * inv_D, off, p13, p14, zero]),
+                jnp.stack([off, R**2 * (1 + R**2 - R**2 * s**2 - sp**2 * s**2) * inv_D, p23, p24, zero]),
+                jnp.stack([p13, p23, inv_e, zero, zero]),
+                jnp.stack([p14, p24, zero, inv_g + zero, zero]),
+                jnp.stack([zero, zero, zero, zero, one]),
+            ]
+        )
 
 
-def _as_matrix(closed: Array | Rows | None) -> Array | None:
-    """A closed form as a matrix. Its constant entries take the shape and dtype of the
-    others (the state's), so that the matrix is built in that dtype under strict promotion."""
-    if not isinstance(closed, list):
-        return closed
-    like = next(entry for row in closed for entry in row if isinstance(entry, jax.Array))
-    entry = lambda e: e if isinstance(e, jax.Array) else jnp.full_like(like, e)
-    return jnp.stack([jnp.stack([entry(e) for e in row]) for row in closed])
+def _stack_rows(rows) -> Array:
+    """An `m x n` matrix from rows of scalars that may be Python numbers or arrays.
 
-
-def _times(closed: Array | Rows | None, v: Array) -> Array | None:
-    """`closed @ v`, for rows entry by entry: a zero entry contributes no operation, a one
-    its component as it is."""
-    if not isinstance(closed, list):
-        return None if closed is None else closed @ v
-
-    def row_times(row):
-        constant = lambda e: not isinstance(e, jax.Array)
-        terms = [v[j] if constant(e) and e == 1 else e * v[j] for j, e in enumerate(row) if not constant(e) or e != 0]
-        return functools.reduce(jnp.add, terms) if terms else jnp.zeros_like(v[0])
-
-    return jnp.stack([row_times(row) for row in closed])
+    The Python numbers (the constant entries) take the arrays' shape and dtype, so that
+    the matrix is built in the state's dtype under strict promotion.
+    """
+    like = next(entry for row in rows for entry in row if isinstance(entry, jax.Array))
+    return jnp.stack(
+        [jnp.stack([jnp.full_like(like, e) if not isinstance(e, jax.Array) else e for e in row]) for row in rows]
+    )
 
 
 class BrockettIntegrator(AbstractSystem):
@@ -450,7 +421,7 @@ class BrockettIntegrator(AbstractSystem):
     input_units: ClassVar[tuple[str, ...]] = ("", "")
 
     def input_matrix(self, x):
-        return _as_matrix([[1.0, 0.0], [0.0, 1.0], [-x[1], x[0]]])
+        return _stack_rows([[1.0, 0.0], [0.0, 1.0], [-x[1], x[0]]])
 
     def closed_form_pseudoinverse(self, x):
         return None
@@ -535,7 +506,7 @@ class KinematicCar(AbstractSystem):
 
     def input_matrix(self, x):
         theta, phi = x[2], x[3]
-        return _as_matrix(
+        return _stack_rows(
             [[jnp.cos(theta), 0.0], [jnp.sin(theta), 0.0], [jnp.tan(phi) / self.wheelbase, 0.0], [0.0, 1.0]]
         )
 
@@ -578,7 +549,7 @@ class UnicycleTrailer(AbstractSystem):
 
     def input_matrix(self, x):
         theta0, theta1 = x[2], x[3]
-        return _as_matrix(
+        return _stack_rows(
             [[jnp.cos(theta0), 0.0], [jnp.sin(theta0), 0.0], [0.0, 1.0], [jnp.sin(theta0 - theta1) / self.length, 0.0]]
         )
 

@@ -2,7 +2,7 @@
 
 Every named plant of `fatjax.zoo.SETUPS` (plus a user's `ControlAffine` and a longer
 chained form) is run through one battery: `G` has shape `(m, n)`, `G* G = I`, `P` is an
-idempotent rank-`n` projection equal to `G G*` (and `project` its product), closed forms equal the generic ones,
+idempotent rank-`n` projection equal to `G G*`, closed forms equal the generic ones,
 `error` wraps exactly the `rad` states, `default_box` has the state's shape. A new plant
 joins by its registry entry. The abstract/final pattern is checked too: no class
 overrides a concrete method of its abstract base, and fixed names are class variables.
@@ -11,7 +11,6 @@ overrides a concrete method of its abstract base, and fixed names are class vari
 import dataclasses
 import inspect
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -90,24 +89,6 @@ def test_closed_forms_are_the_generic_ones(name):
         for form, reference in zip(closed, generic):
             if form is not None:
                 np.testing.assert_allclose(form, reference, atol=1e-9)
-
-
-@pytest.mark.parametrize("weighted", [False, True], ids=["W=I", "W"])
-@pytest.mark.parametrize("name", NAMES)
-def test_project_is_the_projector_times_the_vector(name, weighted):
-    # `project` multiplies out a closed form's rows entry by entry; `projector` builds the
-    # matrix. Both from the same closed form, so they must agree with numpy's product.
-    system = PLANTS[name]
-    W = _spd(system.state_dim) if weighted else None
-    for x in _states(system, 6):
-        v = jnp.asarray(rng.normal(size=system.state_dim))
-        expected = np.asarray(system.projector(x, W)) @ np.asarray(v)
-        np.testing.assert_allclose(system.project(x, v, W), expected, rtol=1e-12, atol=1e-12)
-    # A closed form's constants take the state's dtype (the plant's own arrays cast too,
-    # as the simulator casts them).
-    system32 = jax.tree.map(lambda leaf: leaf.astype(jnp.float32) if eqx.is_inexact_array(leaf) else leaf, system)
-    x32 = _states(system, 1)[0].astype(jnp.float32)
-    assert system32.project(x32, x32).dtype == jnp.float32
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -111,10 +111,7 @@ def test_gradient_matches_central_differences(every_objective):
     flat, unflatten = ravel_pytree(theta)
     (loss, members), gradient = smooth["value_and_grad"](theta, X0S)
     gradient = ravel_pytree(gradient)[0]
-    # The loss beside the gradient is the loss: to rounding, as the two are different XLA
-    # programs (their fused multiply-adds may contract differently).
-    assert not np.any(members.failed)
-    assert float(loss) == pytest.approx(float(smooth["batch"](theta, X0S)), rel=1e-12)
+    assert not np.any(members.failed) and loss == smooth["batch"](theta, X0S)
     assert np.all(np.isfinite(gradient))
     assert np.count_nonzero(gradient == 0) == 3  # only the unused upper triangle of W's factor
     h = 1e-4
