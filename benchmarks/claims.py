@@ -13,8 +13,8 @@ gives it and how it is checked. Results, not timings (those are the benchmarks')
 - `--update`: measure, write `claims.json`, and rewrite the tables; `--render` only
   rewrites them from `claims.json` (after a change to how one is drawn);
 - `--quick`: only the claims marked quick (a few minutes: what CI checks); `--only`
-  names claims; `--jobs N` measures N claims at once (each tuning run takes one core:
-  `--jobs 2` on two cores about halves a full check); `--list` lists them with their commands.
+  names claims; `--jobs N` measures N claims at once (each tuning run takes one core,
+  so on two cores `--jobs 2` keeps both busy); `--list` lists them with their commands.
 
 A claim is measured as a user would get it: through the CLI where the README gives a
 command (a fresh process, as the user's), in process where it names a function. The
@@ -985,7 +985,7 @@ def stale_documents(published: dict, documents=DOCUMENTS) -> list[str]:
 def measured(claims, jobs: int = 1):
     """`(claim, values or the exception it raised)` for each claim, as each finishes, with
     up to `jobs` measured at once. Why: a claim's work is mostly `fatjax tune` processes,
-    one CPU core each, so on two cores two claims take about the time of one."""
+    one CPU core each, so two claims can run side by side on two cores."""
 
     def measure(claim):
         try:
