@@ -998,6 +998,10 @@ def measured(claims, jobs: int = 1):
             yield future.result()
 
 
+def _unmeasured(error: Exception) -> str:
+    return f"could not be measured: {type(error).__name__}: {error}"
+
+
 def check(claims, published: dict, jobs: int = 1) -> dict[str, list[str]]:
     """Each claim measured again against its published numbers: `{name: problems}` for
     those that no longer hold (a claim never published, or one that fails to run, fails),
@@ -1005,7 +1009,7 @@ def check(claims, published: dict, jobs: int = 1) -> dict[str, list[str]]:
     failures = {claim.name: ["not published: run --update"] for claim in claims if claim.name not in published}
     for claim, values in measured([c for c in claims if c.name in published], jobs):
         if isinstance(values, Exception):  # a claim that cannot be measured does not hold
-            failures[claim.name] = [f"could not be measured: {type(values).__name__}: {values}"]
+            failures[claim.name] = [_unmeasured(values)]
         elif problems := claim.check(published[claim.name]["values"], values):
             failures[claim.name] = problems
     return {claim.name: failures[claim.name] for claim in claims if claim.name in failures}
@@ -1056,7 +1060,7 @@ def main(argv=None) -> int:
     unmeasured = []
     for claim, values in measured(claims, args.jobs):
         if isinstance(values, Exception):
-            print(f"FAILS {claim.name}: could not be measured: {type(values).__name__}: {values}", flush=True)
+            print(f"FAILS {claim.name}: {_unmeasured(values)}", flush=True)
             unmeasured.append(claim.name)
             continue
         print(f"{claim.name}: {claim.command}", flush=True)
