@@ -22,6 +22,7 @@ from jaxtyping import Array, Float, Int
 
 from ._adjoint import solve_at
 from ._checks import as_key, check_finite, check_int, concrete
+from ._fusion import multiply_adds
 from ._options import SolveOptions
 from ._results import RESULTS
 from .controller import AbstractController
@@ -66,19 +67,22 @@ def _flat(unravel):
     solver's own work per step (stage sums, error estimate, dense output) and its
     transpose are then one array operation where they were one per leaf of `(x, z)` (and
     of the tuning cost's extra state): under `vmap`, batch 32, the rolling ball's tuning
-    loss 31.6 -> 23.0 ms and its gradient 167 -> 102 ms; the unicycle's loss unchanged.
-    Not for lockstep batches, whose `(B, ...)` leaves would become strided slices of one
-    `(B, D)` array: 4.7 -> 6.6 s for 1,024 balls there."""
+    loss 31.6 -> 23.0 ms and its gradient 167 -> 102 ms; the unicycle's loss unchanged."""
     return lambda t, y, args: ravel_pytree(_vector_field(t, unravel(y), args))[0]
 
 
-def _lockstep_vector_field(batch_system: bool, t, state, args):
+def _lockstep_vector_field(batch_system: bool, unravel, t, y, args):
+    """The closed loop of a lockstep batch, on its members' flat states as the rows of one
+    `(B, D)` array, with the field's small products written out (`multiply_adds`): XLA
+    then fuses a member's field into about one kernel per stage, 49 kernels in a unicycle's
+    compiled step against 86 with the batch as `(B, ...)` leaves and its products as
+    `dot`s (benchmarks/README.md, section 6)."""
     system, controller = args
-    vmapped = eqx.filter_vmap(
-        lambda member, y: _vector_field(t, y, (member, controller)),
+    field = multiply_adds(_flat(unravel))
+    return eqx.filter_vmap(
+        lambda member, y: field(t, y, (member, controller)),
         in_axes=(eqx.if_array(0) if batch_system else None, 0),
-    )
-    return vmapped(system, state)
+    )(system, y)
 
 
 def _largest_member_rms(error) -> Array:
@@ -128,8 +132,10 @@ def _simulate(system, controller, x0, t0, t1, ts, n_points, options, throw, lock
         y0, unravel = ravel_pytree((x0, controller.init(system, x0)))
         term, stepsize_controller = diffrax.ODETerm(_flat(unravel)), options.stepsize_controller
     else:
-        y0 = (x0, jax.vmap(lambda x: controller.init(system, x))(x0))
-        term, unravel = diffrax.ODETerm(functools.partial(_lockstep_vector_field, lockstep)), None
+        z0 = jax.vmap(lambda x: controller.init(system, x))(x0)
+        unravel = ravel_pytree(jax.tree.map(lambda leaf: leaf[0], (x0, z0)))[1]
+        y0 = jax.vmap(lambda x, z: ravel_pytree((x, z))[0])(x0, z0)
+        term = diffrax.ODETerm(functools.partial(_lockstep_vector_field, lockstep, unravel))
         stepsize_controller = _lockstep_controller(options.stepsize_controller)
     if noise is not None:
         term = noise.terms(term.vector_field, key, y0.shape[0], x0.shape[0], x0.dtype)
@@ -154,7 +160,7 @@ def _simulate(system, controller, x0, t0, t1, ts, n_points, options, throw, lock
         adjoint=adjoint,
         max_steps=options.max_steps,
     )
-    xs, zs = saved.ys if unravel is None else jax.vmap(unravel)(saved.ys)
+    xs, zs = jax.vmap(unravel if lockstep is None else jax.vmap(unravel))(saved.ys)
     inputs = jax.vmap(lambda s, t, x, z: controller(t, x, z, s), in_axes=(None, 0, 0, 0))
     result, num_steps = RESULTS.promote(saved.result), saved.num_steps
     if lockstep is None:
