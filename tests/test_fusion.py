@@ -1,0 +1,96 @@
+"""`multiply_adds`, the lockstep field's rewrite of small products: the same values as
+numpy's products, no `dot` left where one was small, the others left alone, and the same
+derivatives; over the registry's plants, the written-out closed loop equals the plain one."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+import fatjax
+from fatjax import zoo
+from fatjax._fusion import multiply_adds
+from fatjax._simulate import _flat, _lockstep_vector_field, _vector_field
+
+rng = np.random.default_rng(0)
+
+
+def _primitives(fn, *args) -> set[str]:
+    return {eqn.primitive.name for eqn in jax.make_jaxpr(fn)(*args).jaxpr.eqns}
+
+
+@pytest.mark.parametrize(
+    "fn, reference, shapes",
+    [
+        (lambda a, b: a @ b, np.matmul, [(3, 3), (3,)]),  # P(x) u*
+        (lambda a, b: a @ b, np.matmul, [(4,), (4, 2)]),  # psi @ dhat
+        (lambda a, b: a @ b, np.matmul, [(2, 5), (5, 3)]),
+        (
+            lambda a, b: jnp.tensordot(a, b, axes=([0], [1])),
+            lambda a, b: np.tensordot(a, b, axes=([0], [1])),
+            [(3, 2), (4, 3)],
+        ),
+        (jnp.vdot, np.vdot, [(6,), (6,)]),
+    ],
+)
+def test_small_products_are_written_out_with_numpys_values(fn, reference, shapes):
+    a, b = (rng.normal(size=shape) for shape in shapes)
+    written = multiply_adds(fn)
+    assert "dot_general" in _primitives(fn, a, b)
+    assert "dot_general" not in _primitives(written, a, b)
+    np.testing.assert_allclose(written(a, b), reference(a, b), rtol=1e-13)
+
+
+def test_long_and_batched_products_stay_dots():
+    long = rng.normal(size=(3, 40)), rng.normal(size=40)
+    batched = rng.normal(size=(5, 3, 3)), rng.normal(size=(5, 3))
+    matvecs = lambda a, b: jnp.einsum("bij,bj->bi", a, b)
+    assert "dot_general" in _primitives(multiply_adds(lambda a, b: a @ b), *long)
+    assert "dot_general" in _primitives(multiply_adds(matvecs), *batched)
+    np.testing.assert_allclose(multiply_adds(matvecs)(*batched), np.einsum("bij,bj->bi", *batched), rtol=1e-13)
+
+
+def test_derivatives_match_finite_differences():
+    a, b = rng.normal(size=(3, 3)), rng.normal(size=3)
+    f = multiply_adds(lambda a, b: jnp.sin(a @ b) @ b)
+    grad = jax.grad(f, argnums=(0, 1))(a, b)
+    eps = 1e-6
+    for k, (x, g) in enumerate(zip((a, b), grad)):
+        for index in np.ndindex(x.shape):
+            up, down = [np.array(a), np.array(b)], [np.array(a), np.array(b)]
+            up[k][index] += eps
+            down[k][index] -= eps
+            assert float(g[index]) == pytest.approx((float(f(*up)) - float(f(*down))) / (2 * eps), rel=1e-6, abs=1e-9)
+
+
+def test_pytrees_and_static_parts_pass_through():
+    # A module holding a function (as a user's plant may) and a tuple of outputs.
+    system = fatjax.ControlAffine(fatjax.Unicycle().input_matrix, 3, 2)
+    x = jnp.array([0.3, -0.2, 1.1])
+    fn = lambda system, x: (system.projector(x) @ x, system.input_matrix(x))
+    for got, want in zip(multiply_adds(fn)(system, x), fn(system, x)):
+        np.testing.assert_allclose(got, want, rtol=1e-13)
+
+
+@pytest.mark.parametrize("name", sorted(zoo.SETUPS))
+def test_closed_loop_written_out_equals_the_model(name):
+    setup = zoo.SETUPS[name]()
+    system, controller = setup.system, setup.controller
+    x = jnp.asarray(setup.x0, dtype=float) * 0.7 + 0.1
+    state = (x, controller.init(system, x))
+    field = lambda t, state: _vector_field(t, state, (system, controller))
+    for got, want in zip(jax.tree.leaves(multiply_adds(field)(1.3, state)), jax.tree.leaves(field(1.3, state))):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_lockstep_field_has_no_small_dots():
+    setup = fatjax.paper.unicycle()
+    x0s = jnp.tile(setup.x0, (4, 1))
+    z0s = jax.vmap(lambda x: setup.controller.init(setup.system, x))(x0s)
+    unravel = ravel_pytree((x0s[0], z0s[0]))[1]
+    ys = jax.vmap(lambda x, z: ravel_pytree((x, z))[0])(x0s, z0s)
+    args = (setup.system, setup.controller)
+    field = lambda ys: _lockstep_vector_field(False, unravel, 1.0, ys, args)
+    assert "dot_general" in _primitives(lambda ys: jax.vmap(lambda y: _flat(unravel)(1.0, y, args))(ys), ys)
+    assert "dot_general" not in _primitives(field, ys)
