@@ -14,7 +14,9 @@ gives it and how it is checked. Results, not timings (those are the benchmarks')
   rewrites them from `claims.json` (after a change to how one is drawn);
 - `--quick`: only the claims marked quick (a few minutes: what CI checks); `--only`
   names claims; `--jobs N` measures N claims at once (each tuning run takes one core,
-  so on two cores `--jobs 2` keeps both busy); `--list` lists them with their commands.
+  so on two cores `--jobs 2` keeps both busy; a claim that reads others' outputs, such as
+  the stall table the tuned parameters, starts after them); `--list` lists them with
+  their commands.
 
 A claim is measured as a user would get it: through the CLI where the README gives a
 command (a fresh process, as the user's), in process where it names a function. The
@@ -71,6 +73,9 @@ class Claim:
     check: Callable[[dict, dict], list[str]]
     render: Callable[[dict], str] | None = None
     quick: bool = False
+    # Claims whose published output (e.g. parameter files) this one reads: measured after
+    # them when they are measured in the same run.
+    after: tuple[str, ...] = ()
 
 
 # --- how results are compared -------------------------------------------------------------
@@ -916,7 +921,7 @@ CLAIMS = (
         Claim(_tuning_claim(row), _tuning_command(row), functools.partial(_tuning, row), _tuning_check)
         for row in TUNING_ROWS
     ),
-    # After the tuning rows: it studies their published parameters.
+    # It studies the tuning rows' published parameters.
     Claim(
         "beyond-the-stall",
         f"fatjax montecarlo SYSTEM --n {STALL_N} --seed {STALL_SEED} --t1 T [--controller C | --params F] "
@@ -924,6 +929,7 @@ CLAIMS = (
         _stall,
         _stall_check,
         _stall_render,
+        after=tuple(_tuning_claim(row) for row in STALL_TUNED),
     ),
 )
 # Tables drawn from several claims' measurements (rendered, not measured twice): block name
@@ -985,7 +991,10 @@ def stale_documents(published: dict, documents=DOCUMENTS) -> list[str]:
 def measured(claims, jobs: int = 1):
     """`(claim, values or the exception it raised)` for each claim, as each finishes, with
     up to `jobs` measured at once. Why: a claim's work is mostly `fatjax tune` processes,
-    one CPU core each, so two claims can run side by side on two cores."""
+    one CPU core each, so two claims can run side by side on two cores. A claim starts once
+    the claims it reads (`after`) among `claims` have finished; if one of those failed, it
+    fails too, as it would read their outputs of before."""
+    names = {claim.name for claim in claims}
 
     def measure(claim):
         try:
@@ -993,9 +1002,29 @@ def measured(claims, jobs: int = 1):
         except Exception as error:  # reported by the caller: a claim that cannot be measured
             return claim, error
 
+    pending, running, finished, failed = list(claims), set(), set(), set()
     with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
-        for future in concurrent.futures.as_completed([pool.submit(measure, claim) for claim in claims]):
-            yield future.result()
+        while pending or running:
+            ready = [c for c in pending if all(n in finished or n not in names for n in c.after)]
+            if not ready and not running:  # nothing to wait for: every pending claim waits on another
+                raise ValueError(f"claims that read each other: {', '.join(c.name for c in pending)}")
+            for claim in ready:
+                pending.remove(claim)
+                if broken := [n for n in claim.after if n in failed]:
+                    failed.add(claim.name)
+                    finished.add(claim.name)
+                    yield claim, RuntimeError(f"it reads {', '.join(broken)}, which could not be measured")
+                else:
+                    running.add(pool.submit(measure, claim))
+            if not running:
+                continue
+            done, running = concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)
+            for future in done:
+                claim, values = future.result()
+                finished.add(claim.name)
+                if isinstance(values, Exception):
+                    failed.add(claim.name)
+                yield claim, values
 
 
 def _unmeasured(error: Exception) -> str:

@@ -7,6 +7,7 @@ import importlib.util
 import os
 import sys
 import threading
+import time
 
 import equinox as eqx
 import numpy as np
@@ -129,3 +130,34 @@ def test_jobs_measure_claims_at_once_and_report_them_in_order(claims):
     # One at a time, the first waits for a second that never starts: both fail, named.
     failures = claims.check(pair(threading.Barrier(2, timeout=0.5)), published, jobs=1)
     assert list(failures) == ["b", "a"] and all("could not be measured" in f[0] for f in failures.values())
+
+
+def test_a_claim_waits_for_the_claims_it_reads(claims):
+    order = []
+
+    def claim(name, *, after=(), fails=False):
+        def measure():
+            time.sleep(0.2 if name == "tuned" else 0)
+            order.append(name)
+            if fails:
+                raise RuntimeError("broken")
+            return {"x": 1.0}
+
+        return claims.Claim(name, "", measure, lambda published, measured: [], after=after)
+
+    # Two at once: the study starts only after the tuning it reads, however slow.
+    results = {
+        c.name: v
+        for c, v in claims.measured([claim("tuned"), claim("study", after=("tuned",)), claim("other")], jobs=2)
+    }
+    assert order.index("study") > order.index("tuned") and sorted(results) == sorted(order) == [
+        "other",
+        "study",
+        "tuned",
+    ]
+    # A claim it reads that cannot be measured: it is not measured, and says why.
+    order.clear()
+    results = {c.name: v for c, v in claims.measured([claim("tuned", fails=True), claim("study", after=("tuned",))])}
+    assert order == ["tuned"] and "reads tuned, which could not be measured" in str(results["study"])
+    # Another claim it reads that is not in this run (published already): no wait.
+    assert [c.name for c, _ in claims.measured([claim("study", after=("tuned",))])] == ["study"]
