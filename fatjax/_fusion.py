@@ -2,9 +2,9 @@
 
 Why: a model is written as matrices (`P(x) @ u*`, `psi @ dhat`), and on a CPU XLA gives
 every `dot` a kernel of its own, which the elementwise work around it cannot fuse into.
-In a lockstep batch those kernels (and the stacked matrices they read) were most of a
-step; with the products written out entry by entry, XLA fuses a unicycle's whole field
-into about one kernel per stage (benchmarks/README.md, section 6). The rewrite is applied
+In a lockstep batch those kernels were a good part of a step; with the products written
+out, XLA fuses them with the rest of the field: a unicycle's compiled step has 54 kernels
+against 86 (benchmarks/README.md, "What was done"). The rewrite is applied
 to the lockstep field only: under reverse mode the products as `dot`s are the cheaper
 (the rolling ball's tuning gradient was 1.5x slower with them written out), and the
 one-member path, which tuning differentiates, keeps the model as it is written.
@@ -27,9 +27,8 @@ _LONGEST = 16
 
 def multiply_adds(fn):
     """`fn` with every small `dot_general` of its trace (one contracting axis, no batch
-    axes, at most `_LONGEST` long) as a sum of products, the rest of it as it is. The
-    same values to rounding: the sum's order is the `dot`'s, its multiply-adds may be
-    contracted differently."""
+    axes, at most `_LONGEST` long) as a sum of products, the rest of it as it is: the
+    same values to rounding (XLA may contract the multiply-adds differently from a `dot`)."""
 
     @functools.wraps(fn)
     def written_out(*args):
@@ -56,8 +55,9 @@ def _evaluate(jaxpr, consts, args):
         if eqn.primitive is lax.dot_general_p and _small(eqn, *values):
             outs = [_products(*values, eqn.params["dimension_numbers"][0])]
         else:
+            subfuns, params = _bind_arguments(eqn)
             with eqn.ctx.manager:
-                outs = eqn.primitive.bind(*_subfuns(eqn), *values, **_bind_params(eqn))
+                outs = eqn.primitive.bind(*subfuns, *values, **params)
             outs = outs if eqn.primitive.multiple_results else [outs]
         for var, value in zip(eqn.outvars, outs):
             env[var] = value
@@ -87,12 +87,8 @@ def _products(lhs, rhs, axes):
     return functools.reduce(lax.add, [term(k) for k in range(lhs.shape[i])])
 
 
-def _bind_params(eqn) -> dict:
-    # JAX 0.7 returns `(subfuns, params)` here, later versions the params alone.
+def _bind_arguments(eqn) -> tuple[list, dict]:
+    """What `eqn`'s primitive is bound with besides its operands: JAX 0.7 gives
+    `(subfuns, params)`, later versions the params alone."""
     bound = eqn.primitive.get_bind_params(eqn.params)
-    return bound[1] if isinstance(bound, tuple) else bound
-
-
-def _subfuns(eqn) -> list:
-    bound = eqn.primitive.get_bind_params(eqn.params)
-    return bound[0] if isinstance(bound, tuple) else []
+    return bound if isinstance(bound, tuple) else ([], bound)

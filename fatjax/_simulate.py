@@ -73,10 +73,10 @@ def _flat(unravel):
 
 def _lockstep_vector_field(batch_system: bool, unravel, t, y, args):
     """The closed loop of a lockstep batch, on its members' flat states as the rows of one
-    `(B, D)` array, with the field's small products written out (`multiply_adds`): XLA
-    then fuses a member's field into about one kernel per stage, 49 kernels in a unicycle's
-    compiled step against 86 with the batch as `(B, ...)` leaves and its products as
-    `dot`s (benchmarks/README.md, section 6)."""
+    `(B, D)` array, with the field's small products written out (`multiply_adds`), which
+    XLA then fuses with the rest of the field: 54 kernels in a unicycle's compiled step
+    against 86 with the batch as `(B, ...)` leaves and the products as `dot`s
+    (benchmarks/README.md, "What was done")."""
     system, controller = args
     field = multiply_adds(_flat(unravel))
     return eqx.filter_vmap(
