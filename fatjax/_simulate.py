@@ -22,7 +22,7 @@ from jaxtyping import Array, Float, Int
 
 from ._adjoint import solve_at
 from ._checks import as_key, check_finite, check_int, concrete
-from ._fusion import multiply_adds
+from ._fusion import for_fusion
 from ._options import SolveOptions
 from ._results import RESULTS
 from .controller import AbstractController
@@ -73,12 +73,13 @@ def _flat(unravel):
 
 def _lockstep_vector_field(batch_system: bool, unravel, t, y, args):
     """The closed loop of a lockstep batch, on its members' flat states as the rows of one
-    `(B, D)` array, with the field's small products written out (`multiply_adds`), which
-    XLA then fuses with the rest of the field: 54 kernels in a unicycle's compiled step
-    against 86 with the batch as `(B, ...)` leaves and the products as `dot`s
-    (benchmarks/README.md, "What was done")."""
+    `(B, D)` array, with the field rewritten for XLA's fusion (`for_fusion`): its small
+    products written out, which XLA fuses with the rest of the field (54 kernels in a
+    unicycle's compiled step against 86 with the batch as `(B, ...)` leaves and the
+    products as `dot`s), and each transcendental computed once, not once for every fused
+    entry that reads it (benchmarks/README.md, "What was done")."""
     system, controller = args
-    field = multiply_adds(_flat(unravel))
+    field = for_fusion(_flat(unravel))
     return eqx.filter_vmap(
         lambda member, y: field(t, y, (member, controller)),
         in_axes=(eqx.if_array(0) if batch_system else None, 0),

@@ -1,6 +1,7 @@
-"""`multiply_adds`, the lockstep field's rewrite of small products: the same values as
-numpy's products, no `dot` left where one was small, the others left alone, and the same
-derivatives; over the registry's plants, the written-out closed loop equals the plain one."""
+"""`for_fusion`, the lockstep field's rewrite: small products the same values as numpy's,
+no `dot` left where one was small, the others left alone, transcendentals materialised
+with their exact values, calls inlined, the same derivatives; over the registry's plants,
+the rewritten closed loop equals the plain one."""
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +11,7 @@ from jax.flatten_util import ravel_pytree
 
 import fatjax
 from fatjax import zoo
-from fatjax._fusion import multiply_adds
+from fatjax._fusion import for_fusion
 from fatjax._simulate import _flat, _lockstep_vector_field, _vector_field
 
 rng = np.random.default_rng(0)
@@ -36,7 +37,7 @@ def _primitives(fn, *args) -> set[str]:
 )
 def test_small_products_are_written_out_with_numpys_values(fn, reference, shapes):
     a, b = (rng.normal(size=shape) for shape in shapes)
-    written = multiply_adds(fn)
+    written = for_fusion(fn)
     assert "dot_general" in _primitives(fn, a, b)
     assert "dot_general" not in _primitives(written, a, b)
     np.testing.assert_allclose(written(a, b), reference(a, b), rtol=1e-13)
@@ -46,14 +47,14 @@ def test_long_and_batched_products_stay_dots():
     long = rng.normal(size=(3, 40)), rng.normal(size=40)
     batched = rng.normal(size=(5, 3, 3)), rng.normal(size=(5, 3))
     matvecs = lambda a, b: jnp.einsum("bij,bj->bi", a, b)
-    assert "dot_general" in _primitives(multiply_adds(lambda a, b: a @ b), *long)
-    assert "dot_general" in _primitives(multiply_adds(matvecs), *batched)
-    np.testing.assert_allclose(multiply_adds(matvecs)(*batched), np.einsum("bij,bj->bi", *batched), rtol=1e-13)
+    assert "dot_general" in _primitives(for_fusion(lambda a, b: a @ b), *long)
+    assert "dot_general" in _primitives(for_fusion(matvecs), *batched)
+    np.testing.assert_allclose(for_fusion(matvecs)(*batched), np.einsum("bij,bj->bi", *batched), rtol=1e-13)
 
 
 def test_derivatives_match_finite_differences():
     a, b = rng.normal(size=(3, 3)), rng.normal(size=3)
-    f = multiply_adds(lambda a, b: jnp.sin(a @ b) @ b)
+    f = for_fusion(lambda a, b: jnp.sin(a @ b) @ b)
     grad = jax.grad(f, argnums=(0, 1))(a, b)
     eps = 1e-6
     for k, (x, g) in enumerate(zip((a, b), grad)):
@@ -64,12 +65,34 @@ def test_derivatives_match_finite_differences():
             assert float(g[index]) == pytest.approx((float(f(*up)) - float(f(*down))) / (2 * eps), rel=1e-6, abs=1e-9)
 
 
+def test_transcendentals_are_materialised_with_their_values():
+    # A value read by several fused entries is computed once: through a reduction, which
+    # must give the value itself, infinities and NaNs included.
+    f = lambda x: jnp.stack([jnp.cos(x[0]) * x[1], jnp.cos(x[0]) * x[2], jnp.exp(x[1]) + jnp.sqrt(x[2])])
+    written = for_fusion(f)
+    assert "reduce_max" in _primitives(written, jnp.ones(3))
+    assert "reduce_max" not in _primitives(f, jnp.ones(3))
+    for x in ([0.3, -1.2, 2.0], [np.inf, 1.0, 1.0], [np.nan, 1.0, 1.0], [0.0, -np.inf, 0.0], [1e300, 800.0, 4.0]):
+        np.testing.assert_array_equal(jax.jit(written)(jnp.array(x)), jax.jit(f)(jnp.array(x)))
+
+
+def test_calls_are_inlined():
+    # The closed forms of P(x) are checkpointed, and jnp's functions are jitted: the
+    # products and transcendentals inside them are rewritten too.
+    inner = jax.checkpoint(lambda a, b: jnp.sin(a) @ b)
+    f = jax.jit(lambda a, b: inner(a, b) + jnp.cumsum(b))
+    a, b = rng.normal(size=(3, 3)), rng.normal(size=3)
+    assert "dot_general" not in _primitives(for_fusion(f), a, b)
+    assert "reduce_max" in _primitives(for_fusion(f), a, b)
+    np.testing.assert_allclose(for_fusion(f)(a, b), f(a, b), rtol=1e-13)
+
+
 def test_pytrees_and_static_parts_pass_through():
     # A module holding a function (as a user's plant may) and a tuple of outputs.
     system = fatjax.ControlAffine(fatjax.Unicycle().input_matrix, 3, 2)
     x = jnp.array([0.3, -0.2, 1.1])
     fn = lambda system, x: (system.projector(x) @ x, system.input_matrix(x))
-    for got, want in zip(multiply_adds(fn)(system, x), fn(system, x)):
+    for got, want in zip(for_fusion(fn)(system, x), fn(system, x)):
         np.testing.assert_allclose(got, want, rtol=1e-13)
 
 
@@ -80,7 +103,7 @@ def test_closed_loop_written_out_equals_the_model(name):
     x = jnp.asarray(setup.x0, dtype=float) * 0.7 + 0.1
     state = (x, controller.init(system, x))
     field = lambda t, state: _vector_field(t, state, (system, controller))
-    for got, want in zip(jax.tree.leaves(multiply_adds(field)(1.3, state)), jax.tree.leaves(field(1.3, state))):
+    for got, want in zip(jax.tree.leaves(for_fusion(field)(1.3, state)), jax.tree.leaves(field(1.3, state))):
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
 
 
