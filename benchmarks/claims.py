@@ -916,6 +916,8 @@ CLAIMS = (
         _noise,
         _noise_check,
         _noise_render,
+        # It studies the headline row's seed-0 parameters.
+        after=(_tuning_claim(HEADLINE),),
     ),
     *(
         Claim(_tuning_claim(row), _tuning_command(row), functools.partial(_tuning, row), _tuning_check)

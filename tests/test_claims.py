@@ -132,6 +132,16 @@ def test_jobs_measure_claims_at_once_and_report_them_in_order(claims):
     assert list(failures) == ["b", "a"] and all("could not be measured" in f[0] for f in failures.values())
 
 
+def test_claims_that_study_tuned_parameters_wait_for_the_tuning(claims):
+    # A claim that reads a tuning claim's parameter files (`--params F`) must be measured
+    # after it: started beside it, it studied the files the tuning was still rewriting.
+    names = {c.name for c in claims.CLAIMS}
+    readers = [c for c in claims.CLAIMS if "--params" in c.command]
+    assert {"noise", "beyond-the-stall"} <= {c.name for c in readers}
+    for c in readers:
+        assert c.after and set(c.after) <= names, c.name
+
+
 def test_a_claim_waits_for_the_claims_it_reads(claims):
     order = []
 
