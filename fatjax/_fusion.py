@@ -19,6 +19,7 @@ is written.
 from __future__ import annotations
 
 import functools
+import math
 
 import equinox as eqx
 import jax
@@ -38,27 +39,36 @@ _TRANSCENDENTAL = frozenset(
 )
 
 
-def for_fusion(fn):
+def for_fusion(fn, axis_name=None):
     """`fn` with every small `dot_general` of its trace (one contracting axis, no batch
-    axes, at most `_LONGEST` long) as a sum of products, each transcendental's result
-    materialised, calls (`jit`, `checkpoint`) inlined, the rest of it as it is. The same
-    values to rounding: XLA may contract the multiply-adds differently from a `dot`, and a
+    axes, at most `_LONGEST` long) as a sum of products, each float64 `sin` and `cos` as
+    `_sin_cos` (one range reduction for the two of an angle), each other transcendental's
+    result materialised, calls (`jit`, `checkpoint`) inlined, the rest of it as it is.
+
+    The same values to rounding: XLA may contract the multiply-adds differently from a
+    `dot`, `_sin_cos` is within an ulp of the correctly rounded value where XLA's
+    `sin`/`cos` round correctly (about one result in six differs in its last bit), and a
     transcendental computed in a kernel of its own can differ in the last bit from one
     computed inside a larger loop. Under reverse mode a checkpoint's memory policy is
-    lost; custom derivative rules are kept."""
+    lost; custom derivative rules are kept.
+
+    `axis_name`: the name of a `vmap` that `fn` runs under, if any. Its members then
+    decide together whether an angle is beyond `_sin_cos`'s reduction, so that the
+    decision is a branch, not the two ways computed for every member."""
 
     @functools.wraps(fn)
     def written_out(*args):
         arrays, rest = eqx.partition(args, eqx.is_array)
         closed, shapes = jax.make_jaxpr(lambda a: fn(*eqx.combine(a, rest)), return_shape=True)(arrays)
-        outs = _evaluate(closed.jaxpr, closed.consts, jax.tree.leaves(arrays))
+        outs = _evaluate(closed.jaxpr, closed.consts, jax.tree.leaves(arrays), axis_name)
         return jax.tree.unflatten(jax.tree.structure(shapes), outs)
 
     return written_out
 
 
-def _evaluate(jaxpr, consts, args):
+def _evaluate(jaxpr, consts, args, axis_name=None):
     env = {}
+    pairs = {}  # operand -> stack([sin, cos]) of it: sin and cos of one angle share a reduction
 
     def read(var):
         return var.val if isinstance(var, jex.core.Literal) else env[var]
@@ -71,9 +81,15 @@ def _evaluate(jaxpr, consts, args):
         values = [read(var) for var in eqn.invars]
         name = eqn.primitive.name
         if name in _CALLS:
-            outs = _evaluate(*_CALLS[name](eqn.params), values)
+            outs = _evaluate(*_CALLS[name](eqn.params), values, axis_name)
         elif eqn.primitive is lax.dot_general_p and _small(eqn, *values):
             outs = [_products(*values, eqn.params["dimension_numbers"][0])]
+        elif name in ("sin", "cos") and values[0].dtype == jnp.float64:
+            operand = eqn.invars[0]
+            key = operand if not isinstance(operand, jex.core.Literal) else object()
+            if key not in pairs:
+                pairs[key] = _sin_cos(values[0], axis_name)
+            outs = [pairs[key][int(name == "cos")]]
         else:
             subfuns, params = _bind_arguments(eqn)
             with eqn.ctx.manager:
@@ -117,6 +133,82 @@ def _materialised(value):
     if not jnp.issubdtype(value.dtype, jnp.floating):
         return value  # a complex maximum is not defined
     return lax.reduce_max(jnp.stack([value, jnp.full_like(value, -jnp.inf)]), (0,))
+
+
+# `_sin_cos`'s constants. fdlibm's minimax polynomials for sin and cos on [-pi/4, pi/4]
+# (`__kernel_sin`, `__kernel_cos`), and pi/2 in three parts of 33 bits, each with the
+# remainder after it (fdlibm's `pio2_1, pio2_1t, ...`): `n * part` is exact for
+# `|n| < 2^20`, so the reduction is exact to about 150 bits below that.
+_SIN = (
+    -1.66666666666666324348e-01,
+    8.33333333332248946124e-03,
+    -1.98412698298579493134e-04,
+    2.75573137070700676789e-06,
+    -2.50507602534068634195e-08,
+    1.58969099521155010221e-10,
+)
+_COS = (
+    4.16666666666666019037e-02,
+    -1.38888888888741095749e-03,
+    2.48015872894767294178e-05,
+    -2.75573143513906633035e-07,
+    2.08757232129817482790e-09,
+    -1.13596475577881948265e-11,
+)
+_TWO_OVER_PI = 6.36619772367581382433e-01
+_PI_OVER_2 = (
+    (1.57079632673412561417e00, 6.07710050650619224932e-11),
+    (6.07710050630396597660e-11, 2.02226624879595063154e-21),
+    (2.02226624871116645580e-21, 8.47842766036889956997e-32),
+)
+_REDUCIBLE = 2.0**19 * math.pi  # 2^20 pi/2: beyond it, XLA's own sin and cos
+_TINY = 2.0**-27  # sin(x) = x to rounding below it (and -0.0 keeps its sign)
+
+
+def _sin_cos(x, axis_name=None):
+    """`stack([sin(x), cos(x)])` of a float64 array, within an ulp of the correctly
+    rounded values. Why: XLA's CPU `sin` and `cos` call the C library a float64 at a
+    time, about 10 ns each on this CPU; this, elementwise arithmetic that XLA vectorises,
+    is about 4.6 ns for both, and reads `x` once for the two (benchmarks/README.md, "What
+    was done"). An angle beyond `_REDUCIBLE` (or infinite) is left to XLA: the branch is
+    taken when any member has one (with `axis_name`, across the members of that `vmap`),
+    and its results are written to memory either way, which keeps XLA from computing
+    them again for every fused entry that reads them."""
+    beyond = jnp.any(jnp.abs(x) >= _REDUCIBLE)
+    if axis_name is not None:
+        beyond = lax.psum(beyond.astype(jnp.int32), axis_name) > 0
+    return lax.cond(beyond, lambda x: jnp.stack([lax.sin(x), lax.cos(x)]), _reduced_sin_cos, x)
+
+
+def _reduced_sin_cos(x):
+    """fdlibm's method for `|x| < _REDUCIBLE`: `x = n pi/2 + (y0 + y1)` with `|y0| <= pi/4`
+    and `y1` the tail `y0` cannot hold, the polynomials at `y0` corrected by `y1`, and
+    the quadrant `n mod 4` choosing and signing them."""
+    n = jnp.round(x * _TWO_OVER_PI)
+    r, w = x - n * _PI_OVER_2[0][0], n * _PI_OVER_2[0][1]
+    for part, rest in _PI_OVER_2[1:]:  # each term's rounding error carried into the next
+        t, w = r, n * part
+        r = t - w
+        w = n * rest - ((t - r) - w)
+    y0 = r - w
+    y1 = (r - y0) - w
+    z = y0 * y0
+    v = z * y0
+    tail = _SIN[1] + z * (_SIN[2] + z * (_SIN[3] + z * (_SIN[4] + z * _SIN[5])))
+    sin = y0 - ((z * (0.5 * y1 - v * tail) - y1) - v * _SIN[0])
+    sin = jnp.where(jnp.abs(x) < _TINY, x, sin)
+    tail = z * (_COS[0] + z * (_COS[1] + z * (_COS[2] + z * (_COS[3] + z * (_COS[4] + z * _COS[5])))))
+    half = 0.5 * z
+    one = 1.0 - half
+    cos = one + (((1.0 - one) - half) + (z * tail - y0 * y1))
+    quadrant = n.astype(jnp.int32) & 3
+    odd = (quadrant & 1) == 1
+    return jnp.stack(
+        [
+            jnp.where(odd, cos, sin) * jnp.where((quadrant & 2) == 2, -1.0, 1.0),
+            jnp.where(odd, sin, cos) * jnp.where(((quadrant + 1) & 2) == 2, -1.0, 1.0),
+        ]
+    )
 
 
 # Calls evaluated inline, by name, as (their jaxpr, its constants), so that the products

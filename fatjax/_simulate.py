@@ -71,6 +71,9 @@ def _flat(unravel):
     return lambda t, y, args: ravel_pytree(_vector_field(t, unravel(y), args))[0]
 
 
+_MEMBERS = "members"  # the lockstep field's vmap: its members decide branches together
+
+
 def _lockstep_vector_field(batch_system: bool, unravel, t, y, args):
     """The closed loop of a lockstep batch, on its members' flat states as the rows of one
     `(B, D)` array, with the field rewritten for XLA's fusion (`for_fusion`): its small
@@ -79,10 +82,11 @@ def _lockstep_vector_field(batch_system: bool, unravel, t, y, args):
     products as `dot`s), and each transcendental computed once, not once for every fused
     entry that reads it (benchmarks/README.md, "What was done")."""
     system, controller = args
-    field = for_fusion(_flat(unravel))
+    field = for_fusion(_flat(unravel), axis_name=_MEMBERS)
     return eqx.filter_vmap(
         lambda member, y: field(t, y, (member, controller)),
         in_axes=(eqx.if_array(0) if batch_system else None, 0),
+        axis_name=_MEMBERS,
     )(system, y)
 
 

@@ -1,6 +1,7 @@
 """`for_fusion`, the lockstep field's rewrite: small products the same values as numpy's,
 no `dot` left where one was small, the others left alone, transcendentals materialised
-with their exact values, calls inlined, the same derivatives; over the registry's plants,
+with their exact values, float64 sin and cos within an ulp of numpy's (its are correctly
+rounded here) with one branch for a batch, calls inlined, the same derivatives; over the registry's plants,
 the rewritten closed loop equals the plain one."""
 
 import jax
@@ -11,7 +12,7 @@ from jax.flatten_util import ravel_pytree
 
 import fatjax
 from fatjax import zoo
-from fatjax._fusion import for_fusion
+from fatjax._fusion import _sin_cos, for_fusion
 from fatjax._simulate import _flat, _lockstep_vector_field, _vector_field
 
 rng = np.random.default_rng(0)
@@ -68,12 +69,48 @@ def test_derivatives_match_finite_differences():
 def test_transcendentals_are_materialised_with_their_values():
     # A value read by several fused entries is computed once: through a reduction, which
     # must give the value itself, infinities and NaNs included.
-    f = lambda x: jnp.stack([jnp.cos(x[0]) * x[1], jnp.cos(x[0]) * x[2], jnp.exp(x[1]) + jnp.sqrt(x[2])])
+    f = lambda x: jnp.stack([jnp.tanh(x[0]) * x[1], jnp.tanh(x[0]) * x[2], jnp.exp(x[1]) + jnp.sqrt(x[2])])
     written = for_fusion(f)
     assert "reduce_max" in _primitives(written, jnp.ones(3))
     assert "reduce_max" not in _primitives(f, jnp.ones(3))
     for x in ([0.3, -1.2, 2.0], [np.inf, 1.0, 1.0], [np.nan, 1.0, 1.0], [0.0, -np.inf, 0.0], [1e300, 800.0, 4.0]):
         np.testing.assert_array_equal(jax.jit(written)(jnp.array(x)), jax.jit(f)(jnp.array(x)))
+
+
+def _ulps(got, want):
+    return np.abs(np.asarray(got) - want) / np.spacing(np.abs(want))
+
+
+def test_sin_cos_within_an_ulp_of_numpy():
+    # numpy's sin and cos round correctly here (XLA's give the same bits); the hard cases
+    # are the doubles nearest multiples of pi/2, where the reduction cancels the most.
+    multiples = np.arange(-(2**20) + 1, 2**20, 97) * (np.pi / 2)
+    angles = [
+        rng.uniform(-np.pi / 4, np.pi / 4, 200_000),
+        rng.uniform(-50.0, 50.0, 200_000),
+        rng.uniform(-1.6e6, 1.6e6, 200_000),
+        np.concatenate([multiples, np.nextafter(multiples, np.inf), np.nextafter(multiples, -np.inf)]),
+        rng.uniform(1.7e6, 1e12, 1_000),  # beyond the reduction: XLA's own
+        np.array([1e-9, -1e-300, 5e-324, 2.0**19 * np.pi, -(2.0**19) * np.pi, 1e300]),
+    ]
+    for x in angles:
+        sin, cos = jax.jit(_sin_cos)(jnp.asarray(x))
+        assert _ulps(sin, np.sin(x)).max() <= 1.0 and _ulps(cos, np.cos(x)).max() <= 1.0
+    sin, cos = np.asarray(jax.jit(_sin_cos)(jnp.array([0.0, -0.0, np.inf, -np.inf, np.nan])))
+    np.testing.assert_array_equal(np.signbit(sin[:2]), [False, True])
+    np.testing.assert_array_equal(sin, [0.0, -0.0, np.nan, np.nan, np.nan])
+    np.testing.assert_array_equal(cos, [1.0, 1.0, np.nan, np.nan, np.nan])
+
+
+def test_sin_cos_branch_once_for_a_named_batch():
+    # Under the lockstep field's vmap the members decide together: a `cond` for the batch,
+    # not both ways for every member; one member beyond the reduction takes the batch there.
+    f = lambda x: jnp.sin(x) * jnp.cos(x) + jnp.cos(2.0 * x)
+    batched = jax.vmap(for_fusion(f, axis_name="members"), axis_name="members")
+    x = jnp.asarray(rng.uniform(-5.0, 5.0, 64))
+    assert "cond" in _primitives(batched, x)
+    for x in (x, x.at[7].set(3e9)):
+        np.testing.assert_allclose(jax.jit(batched)(x), f(x), rtol=0, atol=4e-16)
 
 
 def test_calls_are_inlined():
@@ -83,7 +120,7 @@ def test_calls_are_inlined():
     f = jax.jit(lambda a, b: inner(a, b) + jnp.cumsum(b))
     a, b = rng.normal(size=(3, 3)), rng.normal(size=3)
     assert "dot_general" not in _primitives(for_fusion(f), a, b)
-    assert "reduce_max" in _primitives(for_fusion(f), a, b)
+    assert "cond" in _primitives(for_fusion(f), a, b)  # _sin_cos's
     np.testing.assert_allclose(for_fusion(f)(a, b), f(a, b), rtol=1e-13)
 
 
