@@ -8,7 +8,10 @@ computed again for every output entry that reads it, and a `sin` or `cos` costs 
 10 ns a float64 on this CPU against under 1 for a multiply-add: the unicycle's `P(x)`, an
 entry at a time, took six of them a member where two are needed. So each transcendental is
 computed once, in a kernel whose result the rest reads (`_materialised`): a lockstep step
-about a quarter faster on both paper plants (benchmarks/README.md, "What was done").
+about a quarter faster on both paper plants. And XLA's float64 `sin` and `cos` call the C
+library an element at a time: the two of an angle come instead from one range reduction in
+arithmetic that XLA vectorises (`_sin_cos`, within an ulp), about half their time
+(benchmarks/README.md, "What was done").
 
 The rewrite is applied to the lockstep field only: under reverse mode the products as
 `dot`s are the cheaper (the rolling ball's tuning gradient was 1.5x slower with them
