@@ -18,9 +18,9 @@ of the paper's plants (unicycle: 20,000 members; rolling ball: 4,000; `--quick` 
   file, so that its process imports numba and numpy, not JAX, as a numba user's would)
   with each of those methods and tolerances that it has (Tsit5, Dopri8), each twice: with
   an empty numba cache (it compiles) and with it filled;
-- the best fatjax configuration and numba's Tsit5 again, in turn, three times (`--quick`,
-  `--smoke`: once), and the median of their ratios: one row of each is a single sample of
-  a noisy machine.
+- fatjax's defaults and numba's Tsit5 again, in turn, three times (`--quick`, `--smoke`:
+  once), and the median of their ratios: one row of each is a single sample of a noisy
+  machine.
 
 Accuracy, as a study reports it: every member's final error `max_j |error_j(x(t1))|`
 (the study's own `--table`, numba's `--errors`) against a tight reference of the same
@@ -284,9 +284,11 @@ def _plant(system, n, rounds, scratch) -> dict:
                 label = f"numba {_name(solver)}"
                 rows[f"{label}, empty cache (compiles)"] = peer(f"{label}, cold", solver)
                 theirs[solver] = rows[f"{label}, cache filled"] = peer(f"{label}, warm", solver)
-        best = solvers[-1]  # the candidate if there is one, else Tsit5 or the defaults
+        # The done-when's ratio: the defaults against numba's Tsit5 (a candidate is one row).
         alternating = _alternate(
-            lambda: fat(f"alternating: fatjax {_name(best)}", best), lambda: peer("alternating: numba", TSIT5), rounds
+            lambda: fat(f"alternating: fatjax {_name(default)}", default),
+            lambda: peer("alternating: numba", TSIT5),
+            rounds,
         )
     ratios = {}
     for solver, row in mine.items():
@@ -296,7 +298,7 @@ def _plant(system, n, rounds, scratch) -> dict:
         for label, other in pairs.items():
             if other is not None and "child" in row and "child" in other:
                 ratios[f"fatjax {_name(solver)}, run 2 / {label}"] = row["wall_s"] / other["wall_s"]
-    ratios[f"median over alternating rounds of fatjax {_name(best)} / numba tsit5"] = alternating["median_ratio"]
+    ratios[f"median over alternating rounds of fatjax {_name(default)} / numba tsit5"] = alternating["median_ratio"]
     return {
         "members": n,
         "solvers": [list(solver) for solver in solvers],
