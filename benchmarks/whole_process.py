@@ -164,6 +164,7 @@ def _numba_row(label, system, n, solver, reference, scratch, cache_dir) -> dict:
     row = _timed_process(label, _numba_command(system, x0s, solver, errors), env={"NUMBA_CACHE_DIR": cache_dir})
     child = row.get("child")
     if child:
+        child.pop("cache_dir", None)  # a temporary folder, gone once the benchmark ends
         seconds = child["seconds"]
         row |= {
             "members": n,
