@@ -1,8 +1,8 @@
 """`for_fusion`, the lockstep field's rewrite: small products the same values as numpy's,
 no `dot` left where one was small, the others left alone, transcendentals materialised
-with their exact values, float64 sin and cos within an ulp of numpy's (its are correctly
-rounded here) with one branch for a batch, calls inlined, the same derivatives; over the registry's plants,
-the rewritten closed loop equals the plain one."""
+with their exact values, float64 sin and cos within an ulp of numpy's (correctly rounded
+here) with one branch for a batch, calls inlined, the same derivatives; over the
+registry's plants, the rewritten closed loop equals the plain one."""
 
 import jax
 import jax.numpy as jnp
