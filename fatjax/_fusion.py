@@ -55,21 +55,35 @@ def for_fusion(fn, axis_name=None):
     computed inside a larger loop. Under reverse mode a checkpoint's memory policy is
     lost; custom derivative rules are kept.
 
+    An angle beyond `_sin_cos`'s reduction (`_REDUCIBLE`, or infinite) sends the whole
+    evaluation to a branch with XLA's own `sin` and `cos`. One branch for the whole field,
+    not one for each angle: a branch is a kernel boundary, and one per angle split the
+    field into pieces (the rolling ball's step, two angles, 118 kernels against 94).
     `axis_name`: the name of a `vmap` that `fn` runs under, if any. Its members then
-    decide together whether an angle is beyond `_sin_cos`'s reduction, so that the
-    decision is a branch, not the two ways computed for every member."""
+    decide together, so that the decision stays a branch, not the two ways computed for
+    every member."""
 
     @functools.wraps(fn)
     def written_out(*args):
         arrays, rest = eqx.partition(args, eqx.is_array)
         closed, shapes = jax.make_jaxpr(lambda a: fn(*eqx.combine(a, rest)), return_shape=True)(arrays)
-        outs = _evaluate(closed.jaxpr, closed.consts, jax.tree.leaves(arrays), axis_name)
+        evaluate = functools.partial(_evaluate, closed.jaxpr, closed.consts, jax.tree.leaves(arrays))
+        angles = []
+        outs = evaluate(angles)
+        if angles:
+            beyond = functools.reduce(jnp.logical_or, [jnp.any(jnp.abs(x) >= _REDUCIBLE) for x in angles])
+            if axis_name is not None:
+                beyond = lax.psum(beyond.astype(jnp.int32), axis_name) > 0
+            outs = lax.cond(beyond, lambda: evaluate(None), lambda: outs)
         return jax.tree.unflatten(jax.tree.structure(shapes), outs)
 
     return written_out
 
 
-def _evaluate(jaxpr, consts, args, axis_name=None):
+def _evaluate(jaxpr, consts, args, angles):
+    """`jaxpr` rewritten and evaluated. With `angles` a list, float64 `sin` and `cos` come
+    from `_sin_cos` and their operands are appended to it (the caller checks them against
+    the reduction's range); with `angles=None` they are XLA's, materialised."""
     env = {}
     pairs = {}  # operand -> stack([sin, cos]) of it: sin and cos of one angle share a reduction
 
@@ -84,14 +98,15 @@ def _evaluate(jaxpr, consts, args, axis_name=None):
         values = [read(var) for var in eqn.invars]
         name = eqn.primitive.name
         if name in _CALLS:
-            outs = _evaluate(*_CALLS[name](eqn.params), values, axis_name)
+            outs = _evaluate(*_CALLS[name](eqn.params), values, angles)
         elif eqn.primitive is lax.dot_general_p and _small(eqn, *values):
             outs = [_products(*values, eqn.params["dimension_numbers"][0])]
-        elif name in ("sin", "cos") and values[0].dtype == jnp.float64:
+        elif name in ("sin", "cos") and values[0].dtype == jnp.float64 and angles is not None:
             operand = eqn.invars[0]
             key = operand if not isinstance(operand, jex.core.Literal) else object()
             if key not in pairs:
-                pairs[key] = _sin_cos(values[0], axis_name)
+                pairs[key] = _sin_cos(values[0])
+                angles.append(values[0])
             outs = [pairs[key][int(name == "cos")]]
         else:
             subfuns, params = _bind_arguments(eqn)
@@ -168,25 +183,21 @@ _REDUCIBLE = 2.0**19 * math.pi  # 2^20 pi/2: beyond it, XLA's own sin and cos
 _TINY = 2.0**-27  # sin(x) = x to rounding below it (and -0.0 keeps its sign)
 
 
-def _sin_cos(x, axis_name=None):
-    """`stack([sin(x), cos(x)])` of a float64 array, within an ulp of the correctly
-    rounded values. Why: XLA's CPU `sin` and `cos` call the C library a float64 at a
-    time, about 10 ns each on this CPU; this, elementwise arithmetic that XLA vectorises,
-    is about 4.6 ns for both, and reads `x` once for the two (benchmarks/README.md, "What
-    was done"). An angle beyond `_REDUCIBLE` (or infinite) is left to XLA: the branch is
-    taken when any member has one (with `axis_name`, across the members of that `vmap`),
-    and its results are written to memory either way, which keeps XLA from computing
-    them again for every fused entry that reads them."""
-    beyond = jnp.any(jnp.abs(x) >= _REDUCIBLE)
-    if axis_name is not None:
-        beyond = lax.psum(beyond.astype(jnp.int32), axis_name) > 0
-    return lax.cond(beyond, lambda x: jnp.stack([lax.sin(x), lax.cos(x)]), _reduced_sin_cos, x)
+def _sin_cos(x):
+    """`stack([sin(x), cos(x)])` of a float64 array with `|x| < _REDUCIBLE`, within an ulp
+    of the correctly rounded values (beyond it, or infinite: NaN). Why: XLA's CPU `sin`
+    and `cos` call the C library a float64 at a time, about 10 ns each on this CPU; this,
+    elementwise arithmetic that XLA vectorises, is about 4.6 ns for both, and reads `x`
+    once for the two (benchmarks/README.md, "What was done"). fdlibm's method:
+    `x = n pi/2 + (y0 + y1)` with `|y0| <= pi/4` and `y1` the tail `y0` cannot hold, the
+    polynomials at `y0` corrected by `y1`, and the quadrant `n mod 4` choosing and signing
+    them. Left to XLA's fusion, not materialised: XLA computes it in a kernel of its own
+    for its several readers, and a materialising reduction cost more than it saved."""
+    return jnp.where(jnp.abs(x) < _REDUCIBLE, _reduced(x), jnp.nan)
 
 
-def _reduced_sin_cos(x):
-    """fdlibm's method for `|x| < _REDUCIBLE`: `x = n pi/2 + (y0 + y1)` with `|y0| <= pi/4`
-    and `y1` the tail `y0` cannot hold, the polynomials at `y0` corrected by `y1`, and
-    the quadrant `n mod 4` choosing and signing them."""
+def _reduced(x):
+    """`_sin_cos` without its range check."""
     n = jnp.round(x * _TWO_OVER_PI)
     r, w = x - n * _PI_OVER_2[0][0], n * _PI_OVER_2[0][1]
     for part, rest in _PI_OVER_2[1:]:  # each term's rounding error carried into the next

@@ -84,6 +84,8 @@ def _ulps(got, want):
 def test_sin_cos_within_an_ulp_of_numpy():
     # numpy's sin and cos round correctly here (XLA's give the same bits); the hard cases
     # are the doubles nearest multiples of pi/2, where the reduction cancels the most.
+    # Through `for_fusion`, so that an angle beyond the reduction takes its branch.
+    pair = jax.jit(for_fusion(lambda x: (jnp.sin(x), jnp.cos(x))))
     multiples = np.arange(-(2**20) + 1, 2**20, 97) * (np.pi / 2)
     angles = [
         rng.uniform(-np.pi / 4, np.pi / 4, 200_000),
@@ -94,23 +96,33 @@ def test_sin_cos_within_an_ulp_of_numpy():
         np.array([1e-9, -1e-300, 5e-324, 2.0**19 * np.pi, -(2.0**19) * np.pi, 1e300]),
     ]
     for x in angles:
-        sin, cos = jax.jit(_sin_cos)(jnp.asarray(x))
+        sin, cos = pair(jnp.asarray(x))
         assert _ulps(sin, np.sin(x)).max() <= 1.0 and _ulps(cos, np.cos(x)).max() <= 1.0
-    sin, cos = np.asarray(jax.jit(_sin_cos)(jnp.array([0.0, -0.0, np.inf, -np.inf, np.nan])))
-    np.testing.assert_array_equal(np.signbit(sin[:2]), [False, True])
-    np.testing.assert_array_equal(sin, [0.0, -0.0, np.nan, np.nan, np.nan])
-    np.testing.assert_array_equal(cos, [1.0, 1.0, np.nan, np.nan, np.nan])
+    # -0.0 keeps its sign and NaN stays NaN in the reduction; infinities take the branch.
+    for x in ([0.0, -0.0, np.nan], [np.inf, -np.inf, 1.0]):
+        sin, cos = (np.asarray(value) for value in pair(jnp.array(x)))
+        with np.errstate(invalid="ignore"):  # numpy warns of sin(inf)
+            want_sin, want_cos = np.sin(x), np.cos(x)
+        np.testing.assert_array_equal(sin, want_sin)
+        np.testing.assert_array_equal(np.signbit(sin), np.signbit(want_sin))
+        np.testing.assert_array_equal(cos, want_cos)
+    # `_sin_cos` alone is for the reduction's range: beyond it, NaN, never a wrong number.
+    beyond = np.asarray(_sin_cos(jnp.array([2.0**19 * np.pi, -1e300, np.inf])))
+    assert np.isnan(beyond).all()
 
 
 def test_sin_cos_branch_once_for_a_named_batch():
-    # Under the lockstep field's vmap the members decide together: a `cond` for the batch,
-    # not both ways for every member; one member beyond the reduction takes the batch there.
-    f = lambda x: jnp.sin(x) * jnp.cos(x) + jnp.cos(2.0 * x)
+    # Under the lockstep field's vmap the members decide together: one `cond` for the
+    # batch and the whole field, however many angles it has, not both ways for every
+    # member; one member beyond the reduction takes the batch there.
+    f = lambda x: jnp.sin(x) * jnp.cos(x) + jnp.cos(2.0 * x) + jnp.sin(x**2)
     batched = jax.vmap(for_fusion(f, axis_name="members"), axis_name="members")
     x = jnp.asarray(rng.uniform(-5.0, 5.0, 64))
-    assert "cond" in _primitives(batched, x)
+    eqns = jax.make_jaxpr(batched)(x).jaxpr.eqns
+    assert [eqn.primitive.name for eqn in eqns].count("cond") == 1
+    assert "select_n" not in _primitives(batched, x)
     for x in (x, x.at[7].set(3e9)):
-        np.testing.assert_allclose(jax.jit(batched)(x), f(x), rtol=0, atol=4e-16)
+        np.testing.assert_allclose(jax.jit(batched)(x), f(x), rtol=0, atol=1e-15)  # 2 ulps of 3
 
 
 def test_calls_are_inlined():
