@@ -92,8 +92,9 @@ def test_sin_cos_within_an_ulp_of_numpy():
         rng.uniform(-50.0, 50.0, 200_000),
         rng.uniform(-1.6e6, 1.6e6, 200_000),
         np.concatenate([multiples, np.nextafter(multiples, np.inf), np.nextafter(multiples, -np.inf)]),
+        np.array([1e-9, -1e-300, 5e-324, 2.0**-27, -(2.0**-28)]),  # where sin(x) is x
         rng.uniform(1.7e6, 1e12, 1_000),  # beyond the reduction: XLA's own
-        np.array([1e-9, -1e-300, 5e-324, 2.0**19 * np.pi, -(2.0**19) * np.pi, 1e300]),
+        np.array([2.0**19 * np.pi, -(2.0**19) * np.pi, 1e300, 0.3]),
     ]
     for x in angles:
         sin, cos = pair(jnp.asarray(x))
