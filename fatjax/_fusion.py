@@ -1,4 +1,4 @@
-"""A lockstep batch's member field rewritten for XLA's CPU fusion.
+"""A batch's member field rewritten for XLA's CPU fusion.
 
 Why: a model is written as matrices (`P(x) @ u*`, `psi @ dhat`), and on a CPU XLA gives
 every `dot` a kernel of its own, which the elementwise work around it cannot fuse into.
@@ -13,10 +13,11 @@ library an element at a time: the two of an angle come instead from one range re
 arithmetic that XLA vectorises (`_sin_cos`, within an ulp), about half their time
 (benchmarks/README.md, "What was done").
 
-The rewrite is applied to the lockstep field only: under reverse mode the products as
-`dot`s are the cheaper (the rolling ball's tuning gradient was 1.5x slower with them
-written out), and the one-member path, which tuning differentiates, keeps the model as it
-is written.
+The rewrite is applied to batches only, the lockstep field and a study's independent
+members (`vmap` of one-member solves): under reverse mode the products as `dot`s are the
+cheaper (the rolling ball's tuning gradient was 1.5x slower with them written out), and
+the one-member path, which tuning and worst-case search differentiate, keeps the model as
+it is written.
 """
 
 from __future__ import annotations
@@ -55,13 +56,14 @@ def for_fusion(fn, axis_name=None):
     computed inside a larger loop. Under reverse mode a checkpoint's memory policy is
     lost; custom derivative rules are kept.
 
-    An angle beyond `_sin_cos`'s reduction (`_REDUCIBLE`, or infinite) sends the whole
-    evaluation to a branch with XLA's own `sin` and `cos`. One branch for the whole field,
-    not one for each angle: a branch is a kernel boundary, and one per angle split the
-    field into pieces (the rolling ball's step, two angles, 118 kernels against 94).
-    `axis_name`: the name of a `vmap` that `fn` runs under, if any. Its members then
-    decide together, so that the decision stays a branch, not the two ways computed for
-    every member."""
+    An angle beyond `_sin_cos`'s reduction (`_REDUCIBLE`, or infinite) sends the
+    evaluation to a branch that evaluates the field again with XLA's own `sin` and `cos`.
+    One branch for the whole field, not one for each angle: a branch is a kernel boundary,
+    and one per angle split the field into pieces (the rolling ball's step, two angles, 118
+    kernels against 94). `axis_name`: the name of a `vmap` that `fn` runs under, if any.
+    Its members then decide together, so that the decision stays a branch, not the two
+    ways computed for every member; the branch's values go to the members with an angle
+    beyond only, so that each member's values depend on it alone."""
 
     @functools.wraps(fn)
     def written_out(*args):
@@ -71,10 +73,13 @@ def for_fusion(fn, axis_name=None):
         angles = []
         outs = evaluate(angles)
         if angles:
-            beyond = functools.reduce(jnp.logical_or, [jnp.any(jnp.abs(x) >= _REDUCIBLE) for x in angles])
-            if axis_name is not None:
-                beyond = lax.psum(beyond.astype(jnp.int32), axis_name) > 0
-            outs = lax.cond(beyond, lambda: evaluate(None), lambda: outs)
+            mine = functools.reduce(jnp.logical_or, [jnp.any(jnp.abs(x) >= _REDUCIBLE) for x in angles])
+            anyone = mine if axis_name is None else lax.psum(mine.astype(jnp.int32), axis_name) > 0
+            # Only a member with an angle beyond takes the branch's values; the others
+            # keep theirs bit for bit (recomputed in the branch, XLA may round them else).
+            outs = lax.cond(
+                anyone, lambda: [jnp.where(mine, xla, out) for xla, out in zip(evaluate(None), outs)], lambda: outs
+            )
         return jax.tree.unflatten(jax.tree.structure(shapes), outs)
 
     return written_out

@@ -32,7 +32,7 @@ from ._engine import LANE_MULTIPLE, Engine, Study, chunk_length, fingerprint
 from ._options import MONTECARLO_OPTIONS, SolveOptions
 from ._results import RESULTS, result_code
 from ._settings import AbstractSolving, AbstractStoppingRule, Execution, FixedSize, Independent, Lockstep, UntilInterval
-from ._simulate import simulate, simulate_batch
+from ._simulate import MEMBERS, simulate_batch, simulate_member
 from .controller import AbstractController
 from .noise import ProcessNoise
 from .noise import checked as noise_checked
@@ -138,8 +138,20 @@ def _reduce(problem: _Problem, x0, rollout):
 def _member(problem: _Problem, key, index):
     """One member on its own: draw, simulate, reduce."""
     x0, system = _draw(problem, key, index)
-    noisy = {} if problem.noise is None else dict(noise=problem.noise, key=noise_key(key, index))
-    rollout = simulate(system, problem.controller, x0, problem.t1, ts=problem.ts, options=problem.options, **noisy)
+    rollout = simulate_member(
+        system,
+        problem.controller,
+        x0,
+        problem.t1,
+        t0=0.0,
+        ts=problem.ts,
+        n_points=problem.ts.shape[0],
+        options=problem.options,
+        throw=False,
+        noise=problem.noise,
+        key=None if problem.noise is None else noise_key(key, index),
+        members=MEMBERS,
+    )
     return _reduce(problem, x0, rollout)
 
 
@@ -157,7 +169,7 @@ def _members(problem: _Problem, key, indices):
     lockstep, the share as one group (the engine makes a share exactly one group)."""
     if problem.lockstep:
         return _group(problem, key, indices)
-    return jax.vmap(_member, in_axes=(None, None, 0))(problem, key, indices)
+    return jax.vmap(_member, in_axes=(None, None, 0), axis_name=MEMBERS)(problem, key, indices)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -71,7 +71,7 @@ def _flat(unravel):
     return lambda t, y, args: ravel_pytree(_vector_field(t, unravel(y), args))[0]
 
 
-_MEMBERS = "members"  # the lockstep field's vmap: its members decide branches together
+MEMBERS = "members"  # a batch's vmap over its members: they decide `for_fusion`'s branch together
 
 
 def _lockstep_vector_field(batch_system: bool, unravel, t, y, args):
@@ -82,11 +82,11 @@ def _lockstep_vector_field(batch_system: bool, unravel, t, y, args):
     products as `dot`s), and each transcendental computed once, not once for every fused
     entry that reads it (benchmarks/README.md, "What was done")."""
     system, controller = args
-    field = for_fusion(_flat(unravel), axis_name=_MEMBERS)
+    field = for_fusion(_flat(unravel), axis_name=MEMBERS)
     return eqx.filter_vmap(
         lambda member, y: field(t, y, (member, controller)),
         in_axes=(eqx.if_array(0) if batch_system else None, 0),
-        axis_name=_MEMBERS,
+        axis_name=MEMBERS,
     )(system, y)
 
 
@@ -125,17 +125,23 @@ def _finite(tree, batch_dims: int):
 
 
 @eqx.filter_jit
-def _simulate(system, controller, x0, t0, t1, ts, n_points, options, throw, lockstep, noise=None, key=None):
+def _simulate(
+    system, controller, x0, t0, t1, ts, n_points, options, throw, lockstep, noise=None, key=None, members=None
+):
     """One solve. `lockstep` is None for one member, else `batch_system` of a batch
     solved as one ODE (`x0` of shape `(B, m)`). With `noise` (a `ProcessNoise`, one
-    member only) the solve is its SDE, its Brownian path from `key`."""
+    member only) the solve is its SDE, its Brownian path from `key`. `members`: for one
+    member, the name of a `vmap` it runs under whose members are each solved alone (a
+    study's independent members): its field is then rewritten for fusion as a lockstep
+    batch's is, which under `vmap` pays as it does there (`simulate_member`)."""
     system, controller = cast_floats((system, controller), x0.dtype)
     if ts is None:
         ts = jnp.linspace(t0, t1, n_points).at[-1].set(t1)
     solver, dt0, adjoint = options.solver, options.dt0, options.adjoint
     if lockstep is None:
         y0, unravel = ravel_pytree((x0, controller.init(system, x0)))
-        term, stepsize_controller = diffrax.ODETerm(_flat(unravel)), options.stepsize_controller
+        field = _flat(unravel) if members is None else for_fusion(_flat(unravel), axis_name=members)
+        term, stepsize_controller = diffrax.ODETerm(field), options.stepsize_controller
     else:
         z0 = jax.vmap(lambda x: controller.init(system, x))(x0)
         unravel = ravel_pytree(jax.tree.map(lambda leaf: leaf[0], (x0, z0)))[1]
@@ -267,6 +273,45 @@ def simulate(
     assert rollout.successful and rollout.xs.shape == (11, 3)
     ```
     """
+    return simulate_member(
+        system,
+        controller,
+        x0,
+        t1,
+        t0=t0,
+        ts=ts,
+        n_points=n_points,
+        options=options,
+        throw=throw,
+        noise=noise,
+        key=key,
+        members=None,
+    )
+
+
+def simulate_member(
+    system,
+    controller,
+    x0,
+    t1,
+    *,
+    t0,
+    ts,
+    n_points,
+    options,
+    throw,
+    noise,
+    key,
+    members: str | None,
+) -> Rollout:
+    """`simulate`, as one member of the `vmap` named `members` when that is given, each
+    of whose members is solved on its own (`fatjax.Independent()` studies). Its field is
+    then rewritten for XLA's fusion as a lockstep batch's is (`for_fusion`): an
+    independent study of 1,024 members on one core 1.7x (unicycle) and 3.0x (rolling
+    ball) faster (benchmarks/README.md, "What was done"). Why not always: tuning and
+    worst-case search differentiate the one-member path, where the model's `dot`s are the
+    cheaper. The members decide `for_fusion`'s branch together; it changes their time,
+    never their values, so each member's numbers depend on it alone."""
     x0, ts, options = _checked(system, controller, x0, t0, t1, ts, n_points, options, ())
     noise_checked(noise, system)
     if noise is not None:
@@ -274,7 +319,7 @@ def simulate(
             raise ValueError("key is needed with noise: the Brownian path is drawn from it (e.g. jax.random.key(0))")
         key = as_key(key)
     t0, t1 = jnp.asarray(t0, x0.dtype), jnp.asarray(t1, x0.dtype)
-    return _simulate(system, controller, x0, t0, t1, ts, n_points, options, throw, None, noise, key)
+    return _simulate(system, controller, x0, t0, t1, ts, n_points, options, throw, None, noise, key, members)
 
 
 def simulate_batch(

@@ -1,4 +1,4 @@
-"""`for_fusion`, the lockstep field's rewrite: small products the same values as numpy's,
+"""`for_fusion`, the batch field's rewrite: small products the same values as numpy's,
 no `dot` left where one was small, the others left alone, transcendentals materialised
 with their exact values, float64 sin and cos within an ulp of numpy's (correctly rounded
 here) with one branch for a batch, calls inlined, the same derivatives; over the
@@ -115,15 +115,20 @@ def test_sin_cos_within_an_ulp_of_numpy():
 def test_sin_cos_branch_once_for_a_named_batch():
     # Under the lockstep field's vmap the members decide together: one `cond` for the
     # batch and the whole field, however many angles it has, not both ways for every
-    # member; one member beyond the reduction takes the batch there.
+    # member; one member beyond the reduction takes the batch there, and changes no other
+    # member's bits (a study's independent members depend on themselves alone).
     f = lambda x: jnp.sin(x) * jnp.cos(x) + jnp.cos(2.0 * x) + jnp.sin(x**2)
     batched = jax.vmap(for_fusion(f, axis_name="members"), axis_name="members")
     x = jnp.asarray(rng.uniform(-5.0, 5.0, 64))
     eqns = jax.make_jaxpr(batched)(x).jaxpr.eqns
     assert [eqn.primitive.name for eqn in eqns].count("cond") == 1
     assert "select_n" not in _primitives(batched, x)
-    for x in (x, x.at[7].set(3e9)):
-        np.testing.assert_allclose(jax.jit(batched)(x), f(x), rtol=0, atol=1e-15)  # 2 ulps of 3
+    beyond = x.at[7].set(3e9)
+    within, across = (np.asarray(jax.jit(batched)(angles)) for angles in (x, beyond))
+    np.testing.assert_allclose(within, f(x), rtol=0, atol=1e-15)  # 2 ulps of 3
+    np.testing.assert_allclose(across, f(beyond), rtol=0, atol=1e-15)
+    others = np.arange(64) != 7
+    np.testing.assert_array_equal(across[others], within[others])
 
 
 def test_calls_are_inlined():
