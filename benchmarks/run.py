@@ -1,6 +1,6 @@
 """Run every benchmark, print one table, and with --json print one JSON object.
 
-    python benchmarks/run.py [--quick | --smoke] [--json] [--out DIR]
+    python benchmarks/run.py [--quick | --smoke] [--only PART ...] [--json] [--out DIR]
 
 - default (the full run, tens of minutes on 2 cores): every benchmark at full size; writes
   DIR/results.json, each script's own JSON, and the plots DIR/throughput_vs_batch.png and
@@ -8,6 +8,9 @@
 - `--quick` (about five minutes on 2 cores): smaller batches and fewer repeats.
 - `--smoke` (about a minute; CI): tiny sizes, to check that everything runs and that the
   JSON has its keys. Its numbers mean nothing.
+- `--only PART ...` (`montecarlo`, `scaling`, `gradient`, `compile`, `mpc`, `flops`): those
+  parts alone, each written to DIR/PART.json; DIR/results.json, the record of a whole run,
+  and the plots are left as they are.
 
 Parts whose optional packages are missing (scipy, control, casadi: `pip install
 ".[bench]"`) say "skipped: ... not installed" in their place instead of failing. The
@@ -127,7 +130,10 @@ def _montecarlo(quick: bool, smoke: bool) -> dict:
     return out
 
 
-def run(quick: bool = False, smoke: bool = False, log=sys.stderr) -> dict:
+PARTS = ("montecarlo", "scaling", "gradient", "compile", "mpc", "flops")
+
+
+def run(quick: bool = False, smoke: bool = False, log=sys.stderr, only=PARTS) -> dict:
     import compile as compile_benchmark
     import flops
     import mpc
@@ -142,8 +148,9 @@ def run(quick: bool = False, smoke: bool = False, log=sys.stderr) -> dict:
         "mpc": lambda: mpc.run(quick, smoke),
         "flops": lambda: flops.run(quick, smoke),
     }
-    for name, part in parts.items():
-        results[name] = _part(name, part, log, results["seconds"])
+    assert tuple(parts) == PARTS
+    for name in only:
+        results[name] = _part(name, parts[name], log, results["seconds"])
     results["goals"] = goals(results)
     return results
 
@@ -182,6 +189,8 @@ def print_table(results: dict, out=sys.stdout) -> None:
             ("5. FAT against nonlinear MPC (unicycle)", "mpc", mpc.print_table),
             ("6. FLOPs, peak and where the time goes", "flops", flops.print_table),
         ):
+            if section not in results:  # not run (--only)
+                continue
             print(f"\n{title}")
             value = results[section]
             if "error" in value:
@@ -191,13 +200,14 @@ def print_table(results: dict, out=sys.stdout) -> None:
                 printer(value)
             except Exception as error:  # a table that cannot print must not lose the JSON
                 print(f"  (table not printable: {error!r})")
-        print("\n3. gradients")
-        g = results["gradient"]
-        print(
-            f"  grad_over_forward (worst system) = {g.get('grad_over_forward')}"
-            + (f" ({g['skipped']})" if "skipped" in g else "")
-            + (f"; by system {g['by_system']}" if g.get("by_system") else "")
-        )
+        if "gradient" in results:
+            print("\n3. gradients")
+            g = results["gradient"]
+            print(
+                f"  grad_over_forward (worst system) = {g.get('grad_over_forward')}"
+                + (f" ({g['skipped']})" if "skipped" in g else "")
+                + (f"; by system {g['by_system']}" if g.get("by_system") else "")
+            )
         print("\ngoals")
         for path, goal in results["goals"].items():
             value = goal["value"]
@@ -265,14 +275,17 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--out", default=None, help="folder for results.json, each script's JSON and (full run) the plots"
     )
+    parser.add_argument("--only", nargs="+", choices=PARTS, metavar="PART", help=f"run only these: {', '.join(PARTS)}")
     args = parser.parse_args(argv)
-    results, seconds = _common.timed(lambda: run(args.quick, args.smoke))
+    whole = args.only is None
+    results, seconds = _common.timed(lambda: run(args.quick, args.smoke, only=PARTS if whole else args.only))
     if args.out is not None:
         for name, part_seconds in results["seconds"].items():
             _common.save(args.out, name, results[name], part_seconds)
-        if not (args.quick or args.smoke):
+        if whole and not (args.quick or args.smoke):
             results["plots"] = [os.path.basename(path) for path in plots(results, args.out)]
-        _common.save(args.out, "results", results, seconds)
+        if whole:
+            _common.save(args.out, "results", results, seconds)
     table = io.StringIO()
     print_table(results, table)
     if args.json:

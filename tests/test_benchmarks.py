@@ -62,6 +62,29 @@ def test_run_smoke_json(tmp_path):
     assert _common.load(str(tmp_path / "results.json"))["results"]["goals"] == results["goals"]
 
 
+def test_run_only_writes_its_parts(tmp_path):
+    done = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "benchmarks", "run.py"),
+            "--smoke",
+            "--only",
+            "flops",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    assert "6. FLOPs" in done.stdout and "1. Monte-Carlo" not in done.stdout
+    assert sorted(os.listdir(tmp_path)) == ["flops.json"]  # not results.json: not a whole run
+    assert _common.load(str(tmp_path / "flops.json"))["results"]["counts"]["rhs"]["flops"] > 0
+
+
 def test_noise_script_runs_and_plots_the_published_sweep(tmp_path):
     done = subprocess.run(
         [sys.executable, os.path.join(ROOT, "benchmarks", "noise.py"), "--check-n", "32", "--out", str(tmp_path)],
