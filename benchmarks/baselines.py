@@ -206,7 +206,11 @@ def run_setup(name: str, quick: bool, smoke: bool) -> dict:
             n_points=N_POINTS,
             options=MONTECARLO_OPTIONS.replace(rtol=RTOL, atol=ATOL),
             solving=fatjax.Lockstep() if lockstep else fatjax.Independent(),
-            execution=fatjax.Execution(chunk_size=min(n, 512), devices=devices, progress=False),
+            # `chunk_size` is members a device: at most 512, and small enough that every
+            # device has members of its own (a lockstep group is exactly `chunk_size`
+            # members, so 512 ball members in one group of 512 left the second device
+            # solving padding).
+            execution=fatjax.Execution(chunk_size=min(-(-n // len(devices)), 512), devices=devices, progress=False),
         )
 
     device_sets = {f"{len(jax.local_devices())} devices": jax.local_devices()}
