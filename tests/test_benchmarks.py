@@ -21,17 +21,23 @@ import _common  # noqa: E402
 RESULTS = os.path.join(ROOT, "benchmarks", "results")
 
 
-@pytest.mark.skipif(os.environ.get("FATJAX_SKIP_BENCHMARK_SMOKE") == "1", reason="FATJAX_SKIP_BENCHMARK_SMOKE=1")
-def test_run_smoke_json(tmp_path):
+def _script(name: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    """`python benchmarks/NAME ARGS` from the repository root, on the CPU; it must succeed."""
     done = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "benchmarks", "run.py"), "--smoke", "--json", "--out", str(tmp_path)],
+        [sys.executable, os.path.join(ROOT, "benchmarks", name), *args],
         capture_output=True,
         text=True,
-        timeout=1200,
+        timeout=timeout,
         cwd=ROOT,
         env=dict(os.environ, JAX_PLATFORMS="cpu"),
     )
     assert done.returncode == 0, done.stderr[-4000:]
+    return done
+
+
+@pytest.mark.skipif(os.environ.get("FATJAX_SKIP_BENCHMARK_SMOKE") == "1", reason="FATJAX_SKIP_BENCHMARK_SMOKE=1")
+def test_run_smoke_json(tmp_path):
+    done = _script("run.py", "--smoke", "--json", "--out", str(tmp_path), timeout=1200)
     record = json.loads(done.stdout)
     assert record["schema"] == _common.SCHEMA and record["benchmark"] == "results"
     assert record["machine"]["cores"] >= 1 and record["seconds"] > 0
@@ -63,38 +69,14 @@ def test_run_smoke_json(tmp_path):
 
 
 def test_run_only_writes_its_parts(tmp_path):
-    done = subprocess.run(
-        [
-            sys.executable,
-            os.path.join(ROOT, "benchmarks", "run.py"),
-            "--smoke",
-            "--only",
-            "flops",
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=ROOT,
-        env=dict(os.environ, JAX_PLATFORMS="cpu"),
-    )
-    assert done.returncode == 0, done.stderr[-4000:]
+    done = _script("run.py", "--smoke", "--only", "flops", "--out", str(tmp_path))
     assert "6. FLOPs" in done.stdout and "1. Monte-Carlo" not in done.stdout
     assert sorted(os.listdir(tmp_path)) == ["flops.json"]  # not results.json: not a whole run
     assert _common.load(str(tmp_path / "flops.json"))["results"]["counts"]["rhs"]["flops"] > 0
 
 
 def test_noise_script_runs_and_plots_the_published_sweep(tmp_path):
-    done = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "benchmarks", "noise.py"), "--check-n", "32", "--out", str(tmp_path)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=ROOT,
-        env=dict(os.environ, JAX_PLATFORMS="cpu"),
-    )
-    assert done.returncode == 0, done.stderr[-4000:]
+    _script("noise.py", "--check-n", "32", "--out", str(tmp_path))
     agreement = _common.load(str(tmp_path / "noise.json"))["results"]["agreement"]
     assert agreement["n"] == 32 and len(agreement["rows"]) == 5
     assert all(0 <= row["fatjax"] <= 1 and 0 <= row["reference"] <= 1 for row in agreement["rows"])
