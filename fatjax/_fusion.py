@@ -76,7 +76,7 @@ def for_fusion(fn, axis_name=None):
             mine = functools.reduce(jnp.logical_or, [jnp.any(jnp.abs(x) >= _REDUCIBLE) for x in angles])
             anyone = mine if axis_name is None else lax.psum(mine.astype(jnp.int32), axis_name) > 0
             # Only a member with an angle beyond takes the branch's values; the others
-            # keep theirs bit for bit (recomputed in the branch, XLA may round them else).
+            # keep theirs bit for bit (XLA may round the same arithmetic differently there).
             outs = lax.cond(
                 anyone, lambda: [jnp.where(mine, xla, out) for xla, out in zip(evaluate(None), outs)], lambda: outs
             )
