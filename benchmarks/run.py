@@ -278,13 +278,13 @@ def main(argv=None) -> int:
     parser.add_argument("--only", nargs="+", choices=PARTS, metavar="PART", help=f"run only these: {', '.join(PARTS)}")
     args = parser.parse_args(argv)
     whole = args.only is None
-    results, seconds = _common.timed(lambda: run(args.quick, args.smoke, only=PARTS if whole else args.only))
+    results, seconds = _common.timed(lambda: run(args.quick, args.smoke, only=args.only or PARTS))
     if args.out is not None:
         for name, part_seconds in results["seconds"].items():
             _common.save(args.out, name, results[name], part_seconds)
-        if whole and not (args.quick or args.smoke):
-            results["plots"] = [os.path.basename(path) for path in plots(results, args.out)]
-        if whole:
+        if whole:  # the whole run's record and plots; --only leaves them as they are
+            if not (args.quick or args.smoke):
+                results["plots"] = [os.path.basename(path) for path in plots(results, args.out)]
             _common.save(args.out, "results", results, seconds)
     table = io.StringIO()
     print_table(results, table)
