@@ -11,13 +11,14 @@ of the paper's plants (unicycle: 20,000 members; rolling ball: 4,000; `--quick` 
 - `fatjax montecarlo SYSTEM --n N --json --table F` with its defaults (one CPU device per
   core, lockstep, JAX's persistent compilation cache), twice on a fresh cache folder
   (`FATJAX_CACHE_DIR`): the first run compiles and fills it, the second loads from it;
-  then the same with `--solver NAME --rtol R --atol A` for Tsit5 at 1e-6 (the method
-  numba's script was first written for) and the plant's candidate from the work-precision
-  diagram (`CANDIDATES`), where they differ from the defaults;
+  then the same with `--solver NAME --rtol R --atol A [--pcoeff P --icoeff I]` for Tsit5
+  at 1e-6 (the method numba's script was first written for) and the plant's candidates from
+  the work-precision diagram (`CANDIDATES`), where they differ from the defaults;
 - benchmarks/numba_baseline.py (all cores; the members drawn here and handed over as a
   file, so that its process imports numba and numpy, not JAX, as a numba user's would)
-  with each of those methods and tolerances that it has (Tsit5, Dopri8), each twice: with
-  an empty numba cache (it compiles) and with it filled;
+  with each of those configurations that it has (Tsit5 and Dopri8, I step control): each
+  with its numba cache filled, and each method's first one also with an empty cache (it
+  compiles; the tolerances are arguments, so a method compiles once);
 - fatjax's defaults and numba's Tsit5 again, in turn, three times (`--quick`, `--smoke`:
   once), and the median of their ratios: one row of each is a single sample of a noisy
   machine.
@@ -50,6 +51,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -59,19 +61,52 @@ sys.path.insert(0, HERE)
 import _common  # noqa: E402  (no JAX: the numba rows' members come from a file)
 
 TOL = 1e-2
-TSIT5 = ("tsit5", 1e-6, 1e-8)  # what numba's script was first written for, and fatjax's default
+
+
+class Method(NamedTuple):
+    """A configuration the CLI names: `--solver`, `--rtol`, `--atol`, `--pcoeff`, `--icoeff`
+    (diffrax's I controller unless `pcoeff`, `icoeff` say otherwise)."""
+
+    solver: str
+    rtol: float
+    atol: float
+    pcoeff: float = 0.0
+    icoeff: float = 1.0
+
+    @property
+    def integral(self) -> bool:
+        """Whether the step control is the I controller, the one numba's script has."""
+        return (self.pcoeff, self.icoeff) == (0.0, 1.0)
+
+    @property
+    def name(self) -> str:
+        control = "" if self.integral else f"/PI {self.pcoeff:g},{self.icoeff:g}"
+        return f"{self.solver}/{self.rtol:g}/{self.atol:g}{control}"
+
+    def flags(self) -> list[str]:
+        return [
+            *("--solver", self.solver, "--rtol", f"{self.rtol:g}", "--atol", f"{self.atol:g}"),
+            *("--pcoeff", f"{self.pcoeff:g}", "--icoeff", f"{self.icoeff:g}"),
+        ]
+
+
+TSIT5 = Method("tsit5", 1e-6, 1e-8)  # what numba's script was first written for, and fatjax's default
 NUMBA_METHODS = ("tsit5", "dopri8")
-# Per plant, the cheapest configuration the CLI can name (--solver/--rtol/--atol) that the
-# work-precision diagram (benchmarks/work_precision.py) found at least as accurate as Tsit5
-# at 1e-6: Dopri8 at 1e-5 on the unicycle; on the rolling ball, only a PI step controller
-# beat the defaults, which no flag selects.
-CANDIDATES = {"unicycle": [("dopri8", 1e-5, 1e-7)]}
+# Per plant, the configurations the work-precision diagram (benchmarks/work_precision.py,
+# section 7) found cheapest at each accuracy bar: at least as accurate as fatjax's default
+# (the unicycle's Dopri8 at 1e-5; the ball's Tsit5 with a PI controller, which takes fewer
+# steps at its stability limit), and at least as accurate as numba's Tsit5 ensemble at 1e-6
+# (the unicycle's Dopri8 at 1e-4; on the ball the PI row is also the cheapest to that bar).
+CANDIDATES = {
+    "unicycle": [Method("dopri8", 1e-5, 1e-7), Method("dopri8", 1e-4, 1e-6)],
+    "rolling-ball": [Method("tsit5", 1e-6, 1e-8, pcoeff=0.4, icoeff=0.3)],
+}
 
 
-def _defaults() -> tuple[str, float, float]:
+def _defaults() -> Method:
     from fatjax import _defaults
 
-    return _defaults.SOLVER, _defaults.RTOL, _defaults.ATOL
+    return Method(_defaults.SOLVER, _defaults.RTOL, _defaults.ATOL, _defaults.PCOEFF, _defaults.ICOEFF)
 
 
 def _fatjax_command() -> list[str]:
@@ -126,10 +161,9 @@ def _table_errors(path: str) -> np.ndarray:
 
 def _fatjax_row(label, system, n, solver, reference, scratch, *, cache: str = "off") -> dict:
     table = os.path.join(scratch, "table.csv")
-    name, rtol, atol = solver
     command = [*_fatjax_command(), "montecarlo", system, "--n", str(n), "--json", "--table", table]
     if solver != _defaults():
-        command += ["--solver", name, "--rtol", f"{rtol:g}", "--atol", f"{atol:g}"]
+        command += solver.flags()
     row = _timed_process(label, command, env={"FATJAX_CACHE_DIR": cache})
     child = row.get("child")
     if child:
@@ -150,11 +184,10 @@ def _fatjax_row(label, system, n, solver, reference, scratch, *, cache: str = "o
 def _numba_command(system, x0s, solver, errors) -> list[str]:
     """The numba script on the members in the file `x0s` (drawn here, so that its process
     imports no JAX)."""
-    name, rtol, atol = solver
     script = os.path.join(HERE, "numba_baseline.py")
     return [
-        *(sys.executable, script, "--system", system, "--x0s", x0s, "--method", name),
-        *("--rtol", repr(rtol), "--atol", repr(atol), "--errors", errors, "--json"),
+        *(sys.executable, script, "--system", system, "--x0s", x0s, "--method", solver.solver),
+        *("--rtol", repr(solver.rtol), "--atol", repr(solver.atol), "--errors", errors, "--json"),
     ]
 
 
@@ -183,7 +216,7 @@ def _reference(system, n, scratch) -> tuple[np.ndarray, dict]:
     numba cache apart, so that the timed rows' first runs compile)."""
     path = os.path.join(scratch, "reference.npy")
     with tempfile.TemporaryDirectory(prefix="numba-cache-") as cache:
-        command = _numba_command(system, os.path.join(scratch, "x0s.npy"), ("dopri8", 1e-12, 1e-14), path)
+        command = _numba_command(system, os.path.join(scratch, "x0s.npy"), Method("dopri8", 1e-12, 1e-14), path)
         row = _timed_process("reference", command, env={"NUMBA_CACHE_DIR": cache})
     if "error" in row:
         raise RuntimeError(f"the reference failed: {row['error']}")
@@ -256,13 +289,9 @@ def child_plain(n: int, seed: int = 0) -> dict:
     }
 
 
-def _name(solver) -> str:
-    return "/".join(f"{v:g}" if isinstance(v, float) else v for v in solver)
-
-
 def _plant(system, n, rounds, scratch) -> dict:
     """Every row of one plant, and its ratios: for each configuration (the defaults,
-    Tsit5 at 1e-6, the plant's candidate from the work-precision diagram), fatjax against
+    Tsit5 at 1e-6, the plant's candidates from the work-precision diagram), fatjax against
     numba's Tsit5 and against numba running the same method and tolerances."""
 
     default = _defaults()
@@ -277,17 +306,20 @@ def _plant(system, n, rounds, scratch) -> dict:
         peer = lambda label, solver: _numba_row(label, system, n, solver, reference, scratch, numba_cache)  # noqa: E731
         rows, mine, theirs = {}, {}, {}
         for solver in solvers:
-            label = f"fatjax {_name(solver)}{' (the defaults)' if solver == default else ''}"
+            label = f"fatjax {solver.name}{' (the defaults)' if solver == default else ''}"
             rows[f"{label}, run 1 (compiles, fills the cache)"] = fat(f"{label}, run 1", solver)
             mine[solver] = rows[f"{label}, run 2 (warm caches)"] = fat(f"{label}, run 2", solver)
+        compiled = set()  # numba's methods in its cache (its tolerances are arguments, not compiled in)
         for solver in solvers:
-            if solver[0] in NUMBA_METHODS:
-                label = f"numba {_name(solver)}"
-                rows[f"{label}, empty cache (compiles)"] = peer(f"{label}, cold", solver)
+            if solver.solver in NUMBA_METHODS and solver.integral:
+                label = f"numba {solver.name}"
+                if solver.solver not in compiled:
+                    rows[f"{label}, empty cache (compiles)"] = peer(f"{label}, cold", solver)
+                    compiled.add(solver.solver)
                 theirs[solver] = rows[f"{label}, cache filled"] = peer(f"{label}, warm", solver)
         # The done-when's ratio: the defaults against numba's Tsit5 (a candidate is one row).
         alternating = _alternate(
-            lambda: fat(f"alternating: fatjax {_name(default)}", default),
+            lambda: fat(f"alternating: fatjax {default.name}", default),
             lambda: peer("alternating: numba", TSIT5),
             rounds,
         )
@@ -295,11 +327,11 @@ def _plant(system, n, rounds, scratch) -> dict:
     for solver, row in mine.items():
         pairs = {"numba tsit5/1e-06/1e-08 (the time to the answer)": theirs.get(TSIT5)}
         if solver != TSIT5:
-            pairs[f"numba {_name(solver)} (the same method)"] = theirs.get(solver)
+            pairs[f"numba {solver.name} (the same method)"] = theirs.get(solver)
         for label, other in pairs.items():
             if other is not None and "child" in row and "child" in other:
-                ratios[f"fatjax {_name(solver)}, run 2 / {label}"] = row["wall_s"] / other["wall_s"]
-    ratios[f"median over alternating rounds of fatjax {_name(default)} / numba tsit5"] = alternating["median_ratio"]
+                ratios[f"fatjax {solver.name}, run 2 / {label}"] = row["wall_s"] / other["wall_s"]
+    ratios[f"median over alternating rounds of fatjax {default.name} / numba tsit5"] = alternating["median_ratio"]
     return {
         "members": n,
         "solvers": [list(solver) for solver in solvers],
@@ -393,16 +425,16 @@ def print_table(results: dict) -> None:
             f"{check['max_final_error_difference']:.1e})"
         )
         print(
-            f"  {'what':<62} {'wall s':>7} {'in run s':>8} {'compile s':>9} {'max |de|':>9} {'miscl.':>6} {'failed':>6}"
+            f"  {'what':<72} {'wall s':>7} {'in run s':>8} {'compile s':>9} {'max |de|':>9} {'miscl.':>6} {'failed':>6}"
         )
         for label, row in plant["rows"].items():
             if "error" in row:
-                print(f"  {label:<62} {row['error']}")
+                print(f"  {label:<72} {row['error']}")
                 continue
             accuracy = row["accuracy"]
             diff = accuracy["max_final_error_difference"]
             print(
-                f"  {label:<62} {row['wall_s']:>7.1f} {row['in_study_s']:>8.1f} {row['compile_s']:>9.2f} "
+                f"  {label:<72} {row['wall_s']:>7.1f} {row['in_study_s']:>8.1f} {row['compile_s']:>9.2f} "
                 f"{'-' if diff is None else f'{diff:.1e}':>9} {accuracy['misclassified']:>6} {accuracy['failed']:>6}"
             )
         for label, ratio in plant["ratios"].items():

@@ -30,6 +30,7 @@ WIDTH = 0.05  # the smooth robust terms' boundary layer
 # a batch waits for its slowest member (a stuck one fails instead of holding the batch).
 SOLVER = "tsit5"
 RTOL, ATOL = 1e-6, 1e-8
+PCOEFF, ICOEFF = 0.0, 1.0  # diffrax.PIDController's: an integral (I) step control
 MAX_STEPS = 100_000  # fatjax.simulate
 STUDY_MAX_STEPS = 20_000  # fatjax.montecarlo, fatjax.worst_case
 TUNING_MAX_STEPS = 4096  # fatjax.loss.Objective (its memory, with the stored-steps adjoint)

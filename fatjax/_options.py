@@ -17,7 +17,7 @@ import equinox as eqx
 
 from . import _defaults
 from ._adjoint import StoredStepsAdjoint
-from ._checks import check_int, check_positive
+from ._checks import check_int, check_nonnegative, check_positive
 from .solvers import Tsit5Unrolled, Unrolled
 
 __all__ = ["COMPARE_OPTIONS", "MONTECARLO_OPTIONS", "OBJECTIVE_OPTIONS", "SolveOptions"]
@@ -28,8 +28,10 @@ class SolveOptions(eqx.Module):
 
     - `solver`: default `fatjax.Tsit5Unrolled()` (diffrax's Tsit5, its stages unrolled;
       the same steps, 2-3x faster on these small closed loops).
-    - `stepsize_controller`: default `diffrax.PIDController(rtol=1e-6, atol=1e-8)`.
-      `rtol=`/`atol=` are a shortcut for a PID controller with those tolerances.
+    - `stepsize_controller`: default `diffrax.PIDController(rtol=1e-6, atol=1e-8)`, an
+      integral (I) controller. `rtol=`, `atol=`, `pcoeff=`, `icoeff=` are a shortcut for a
+      PID controller with those fields (`pcoeff=0.4, icoeff=0.3`: a PI controller, about
+      12 % fewer steps on the stiff rolling ball, benchmarks/README.md section 7).
     - `adjoint`: default `diffrax.RecursiveCheckpointAdjoint()` (memory bounded through
       `max_steps`); `fatjax.StoredStepsAdjoint()`, the same gradient for less time and
       `max_steps` states of memory (`fatjax.loss.Objective`'s default);
@@ -53,6 +55,8 @@ class SolveOptions(eqx.Module):
         *,
         rtol: float | None = None,
         atol: float | None = None,
+        pcoeff: float | None = None,
+        icoeff: float | None = None,
         dt0: float | None = None,
         max_steps: int = _defaults.MAX_STEPS,
     ):
@@ -68,13 +72,17 @@ class SolveOptions(eqx.Module):
                 "adjoint must be a diffrax adjoint (e.g. diffrax.ForwardMode()) or "
                 f"fatjax.StoredStepsAdjoint(), got {adjoint!r}"
             )
-        if stepsize_controller is not None and (rtol is not None or atol is not None):
-            raise ValueError("give either stepsize_controller or rtol/atol (a PID controller's), not both")
+        shortcuts = {"rtol": rtol, "atol": atol, "pcoeff": pcoeff, "icoeff": icoeff}
+        shortcuts = {name: value for name, value in shortcuts.items() if value is not None}
+        if stepsize_controller is not None and shortcuts:
+            raise ValueError(
+                f"give either stepsize_controller or {'/'.join(_PID_FIELDS)} (a PID controller's), not both"
+            )
         if stepsize_controller is None:
-            rtol, atol = _defaults.RTOL if rtol is None else rtol, _defaults.ATOL if atol is None else atol
-            check_positive("rtol", rtol)
-            check_positive("atol", atol)
-            stepsize_controller = diffrax.PIDController(rtol=float(rtol), atol=float(atol))
+            controller = diffrax.PIDController(
+                rtol=_defaults.RTOL, atol=_defaults.ATOL, pcoeff=_defaults.PCOEFF, icoeff=_defaults.ICOEFF
+            )
+            stepsize_controller = _with_pid_fields(controller, shortcuts)
         if dt0 is not None:
             check_positive("dt0", dt0)
         check_int("max_steps", max_steps, minimum=1)
@@ -90,17 +98,18 @@ class SolveOptions(eqx.Module):
         return isinstance(self.solver, diffrax.AbstractImplicitSolver)
 
     def replace(self, **changes) -> SolveOptions:
-        """A copy with some fields changed (`rtol=`/`atol=` change the PID controller's)."""
+        """A copy with some fields changed (`rtol=`, `atol=`, `pcoeff=`, `icoeff=` change
+        the PID controller's)."""
         fields = {field.name: getattr(self, field.name) for field in dataclasses.fields(self)}
-        tolerances = {name: changes.pop(name) for name in ("rtol", "atol") if name in changes}
-        if tolerances and "stepsize_controller" not in changes:
+        shortcuts = {name: changes.pop(name) for name in _PID_FIELDS if name in changes}
+        if shortcuts and "stepsize_controller" not in changes:
             controller = fields["stepsize_controller"]
             if not isinstance(controller, diffrax.PIDController):
-                raise ValueError(f"rtol/atol apply to a PIDController, this options' is {type(controller).__name__}")
-            for name, value in tolerances.items():
-                check_positive(name, value)
-                controller = eqx.tree_at(lambda c: getattr(c, name), controller, float(value))
-            changes["stepsize_controller"] = controller
+                raise ValueError(
+                    f"{'/'.join(shortcuts)}: fields of a PIDController; this options' controller is "
+                    f"{type(controller).__name__}"
+                )
+            changes["stepsize_controller"] = _with_pid_fields(controller, shortcuts)
         fields |= changes
         return SolveOptions(**fields)
 
@@ -115,7 +124,8 @@ class SolveOptions(eqx.Module):
     def describe(self) -> dict:
         """Plain data naming these options (part of a study's configuration)."""
         tolerances = self.tolerances
-        solver = self.solver
+        solver, controller = self.solver, self.stepsize_controller
+        pid = isinstance(controller, diffrax.PIDController)
         return {
             # An unrolled method is named by its method ("Unrolled(Dopri8)").
             "solver": f"Unrolled({type(solver.method).__name__})"
@@ -124,9 +134,27 @@ class SolveOptions(eqx.Module):
             "stepsize_controller": type(self.stepsize_controller).__name__,
             "rtol": None if tolerances is None else tolerances[0],
             "atol": None if tolerances is None else tolerances[1],
+            # The step control, too: a PI controller takes other steps than an I one.
+            "pcoeff": float(controller.pcoeff) if pid else None,
+            "icoeff": float(controller.icoeff) if pid else None,
             "adjoint": type(self.adjoint).__name__,
             "max_steps": self.max_steps,
         }
+
+
+# The fields of a `diffrax.PIDController` that `SolveOptions` and `replace` take by name:
+# the tolerances and the step control's proportional and integral coefficients.
+_PID_FIELDS = ("rtol", "atol", "pcoeff", "icoeff")
+
+
+def _with_pid_fields(controller: diffrax.PIDController, fields: dict) -> diffrax.PIDController:
+    """`controller` with the named fields (of `_PID_FIELDS`) set, each checked first: the
+    tolerances and `icoeff` positive (without an integral term the step size never adapts
+    to the error's level), `pcoeff` non-negative."""
+    for name, value in fields.items():
+        (check_nonnegative if name == "pcoeff" else check_positive)(name, value)
+        controller = eqx.tree_at(lambda c: getattr(c, name), controller, float(value))
+    return controller
 
 
 # The options each use starts from (every one a `replace` away from another choice).

@@ -571,18 +571,23 @@ def test_plots_return_their_axes(reference):
 
 
 def test_the_method_is_part_of_the_configuration(setup, tmp_path, capsys):
-    """`--solver`, `--rtol`, `--atol` go into the study's configuration: a resume with
-    another method is refused; a bad name is one line and exit 2."""
+    """`--solver`, `--rtol`, `--atol`, `--pcoeff`, `--icoeff` go into the study's
+    configuration: a resume with another method or step control is refused; a bad value
+    is one line and exit 2."""
     argv = ["montecarlo", "unicycle", "--n", "8", "--chunk", "8", "--t1", "0.5", "--json", "--out", str(tmp_path)]
-    assert main([*argv, "--solver", "dopri8", "--rtol", "1e-5"]) == 0
+    method = ["--solver", "dopri8", "--rtol", "1e-5"]
+    assert main([*argv, *method, "--pcoeff", "0.4", "--icoeff", "0.3"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["n"] == 8
     config = json.loads((tmp_path / "config.json").read_text())["config"]
     assert config["solver"] == "Unrolled(Dopri8)" and config["rtol"] == 1e-5
-    assert main([*argv, "--solver", "tsit5", "--rtol", "1e-5"]) == 2
-    assert "different configuration" in capsys.readouterr().err
-    assert main([*argv, "--solver", "euler"]) == 2
-    assert "--solver" in capsys.readouterr().err
+    assert (config["pcoeff"], config["icoeff"]) == (0.4, 0.3)
+    for changed in (["--solver", "tsit5", "--rtol", "1e-5", "--pcoeff", "0.4", "--icoeff", "0.3"], method):
+        assert main([*argv, *changed]) == 2
+        assert "different configuration" in capsys.readouterr().err
+    for flag, value in (("--solver", "euler"), ("--icoeff", "0"), ("--pcoeff", "-1")):
+        assert main([*argv, flag, value]) == 2
+        assert flag in capsys.readouterr().err
 
 
 def test_a_study_with_an_implicit_solver(setup):

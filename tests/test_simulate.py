@@ -131,6 +131,9 @@ def test_bad_simulate_arguments(change, error, match):
         (dict(solver="tsit5"), TypeError, "solver must be a diffrax solver"),
         (dict(adjoint=1), TypeError, "adjoint must be a diffrax adjoint"),
         (dict(stepsize_controller=diffrax.ConstantStepSize(), rtol=1e-3), ValueError, "not both"),
+        (dict(pcoeff=-0.1), ValueError, "pcoeff"),
+        (dict(icoeff=0.0), ValueError, "icoeff"),
+        (dict(stepsize_controller=diffrax.PIDController(rtol=1e-3, atol=1e-5), pcoeff=0.4), ValueError, "not both"),
     ],
 )
 def test_bad_solve_options(change, error, match):
@@ -144,6 +147,22 @@ def test_solve_options_replace_keeps_the_rest():
     assert options.tolerances == (1e-3, 1e-8)
     with pytest.raises(ValueError, match="PIDController"):
         fatjax.SolveOptions(stepsize_controller=diffrax.ConstantStepSize()).replace(atol=1.0)
+
+
+def test_the_step_control_shortcut_is_diffraxs_pi_controller():
+    """`pcoeff=`/`icoeff=` build the PID controller a user would pass: the same steps and
+    final state, bit for bit, as `diffrax.PIDController(..., pcoeff, icoeff)`; and a
+    study's description tells a PI controller from the default I controller."""
+    setup = fatjax.paper.rolling_ball(t1=3.0)
+    shortcut = fatjax.SolveOptions(rtol=1e-6, atol=1e-8).replace(pcoeff=0.4, icoeff=0.3)
+    spelled = fatjax.SolveOptions(
+        stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-8, pcoeff=0.4, icoeff=0.3)
+    )
+    pi, explicit, integral = (fatjax.simulate(*setup, options=o) for o in (shortcut, spelled, fatjax.SolveOptions()))
+    assert int(pi.num_steps) == int(explicit.num_steps) != int(integral.num_steps)
+    np.testing.assert_array_equal(pi.final_state, explicit.final_state)
+    assert shortcut.describe() != fatjax.SolveOptions().describe()
+    assert (shortcut.describe()["pcoeff"], shortcut.describe()["icoeff"]) == (0.4, 0.3)
 
 
 def test_non_finite_state_is_its_own_result():

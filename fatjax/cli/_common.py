@@ -234,8 +234,9 @@ def add_setup_arguments(parser: argparse.ArgumentParser, *, x0: bool = True, con
 
 
 def add_solve_arguments(parser) -> None:
-    """How each rollout is integrated: the method (unrolled) and its tolerances. A study
-    records them in its configuration, so a resume refuses a changed method."""
+    """How each rollout is integrated: the method (unrolled), its tolerances and its step
+    control. A study records them in its configuration, so a resume refuses a changed
+    method."""
     parser.add_argument(
         "--solver",
         choices=SOLVER_NAMES,
@@ -248,13 +249,29 @@ def add_solve_arguments(parser) -> None:
     parser.add_argument(
         "--atol", type=positive_float, default=_defaults.ATOL, help="absolute tolerance (default %(default)s)"
     )
+    parser.add_argument(
+        "--pcoeff",
+        type=nonnegative_float,
+        default=_defaults.PCOEFF,
+        help="the step control's proportional coefficient (default %(default)s; 0.4 with --icoeff 0.3 is a PI "
+        "controller, fewer steps on a stiff loop)",
+    )
+    parser.add_argument(
+        "--icoeff",
+        type=positive_float,
+        default=_defaults.ICOEFF,
+        help="the step control's integral coefficient (default %(default)s)",
+    )
 
 
 def solve_options(args, base):
-    """`base` (a `fatjax.SolveOptions`) with the solver and tolerances the options name."""
+    """`base` (a `fatjax.SolveOptions`) with the solver, tolerances and step control the
+    options name."""
     from ..solvers import make_solver
 
-    return base.replace(solver=make_solver(args.solver), rtol=args.rtol, atol=args.atol)
+    return base.replace(
+        solver=make_solver(args.solver), rtol=args.rtol, atol=args.atol, pcoeff=args.pcoeff, icoeff=args.icoeff
+    )
 
 
 def setup_from_args(args):
