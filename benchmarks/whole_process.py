@@ -325,7 +325,7 @@ def _plant(system, n, rounds, scratch) -> dict:
         )
     ratios = {}
     for solver, row in mine.items():
-        pairs = {"numba tsit5/1e-06/1e-08 (the time to the answer)": theirs.get(TSIT5)}
+        pairs = {f"numba {TSIT5.name} (the time to the answer)": theirs.get(TSIT5)}
         if solver != TSIT5:
             pairs[f"numba {solver.name} (the same method)"] = theirs.get(solver)
         for label, other in pairs.items():

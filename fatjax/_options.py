@@ -72,8 +72,8 @@ class SolveOptions(eqx.Module):
                 "adjoint must be a diffrax adjoint (e.g. diffrax.ForwardMode()) or "
                 f"fatjax.StoredStepsAdjoint(), got {adjoint!r}"
             )
-        shortcuts = {"rtol": rtol, "atol": atol, "pcoeff": pcoeff, "icoeff": icoeff}
-        shortcuts = {name: value for name, value in shortcuts.items() if value is not None}
+        given = zip(_PID_FIELDS, (rtol, atol, pcoeff, icoeff), strict=True)
+        shortcuts = {name: value for name, value in given if value is not None}
         if stepsize_controller is not None and shortcuts:
             raise ValueError(
                 f"give either stepsize_controller or {'/'.join(_PID_FIELDS)} (a PID controller's), not both"
