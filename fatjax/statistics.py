@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from .systems import wrap_angles
+from .systems import _wrapped
 
 __all__ = [
     "Z95",
@@ -35,7 +35,12 @@ Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile: two-sided 95 %
 
 def final_error(final_state, state_units) -> np.ndarray:
     """`|e_j(t1)|` per member and state (angles wrapped), shape `(n, m)`."""
-    return np.abs(np.asarray(wrap_angles(np.asarray(final_state), tuple(state_units))))
+    # In numpy, the same bits as `fatjax.wrap_angles`: on host arrays each eager JAX
+    # operation would compile a program of its own (30 to 60 ms each in a fresh process).
+    x = np.asarray(final_state)
+    angular = np.array([unit == "rad" for unit in state_units], dtype=bool)
+    with np.errstate(invalid="ignore"):  # a failed member's inf or nan stays a nan, as in JAX
+        return np.abs(np.where(angular, _wrapped(x, np), x))
 
 
 def quantile_key(q: float) -> str:

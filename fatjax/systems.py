@@ -44,11 +44,18 @@ __all__ = [
 ]
 
 
+def _wrapped(angle, xp):
+    """The wrap's arithmetic in the array module `xp`: `jax.numpy` in a model, `numpy` on
+    host arrays (`fatjax.statistics.final_error`). Both take the remainder the same way
+    (C's `fmod`, then the divisor's sign), so the two give the same bits."""
+    inside = (angle >= -xp.pi) & (angle < xp.pi)
+    return xp.where(inside, angle, xp.mod(angle + xp.pi, 2 * xp.pi) - xp.pi)
+
+
 @jax.custom_jvp
 def wrap_angle(angle):
     """`angle` wrapped into `[-pi, pi)`; angles already there are returned exactly."""
-    inside = (angle >= -jnp.pi) & (angle < jnp.pi)
-    return jnp.where(inside, angle, jnp.mod(angle + jnp.pi, 2 * jnp.pi) - jnp.pi)
+    return _wrapped(angle, jnp)
 
 
 @wrap_angle.defjvp

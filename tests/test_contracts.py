@@ -116,6 +116,21 @@ def test_wrap_angle_derivative_is_that_of_its_branches():
     np.testing.assert_array_equal(tangent, 2.0)
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_the_statistics_wrap_in_numpy_gives_jaxs_bits(dtype):
+    # A study's final errors are taken on the host, in numpy; they must be what the model's
+    # own wrap gives, bit for bit, at the jumps and for failed members' inf and nan too.
+    turns = np.arange(-(2**20), 2**20, 4099.0)
+    special = np.concatenate([turns * np.pi, turns * np.pi / 2, [np.pi, -np.pi, 0.0, -0.0, np.inf, -np.inf, np.nan]])
+    angles = np.concatenate([rng.uniform(-1e6, 1e6, 5000), rng.uniform(-10, 10, 5000), special]).astype(dtype)
+    x = np.stack([angles, angles[::-1]], axis=1)
+    units = ("m", "rad")
+    expected = np.abs(np.asarray(fatjax.wrap_angles(jnp.asarray(x), units)))
+    ours = fatjax.statistics.final_error(x, units)
+    assert ours.dtype == expected.dtype
+    np.testing.assert_array_equal(ours.view(np.uint8), expected.view(np.uint8))
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_default_box(name):
     system = PLANTS[name]
