@@ -240,6 +240,30 @@ def draw_x0s(system: str, n: int, seed: int = 0) -> np.ndarray:
     return np.asarray(fatjax.initial_states(box, jax.random.key(seed), n))
 
 
+def final_errors(system, final_state) -> np.ndarray:
+    """Each member's `max_j |error_j(x(t1))|` (angles wrapped), what a study decides on."""
+    import jax.numpy as jnp
+
+    return np.max(np.abs(np.asarray(system.error(jnp.asarray(final_state)))), axis=-1)
+
+
+def tight_reference(setup, x0s) -> np.ndarray:
+    """The final errors of every member of `x0s` solved alone by diffrax's Dopri8 at rtol
+    1e-12, atol 1e-14: what a study should report (JAX's x64 must be on)."""
+    import diffrax
+    import jax
+    import jax.numpy as jnp
+
+    import fatjax
+
+    options = fatjax.SolveOptions(diffrax.Dopri8(), rtol=1e-12, atol=1e-14, max_steps=2_000_000)
+    final = jax.jit(
+        jax.vmap(lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, n_points=2, options=options))
+    )(jnp.asarray(x0s))
+    assert bool(jnp.all(final.successful)), "the reference must not fail"
+    return final_errors(setup.system, final.final_state)
+
+
 def quantiles(values: np.ndarray, qs) -> dict[str, float]:
     """`fatjax.montecarlo`'s quantiles: no interpolation (`inverted_cdf`), `nan` if empty."""
     if values.size == 0:

@@ -10,11 +10,6 @@
   sizes were measured with); the last rows run
   the same studies with the chunk split over every CPU device (JAX is started with one
   CPU device per core).
-- Lockstep group size: the unicycle's study on every device for `chunk_size` (members per
-  device, one lockstep group) 64 ... 2048, and without lockstep: steady-state throughput
-  (the chunk compiled first by a small study), mean solver steps (a group steps as its
-  hardest member needs) and the cost of one member-step on one core
-  (`run s x devices / sum of members' steps`). montecarlo's default group is the fastest.
 - Basis order: one rollout of the paper's unicycle (and ball) for N = 0..8: steps, run
   time, time per step, the solver's result.
 - State dimension: `fatjax.ChainedForm(n)`, n = 3..10 (generic Cholesky pseudoinverse),
@@ -103,40 +98,6 @@ def batch_size(quick: bool, smoke: bool) -> list[dict]:
         for name, n in jobs:
             if smoke or 512 <= n <= 10_000:
                 rows.append(_montecarlo(name, n, 512, repeats, jax.local_devices()))
-    return rows
-
-
-def lockstep_groups(quick: bool, smoke: bool) -> list[dict]:
-    n, groups = (64, (8, 32)) if smoke else (2048, (128, 512, 1024)) if quick else (8192, (64, 256, 512, 1024, 2048))
-    system, controller, _, t1 = SETUPS["unicycle"]()
-    devices = jax.local_devices()
-    rows = []
-    for group, lockstep in [(g, True) for g in groups] + [(groups[-1], False)]:
-        study = lambda members: fatjax.montecarlo(
-            system,
-            controller,
-            n=members,
-            key=jax.random.key(0),
-            t1=t1,
-            solving=fatjax.Lockstep() if lockstep else fatjax.Independent(),
-            execution=fatjax.Execution(chunk_size=group, progress=False),
-        )
-        study(min(n, 2 * group * len(devices)))  # compiles the chunk
-        result = study(n)
-        run_s = result.seconds - result.compile_seconds
-        rows.append(
-            {
-                "group": group,
-                "lockstep": lockstep,
-                "n": n,
-                "devices": len(devices),
-                "traj_per_s": n / run_s,
-                "run_s": run_s,
-                "steps_mean": float(result.num_steps.mean()),
-                "us_per_member_step_per_core": 1e6 * run_s * len(devices) / float(result.num_steps.sum()),
-                "converged_fraction": float(result.converged_fraction),
-            }
-        )
     return rows
 
 
@@ -250,7 +211,6 @@ def float_width(quick: bool, smoke: bool) -> list[dict]:
 def run(quick: bool = False, smoke: bool = False) -> dict:
     return {
         "batch_size": batch_size(quick, smoke),
-        "lockstep_groups": lockstep_groups(quick, smoke),
         "basis_order": basis_order(quick, smoke),
         "state_dimension": state_dimension(quick, smoke),
         "float_width": float_width(quick, smoke),
@@ -271,13 +231,6 @@ def print_table(results: dict) -> None:
             )
         else:
             print(f"  {row}")
-    print("lockstep group size (unicycle, every device, steady state)")
-    print(f"  {'group':>6} {'lockstep':>8} {'n':>6} {'traj/s':>8} {'steps mean':>10} {'us/member-step/core':>19}")
-    for row in results["lockstep_groups"]:
-        print(
-            f"  {row['group']:>6} {str(row['lockstep']):>8} {row['n']:>6} {row['traj_per_s']:>8.0f} "
-            f"{row['steps_mean']:>10.0f} {row['us_per_member_step_per_core']:>19.3f}"
-        )
     print("cost against basis order N (one rollout, t1 = 10)")
     print(
         f"  {'system':<13} {'N':>2} {'steps':>7} {'run ms':>8} "

@@ -35,7 +35,6 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import diffrax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import fatjax  # noqa: E402
@@ -49,20 +48,6 @@ TOL = 1e-2
 DEFAULT = ("Tsit5", "I", 1e-6)  # fatjax's default: Tsit5, diffrax's PID defaults, rtol 1e-6 / atol 1e-8
 
 
-def _final_errors(system, final_state) -> np.ndarray:
-    return np.max(np.abs(np.asarray(system.error(jnp.asarray(final_state)))), axis=-1)
-
-
-def _reference(setup, x0s) -> np.ndarray:
-    """Every member alone, Dopri8 at rtol 1e-12: the final errors a study should report."""
-    options = fatjax.SolveOptions(diffrax.Dopri8(), rtol=1e-12, atol=1e-14, max_steps=2_000_000)
-    final = jax.jit(
-        jax.vmap(lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, n_points=2, options=options))
-    )(x0s)
-    assert bool(jnp.all(final.successful)), "the reference must not fail"
-    return _final_errors(setup.system, final.final_state)
-
-
 def _study(setup, n, method, control, rtol):
     """The study of one configuration, as a function of nothing (each call solves it again)."""
     options = fatjax.SolveOptions(
@@ -70,7 +55,9 @@ def _study(setup, n, method, control, rtol):
         diffrax.PIDController(rtol=rtol, atol=rtol / 100, **CONTROLS[control]),
         max_steps=200_000,
     )
-    execution = fatjax.Execution(progress=False)
+    # One group of 1,024 on one device: what the diagram was measured with (a study's
+    # default group on a CPU is 256 since 12-24; section 2 of benchmarks/README).
+    execution = fatjax.Execution(chunk_size=1024, progress=False)
     key = jax.random.key(0)
     return lambda: fatjax.montecarlo(
         setup.system, setup.controller, None, n, key=key, t1=setup.t1, options=options, execution=execution
@@ -84,7 +71,7 @@ def _configuration(setup, n, method, control, rtol, reference, repeats) -> dict:
     seconds = statistics.median(r.seconds - r.compile_seconds for r in times)
     result = times[-1]
     ok = result.successful
-    errors = np.where(ok, _final_errors(setup.system, result.final_state), np.nan)
+    errors = np.where(ok, _common.final_errors(setup.system, result.final_state), np.nan)
     difference = np.abs(errors - reference)
     return {
         "method": method,
@@ -126,7 +113,7 @@ def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dic
                     if (name, method, control, rtol) in done:
                         continue
                     if reference is None:
-                        reference = _reference(setup, x0s)
+                        reference = _common.tight_reference(setup, x0s)
                     results.pop("confirm", None)  # a new row: the confirmation is done again
                     row = _configuration(setup, n, method, control, rtol, reference, repeats)
                     results["rows"].append({"system": name, **row})

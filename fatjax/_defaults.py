@@ -42,7 +42,12 @@ NOISE_DT = 1e-3  # s, fatjax.ProcessNoise's fixed step: stable for the paper's u
 TOL = 1e-2
 N_POINTS = 101  # fatjax.montecarlo
 COMPARE_N_POINTS = 201  # fatjax.compare: its trajectories are plotted
-CHUNK_SIZE = 1024
+# Members a device solves together (`fatjax.Execution.chunk_size`; in lockstep one group,
+# whose members' numbers depend on it): on a CPU a group whose working arrays stay in a
+# core's L2 cache (256 against 1,024: 12 to 15 % less CPU time for the same study on both
+# paper plants, benchmarks/README section 2); an accelerator wants wide batches.
+CPU_CHUNK_SIZE = 256
+ACCELERATOR_CHUNK_SIZE = 1024
 WORST_CASE_BUDGET = 512
 
 # Tuning: the horizon (past it the e^t gains make the loop stiff) and the restarts (one

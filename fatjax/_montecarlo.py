@@ -382,9 +382,10 @@ def montecarlo(
       sequential study adding members until the converged fraction's 95 % Wilson interval
       has half-width at most `H` (looking after every chunk, `n` being the cap); the result
       holds the members used, and equals the fixed-size study of that size.
-    - `execution`: `fatjax.Execution(chunk_size=1024, devices=None, out=None,
-      progress=True)`: members per device per compiled step, the devices, a study folder
-      that each chunk is written to and resumed from, the progress bar.
+    - `execution`: `fatjax.Execution(chunk_size=None, devices=None, out=None,
+      progress=True)`: members per device per compiled step (None: 256 on a CPU, 1,024 on
+      an accelerator), the devices, a study folder that each chunk is written to and
+      resumed from, the progress bar.
     - `noise`: a `fatjax.ProcessNoise(sigma)`: each member's plant is the SDE
       `dx = (G u + xi) dt + sigma dW`, its Brownian path from its own key
       (`fatjax.samplers.noise_key`), so members stay reproducible and independent of the
@@ -415,7 +416,7 @@ def montecarlo(
     key = as_key(key)
     start = time.perf_counter()
     # Whole SIMD vectors per group, whatever the device count (see fatjax._engine).
-    group = chunk_length(min(execution.chunk_size, n), 1)
+    group = chunk_length(min(execution.members_per_device(), n), 1)
     problem = _Problem(
         system=system,
         controller=controller,

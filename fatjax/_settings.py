@@ -34,23 +34,36 @@ class Execution:
 
     - `chunk_size`: members per device per compiled step (rounded up to a multiple of 8;
       in lockstep, the group solved together: part of the study's configuration then).
+      None: 256 on a CPU, where a group that small keeps its arrays in a core's cache,
+      and 1,024 on an accelerator (`members_per_device`).
     - `devices`: the devices a chunk is split over (default `jax.local_devices()`).
     - `out`: a folder each finished chunk is written to, and a study found there resumed
       (a different configuration there is refused; a damaged chunk computed again).
     - `progress`: a progress bar on stderr.
     """
 
-    chunk_size: int = _defaults.CHUNK_SIZE
+    chunk_size: int | None = None
     devices: Sequence | None = None
     out: str | os.PathLike | None = None
     progress: bool = True
 
     def __post_init__(self):
-        check_int("chunk_size", self.chunk_size, minimum=1)
+        if self.chunk_size is not None:
+            check_int("chunk_size", self.chunk_size, minimum=1)
         if not isinstance(self.progress, bool):
             raise TypeError(f"progress must be True or False, got {self.progress!r}")
         if self.devices is not None and not list(self.devices):
             raise ValueError("devices must name at least one device")
+
+    def members_per_device(self) -> int:
+        """`chunk_size`, or for None the default of the devices' platform."""
+        if self.chunk_size is not None:
+            return self.chunk_size
+        import jax
+
+        devices = jax.local_devices() if self.devices is None else list(self.devices)
+        cpu = devices[0].platform == "cpu"
+        return _defaults.CPU_CHUNK_SIZE if cpu else _defaults.ACCELERATOR_CHUNK_SIZE
 
 
 @dataclasses.dataclass(frozen=True)

@@ -87,6 +87,21 @@ def test_chunk_size_does_not_change_a_number(setup, reference):
     assert_same_study(study(setup, chunk_size=7), reference)  # rounded up to 8, last chunk padded
 
 
+def test_the_default_group_is_the_platforms(setup):
+    # None is resolved by the devices' platform: 256 members a CPU device (benchmarks/groups.py).
+    assert fatjax.Execution().members_per_device() == 256
+    assert fatjax.Execution(chunk_size=40).members_per_device() == 40
+    execution = fatjax.Execution(progress=False)
+    result = fatjax.montecarlo(
+        setup.system, setup.controller, None, 300, key=jax.random.key(0), t1=T1, execution=execution
+    )
+    assert result.config["lockstep_group"] == 256 and result.chunk_size == 256 * len(jax.local_devices())
+    small = fatjax.montecarlo(
+        setup.system, setup.controller, None, 20, key=jax.random.key(0), t1=T1, execution=execution
+    )
+    assert small.config["lockstep_group"] == 24  # a study smaller than a group: its size, in whole SIMD vectors
+
+
 def test_second_study_of_the_same_structure_does_not_compile(setup, reference):
     again = study(setup, key=jax.random.key(1), t1=1.5)
     assert again.compile_seconds == 0.0

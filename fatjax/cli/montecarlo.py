@@ -66,8 +66,9 @@ def _add_size_arguments(parser):
     parser.add_argument(
         "--chunk",
         type=positive_int,
-        default=_defaults.CHUNK_SIZE,
-        help="members per compiled chunk (default %(default)s)",
+        default=None,
+        help="members a device solves per compiled chunk, in lockstep one group (default "
+        f"{_defaults.CPU_CHUNK_SIZE} on a CPU, {_defaults.ACCELERATOR_CHUNK_SIZE} on an accelerator)",
     )
     parser.add_argument(
         "--tol",
