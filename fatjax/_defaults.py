@@ -44,8 +44,8 @@ N_POINTS = 101  # fatjax.montecarlo
 COMPARE_N_POINTS = 201  # fatjax.compare: its trajectories are plotted
 # Members a device solves together (`fatjax.Execution.chunk_size`; in lockstep one group,
 # whose members' numbers depend on it): on a CPU a group whose working arrays stay in a
-# core's L2 cache (256 against 1,024: 12 to 15 % less CPU time for the same study on both
-# paper plants, benchmarks/README section 2); an accelerator wants wide batches.
+# core's L2 cache (256 against 1,024: 13 to 15 % less CPU time for the same study on both
+# paper plants, benchmarks/groups.py); an accelerator wants wide batches.
 CPU_CHUNK_SIZE = 256
 ACCELERATOR_CHUNK_SIZE = 1024
 WORST_CASE_BUDGET = 512
