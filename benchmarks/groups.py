@@ -44,8 +44,9 @@ SETUPS = {"unicycle": fatjax.paper.unicycle, "rolling-ball": fatjax.paper.rollin
 TOL = 1e-2  # what a study calls converged
 
 
-def run(quick: bool = False, smoke: bool = False) -> list[dict]:
-    """A row per plant and configuration (the module docstring says what each holds)."""
+def run(quick: bool = False, smoke: bool = False) -> dict:
+    """`{"rows": [...]}`, a row per plant and configuration (the module docstring says what
+    each holds)."""
     if smoke:
         plants, groups, rounds = {"unicycle": 64}, (8, 32), 1
     elif quick:
@@ -100,16 +101,16 @@ def run(quick: bool = False, smoke: bool = False) -> list[dict]:
                     "misclassified": int(np.sum((errors < TOL) != (reference < TOL))),
                 }
             )
-    return rows
+    return {"rows": rows}
 
 
-def print_table(results: list[dict]) -> None:
+def print_table(results: dict) -> None:
     print("lockstep group size (every device, steady state, medians over alternating rounds)")
     print(
         f"  {'system':<13} {'group':>6} {'lockstep':>8} {'n':>6} {'run s':>6} {'cpu s':>6} {'steps mean':>10} "
         f"{'us/member-step/core':>19} {'max error diff':>14} {'misclassified':>13}"
     )
-    for row in results:
+    for row in results["rows"]:
         print(
             f"  {row['system']:<13} {row['group']:>6} {str(row['lockstep']):>8} {row['n']:>6} {row['run_s']:>6.2f} "
             f"{row['cpu_s']:>6.2f} {row['steps_mean']:>10.0f} {row['us_per_member_step_per_core']:>19.3f} "
