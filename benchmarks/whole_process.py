@@ -8,7 +8,7 @@ numba's JIT, compile, the run, printing), one after another on the same machine,
 of the paper's plants (unicycle: 20,000 members; rolling ball: 4,000; `--quick` 4,000 and
 1,000, `--smoke` 64 and 32), all on the same members (`fatjax.initial_states`, seed 0):
 
-- `fatjax montecarlo SYSTEM --n N --json --table F` with its defaults (one CPU device per
+- `fatjax montecarlo SYSTEM --n N --json --table F.npz` with its defaults (one CPU device per
   core, lockstep, JAX's persistent compilation cache), twice on a fresh cache folder
   (`FATJAX_CACHE_DIR`): the first run compiles and fills it, the second loads from it;
   then the same with `--solver NAME --rtol R --atol A [--pcoeff P --icoeff I]` for Tsit5
@@ -42,7 +42,6 @@ N`), against `fatjax montecarlo unicycle` on the same members.
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import shutil
@@ -153,14 +152,10 @@ def _accuracy(errors: np.ndarray, reference: np.ndarray) -> dict:
     }
 
 
-def _table_errors(path: str) -> np.ndarray:
-    with open(path, newline="") as file:
-        rows = list(csv.DictReader(file))
-    return np.array([float(row["final_error"]) if row["final_error"] else np.nan for row in rows])
-
-
 def _fatjax_row(label, system, n, solver, reference, scratch, *, cache: str = "off") -> dict:
-    table = os.path.join(scratch, "table.csv")
+    # numpy's binary table, as numba's script writes its errors: a 20,000-row CSV would add
+    # about 0.3 s of number formatting to fatjax's side only.
+    table = os.path.join(scratch, "table.npz")
     command = [*_fatjax_command(), "montecarlo", system, "--n", str(n), "--json", "--table", table]
     if solver != _defaults():
         command += solver.flags()
@@ -176,7 +171,8 @@ def _fatjax_row(label, system, n, solver, reference, scratch, *, cache: str = "o
             "traj_per_s_whole": n / row["wall_s"],
         }
         if reference is not None:
-            row["accuracy"] = _accuracy(_table_errors(table), reference)
+            with np.load(table) as columns:
+                row["accuracy"] = _accuracy(columns["final_error"], reference)
         row["outside_study_s"] = row["wall_s"] - row["in_study_s"]  # imports, JAX start-up, printing
     return row
 

@@ -1,5 +1,5 @@
 """A Monte-Carlo study's members as a table: columns of numpy arrays, a pandas frame, or a
-file (CSV, Parquet). One row per member: index, `x0` and final state per named state,
+file (CSV, NumPy's `.npz`, Parquet). One row per member: index, `x0` and final state per named state,
 final error, converged, settling time, peak input and `dhat`, steps, result name, retried,
 and each perturbation's drawn parameters (`bias_x`, ...; numbered, `bias1_x`, when a kind
 appears twice)."""
@@ -50,12 +50,22 @@ def to_pandas(result):
 def write_table(result, path: str) -> None:
     """`table(result)` to `path`: `.csv` with the standard library (booleans as 1/0, a
     missing number, such as a failed member's final error, as an empty field, `inf` as
-    inf), `.parquet` through pandas and pyarrow (`pip install "fatjax[tables]"`)."""
+    inf), `.npz` with numpy (one array a column, the exact values, `np.load(path)` reads
+    it back; written in milliseconds where a 20,000-member CSV takes about 0.3 s, nearly
+    all of it formatting each number), `.parquet` through pandas and pyarrow
+    (`pip install "fatjax[tables]"`)."""
     columns = table(result)
-    if os.path.splitext(path)[1].lower() == ".parquet":
+    suffix = os.path.splitext(path)[1].lower()
+    if suffix == ".parquet":
         import pandas as pd
 
         pd.DataFrame(columns).to_parquet(path, index=False)
+        return
+    if suffix == ".npz":
+        # Result names as fixed-width text, so that reading needs no pickle.
+        arrays = {name: column.astype(str) if column.dtype == object else column for name, column in columns.items()}
+        with open(path, "wb") as file:  # np.savez appends .npz to a name without it
+            np.savez(file, **arrays)
         return
 
     with open(path, "w", newline="") as file:

@@ -444,6 +444,22 @@ def test_cli_table_csv_round_trip(capsys, tmp_path):
     assert {row["result"] for row in rows} == {"successful"}
 
 
+def test_cli_table_npz_holds_the_csvs_values_exactly(capsys, tmp_path):
+    argv = ["montecarlo", "unicycle", "--n", "8", "--t1", str(T1), "--chunk", "8", "--tol", "1", "--bias", "0.05"]
+    for suffix in ("csv", "npz"):
+        assert main([*argv, "--json", "--table", str(tmp_path / f"members.{suffix}")]) == 0
+    capsys.readouterr()
+    with open(tmp_path / "members.csv", newline="") as file:
+        rows = list(csv.DictReader(file))
+    with np.load(tmp_path / "members.npz") as stored:  # no pickle needed: allow_pickle stays False
+        columns = dict(stored)
+    assert list(columns) == list(rows[0]) and all(len(column) == 8 for column in columns.values())
+    assert columns["result"].dtype.kind == "U" and list(columns["result"]) == [row["result"] for row in rows]
+    for name in ("final_error", "peak_input", "bias_x"):
+        np.testing.assert_array_equal(columns[name], [float(row[name]) for row in rows])  # repr round-trips
+    np.testing.assert_array_equal(columns["converged"], [row["converged"] == "1" for row in rows])
+
+
 def test_table_lists_each_members_perturbation_parameters():
     from fatjax import _montecarlo
 

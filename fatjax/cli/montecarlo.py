@@ -26,7 +26,7 @@ from ._common import (
 
 SAMPLERS = ("box", "gauss", "grid")
 GAUSS_SPREAD = 0.1  # default std of --sampler gauss, as a fraction of the default box's width
-TABLE_FORMATS = {"csv": (), "parquet": ("pandas", "pyarrow")}  # --table suffix -> packages it needs
+TABLE_FORMATS = {"csv": (), "npz": (), "parquet": ("pandas", "pyarrow")}  # --table suffix -> packages it needs
 
 
 def half_width(text: str) -> float:
@@ -181,8 +181,8 @@ def _add_output_arguments(parser):
         type=output_file(formats=TABLE_FORMATS),
         metavar="FILE",
         help="write one row per member (x0, final state and error, converged, settling time, peaks, steps, "
-        "result, and any --bias/--sinusoid/--radius-spread draws) to FILE.csv, or FILE.parquet (needs pandas "
-        'and pyarrow: pip install "fatjax[tables]")',
+        "result, and any --bias/--sinusoid/--radius-spread draws) to FILE.csv, FILE.npz (numpy's, one array "
+        'a column), or FILE.parquet (needs pandas and pyarrow: pip install "fatjax[tables]")',
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object (and no progress bar)")
 
