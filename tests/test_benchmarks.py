@@ -12,6 +12,7 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -118,3 +119,23 @@ def test_a_file_of_another_shape_is_refused(tmp_path):
     record = _common.record("loose", {"rows": []}, 1.0)
     loose.write_text(json.dumps(record))
     assert _common.load(str(loose)) == record
+
+
+def test_the_stabilized_method_is_second_order_and_stable_far_past_tsit5s_interval():
+    """benchmarks/stabilized.py's RKC against closed forms: on `y' = -y` its error falls
+    with the square of its evaluations (second order); on a linear system with eigenvalues
+    down to -1e4 it is stable and accurate in fewer evaluations than Tsit5 would need for
+    stability alone (1e4 / 3.5 steps on [0, 1], six evaluations each)."""
+    import stabilized
+
+    errors, evaluations = [], []
+    for rtol in (1e-5, 1e-7):
+        y, _, count = stabilized.rkc(lambda t, y: -y, np.ones(1), 1.0, rtol, rtol / 100)
+        errors.append(abs(y[0] - np.exp(-1.0)))
+        evaluations.append(count)
+    order = np.log(errors[0] / errors[1]) / np.log(evaluations[1] / evaluations[0])
+    assert 1.7 < order < 2.5 and errors[1] < 1e-5
+    rates = -np.array([1.0, 100.0, 1e4])
+    y, _, count = stabilized.rkc(lambda t, y: rates * y, np.ones(3), 1.0, 1e-6, 1e-8)
+    np.testing.assert_allclose(y, np.exp(rates), atol=2e-5)
+    assert count < 6 * 1e4 / 3.5 / 2  # half of what stability alone costs Tsit5
