@@ -34,6 +34,11 @@ The ratios (above 1: numba is faster), for each fatjax configuration:
   rows' accuracy);
 - against numba running the same method and tolerances: what the implementation costs.
 
+At the size of the README's headline study (the unicycle, 100,000 members; not with
+`--quick` or `--smoke`), time only: numba's Tsit5, fatjax's defaults and fatjax's Dopri8 at
+1e-5 in turn, twice, with warm caches (their accuracy is their rows' at 20,000): where
+start-up weighs less, what the method buys.
+
 Also timed: a plain `jax.vmap(diffrax.diffeqsolve)` script of the unicycle loop (diffrax's
 Tsit5, PID, the 101-point save grid, one call over all members on one device,
 benchmarks/baselines.py's `_plain_diffrax`), run by this file as a child (`--child-plain
@@ -338,6 +343,47 @@ def _plant(system, n, rounds, scratch) -> dict:
     }
 
 
+SCALE = 100_000  # members: the README's headline unicycle study, where the method outweighs start-up
+SCALE_FATJAX = (None, CANDIDATES["unicycle"][0])  # the defaults; Dopri8 at 1e-5, as accurate
+
+
+def _at_scale(n: int, rounds: int, scratch: str) -> dict:
+    """The unicycle at `n` members, time only (each configuration's accuracy is its row at
+    the smaller size, the same method and tolerances): numba's Tsit5, fatjax's defaults and
+    fatjax's Dopri8 at 1e-5, in turn, `rounds` times, every cache filled first by a small
+    study of the same program."""
+    x0s, few = os.path.join(scratch, "x0s-scale.npy"), os.path.join(scratch, "x0s-few.npy")
+    members = _common.draw_x0s("unicycle", n)
+    np.save(x0s, members)
+    np.save(few, members[:64])
+    errors = os.path.join(scratch, "errors-scale.npy")
+    with (
+        tempfile.TemporaryDirectory(prefix="fatjax-cache-") as cache,
+        tempfile.TemporaryDirectory(prefix="numba-cache-") as numba_cache,
+    ):
+        commands = {"numba tsit5/1e-06/1e-08": (_numba_command("unicycle", x0s, TSIT5, errors), numba_cache)}
+        for solver in SCALE_FATJAX:
+            label = "fatjax (the defaults)" if solver is None else f"fatjax {solver.name}"
+            flags = [] if solver is None else solver.flags()
+            commands[label] = ([*_fatjax_command(), "montecarlo", "unicycle", "--n", str(n), "--json", *flags], cache)
+        env = lambda label, folder: {"NUMBA_CACHE_DIR" if label.startswith("numba") else "FATJAX_CACHE_DIR": folder}  # noqa: E731
+        for label, (command, folder) in commands.items():  # fill the caches (the programs do not depend on n)
+            small = [few if part == x0s else "2048" if part == str(n) else part for part in command]
+            _timed_process(f"at scale, filling {label}'s cache", small, env=env(label, folder))
+        seconds = {label: [] for label in commands}
+        for _ in range(rounds):
+            for label, (command, folder) in commands.items():
+                seconds[label].append(_timed_process(f"at scale: {label}", command, env=env(label, folder))["wall_s"])
+    numba = seconds.pop("numba tsit5/1e-06/1e-08")
+    ratios = {label: [f / m for f, m in zip(times, numba, strict=True)] for label, times in seconds.items()}
+    return {
+        "members": n,
+        "numba_tsit5_wall_s": numba,
+        "fatjax_wall_s": seconds,
+        "median_ratios": {label: statistics.median(values) for label, values in ratios.items()},
+    }
+
+
 def _alternate(fatjax_run, numba_run, rounds: int) -> dict:
     """The headline pair again, `rounds` times in turn: one run of each moved by 1.3x to
     2.3x between two whole runs of this script on this shared machine, so the ratio is
@@ -380,6 +426,8 @@ def run(quick: bool = False, smoke: bool = False) -> dict:
                 "fatjax, plain's members, warm cache", "unicycle", small, _defaults(), None, scratch, cache=cache
             )
         plain = _plain_row(f"plain n={small}", small)
+        if not (quick or smoke):
+            out["at_scale"] = _at_scale(SCALE, 2, scratch)
     if "child" in warm and "child" in plain:
         out["plain_diffrax"] = {
             "members": small,
@@ -444,6 +492,13 @@ def print_table(results: dict) -> None:
             f"{plain['fatjax_no_cache']['wall_s']:.1f} s; "
             f"converged {plain['agreement']['n_converged_diff']} members apart)"
         )
+    if "at_scale" in results:
+        scale = results["at_scale"]
+        numba = ", ".join(f"{t:.1f}" for t in scale["numba_tsit5_wall_s"])
+        print(f"unicycle at {scale['members']} members, time only (numba tsit5/1e-06/1e-08: {numba} s):")
+        for label, times in scale["fatjax_wall_s"].items():
+            shown = ", ".join(f"{t:.1f}" for t in times)
+            print(f"  {label}: {shown} s, median ratio to numba {scale['median_ratios'][label]:.2f}")
 
 
 def main():
