@@ -1,8 +1,8 @@
 """A Monte-Carlo study's members as a table: columns of numpy arrays, a pandas frame, or a
-file (CSV, NumPy's `.npz`, Parquet). One row per member: index, `x0` and final state per named state,
-final error, converged, settling time, peak input and `dhat`, steps, result name, retried,
-and each perturbation's drawn parameters (`bias_x`, ...; numbered, `bias1_x`, when a kind
-appears twice)."""
+file (CSV, numpy's `.npz`, Parquet). One row per member: index, `x0` and final state per
+named state, final error, converged, settling time, peak input and `dhat`, steps, result
+name, retried, and each perturbation's drawn parameters (`bias_x`, ...; numbered,
+`bias1_x`, when a kind appears twice)."""
 
 from __future__ import annotations
 
