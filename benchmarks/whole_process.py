@@ -157,13 +157,17 @@ def _accuracy(errors: np.ndarray, reference: np.ndarray) -> dict:
     }
 
 
+def _montecarlo_command(system: str, n: int, solver: Method) -> list[str]:
+    """`fatjax montecarlo SYSTEM --n N --json`, with the method's flags where it is not the defaults."""
+    command = [*_fatjax_command(), "montecarlo", system, "--n", str(n), "--json"]
+    return command if solver == _defaults() else command + solver.flags()
+
+
 def _fatjax_row(label, system, n, solver, reference, scratch, *, cache: str = "off") -> dict:
     # numpy's binary table, as numba's script writes its errors: a 20,000-row CSV would add
     # about 0.3 s of number formatting to fatjax's side only.
     table = os.path.join(scratch, "table.npz")
-    command = [*_fatjax_command(), "montecarlo", system, "--n", str(n), "--json", "--table", table]
-    if solver != _defaults():
-        command += solver.flags()
+    command = [*_montecarlo_command(system, n, solver), "--table", table]
     row = _timed_process(label, command, env={"FATJAX_CACHE_DIR": cache})
     child = row.get("child")
     if child:
@@ -344,37 +348,37 @@ def _plant(system, n, rounds, scratch) -> dict:
 
 
 SCALE = 100_000  # members: the README's headline unicycle study, where the method outweighs start-up
-SCALE_FATJAX = (None, CANDIDATES["unicycle"][0])  # the defaults; Dopri8 at 1e-5, as accurate
 
 
 def _at_scale(n: int, rounds: int, scratch: str) -> dict:
     """The unicycle at `n` members, time only (each configuration's accuracy is its row at
     the smaller size, the same method and tolerances): numba's Tsit5, fatjax's defaults and
     fatjax's Dopri8 at 1e-5, in turn, `rounds` times, every cache filled first by a small
-    study of the same program."""
-    x0s, few = os.path.join(scratch, "x0s-scale.npy"), os.path.join(scratch, "x0s-few.npy")
+    study of the same programs (they do not depend on `n`)."""
     members = _common.draw_x0s("unicycle", n)
-    np.save(x0s, members)
-    np.save(few, members[:64])
     errors = os.path.join(scratch, "errors-scale.npy")
+    fatjax_solvers = (_defaults(), CANDIDATES["unicycle"][0])
+
+    def commands(size: int) -> dict[str, tuple[list[str], dict]]:
+        x0s = os.path.join(scratch, f"x0s-{size}.npy")
+        np.save(x0s, members[:size])
+        out = {"numba": (_numba_command("unicycle", x0s, TSIT5, errors), {"NUMBA_CACHE_DIR": numba_cache})}
+        for solver in fatjax_solvers:
+            out[f"fatjax {solver.name}"] = (_montecarlo_command("unicycle", size, solver), {"FATJAX_CACHE_DIR": cache})
+        return out
+
     with (
         tempfile.TemporaryDirectory(prefix="fatjax-cache-") as cache,
         tempfile.TemporaryDirectory(prefix="numba-cache-") as numba_cache,
     ):
-        commands = {"numba tsit5/1e-06/1e-08": (_numba_command("unicycle", x0s, TSIT5, errors), numba_cache)}
-        for solver in SCALE_FATJAX:
-            label = "fatjax (the defaults)" if solver is None else f"fatjax {solver.name}"
-            flags = [] if solver is None else solver.flags()
-            commands[label] = ([*_fatjax_command(), "montecarlo", "unicycle", "--n", str(n), "--json", *flags], cache)
-        env = lambda label, folder: {"NUMBA_CACHE_DIR" if label.startswith("numba") else "FATJAX_CACHE_DIR": folder}  # noqa: E731
-        for label, (command, folder) in commands.items():  # fill the caches (the programs do not depend on n)
-            small = [few if part == x0s else "2048" if part == str(n) else part for part in command]
-            _timed_process(f"at scale, filling {label}'s cache", small, env=env(label, folder))
-        seconds = {label: [] for label in commands}
+        for label, (command, env) in commands(2048).items():
+            _timed_process(f"at scale, filling {label}'s cache", command, env=env)
+        timed = commands(n)
+        seconds = {label: [] for label in timed}
         for _ in range(rounds):
-            for label, (command, folder) in commands.items():
-                seconds[label].append(_timed_process(f"at scale: {label}", command, env=env(label, folder))["wall_s"])
-    numba = seconds.pop("numba tsit5/1e-06/1e-08")
+            for label, (command, env) in timed.items():
+                seconds[label].append(_timed_process(f"at scale: {label}", command, env=env)["wall_s"])
+    numba = seconds.pop("numba")
     ratios = {label: [f / m for f, m in zip(times, numba, strict=True)] for label, times in seconds.items()}
     return {
         "members": n,
