@@ -32,7 +32,7 @@ def _method(name: str):
 
 
 def _tableau(method):
-    """`(a, c, b_error, 1 / error order)` of a diffrax method, `a` square with a zero first
+    """`(a, c, b_error, error order)` of a diffrax method, `a` square with a zero first
     row, `c` with the first stage's 0: what the generated steps are written from."""
     tableau = method.tableau
     stages = len(tableau.c) + 1
@@ -43,7 +43,7 @@ def _tableau(method):
     # the field at the solution, which the next step reuses.
     assert tableau.fsal and np.array_equal(a[-1, :-1], np.asarray(tableau.b_sol)[:-1]), method
     c = np.concatenate([[0.0], np.asarray(tableau.c, dtype=float)])
-    return a, c, np.asarray(tableau.b_error, dtype=float), 1.0 / float(method.error_order(None))
+    return a, c, np.asarray(tableau.b_error, dtype=float), float(method.error_order(None))
 
 
 def _step_source(method_name: str, system: str) -> str:
@@ -85,13 +85,13 @@ def _entry_source(method_name: str, system: str) -> str:
         [
             "@numba.njit(parallel=True, **_JIT)",
             f"def _solve_{name}(",
-            "    stages, exponent, angles, x0s, t1, t1_floor, rtol, atol, max_steps,",
+            "    stages, control, angles, x0s, t1, t1_floor, rtol, atol, max_steps,",
             "    finals, errors, steps, accepted, success,",
             "):",
             "    for member in numba.prange(x0s.shape[0]):",
             "        y = np.empty(x0s.shape[1] * 4)",
             "        n, taken, reached = _solve_member(",
-            f"            {FIELDS[system]}, _{name}_step, _{method_name}_error, stages, exponent, x0s[member], t1,",
+            f"            {FIELDS[system]}, _{name}_step, _{method_name}_error, stages, control, x0s[member], t1,",
             "            t1_floor, rtol, atol, max_steps, y",
             "        )",
             "        _record(member, y, n, taken, reached, angles, finals, errors, steps, accepted, success)",
@@ -104,7 +104,7 @@ def generated_steps() -> str:
     estimate, its step on every closed loop, and the loop over members of each pair."""
     constants = [
         f"STAGES = {{{', '.join(f'{name!r}: {len(_method(name).tableau.c) + 1}' for name in METHODS)}}}",
-        f"EXPONENTS = {{{', '.join(f'{name!r}: {_tableau(_method(name))[3]!r}' for name in METHODS)}}}",
+        f"ERROR_ORDERS = {{{', '.join(f'{name!r}: {_tableau(_method(name))[3]!r}' for name in METHODS)}}}",
     ]
     parts = ["\n".join(constants), *(_error_source(name) for name in METHODS)]
     parts += [_step_source(name, system) for name, system in KINDS]

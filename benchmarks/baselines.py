@@ -11,8 +11,8 @@ against fatjax's:
 
 - fatjax: `fatjax.montecarlo` on all local devices (one per core) and on one;
 - plain diffrax: the closed loop in plain `jax.numpy`, one `jax.vmap(diffrax.diffeqsolve)`
-  (Tsit5, PID) over all members in one call (the unicycle's field is benchmarks/
-  montecarlo.py's);
+  (Tsit5, fatjax's PI step control) over all members in one call (the unicycle's field is
+  benchmarks/montecarlo.py's);
 - scipy: a Python loop of `solve_ivp` (RK45, LSODA) with the same field in numpy;
 - python-control: a loop of `input_output_response` of the closed loop as a
   `NonlinearIOSystem` (no inputs; its default solver, RK45, at the same tolerances);
@@ -47,6 +47,7 @@ import _common  # noqa: E402
 _common.use_cpu_cores()
 
 import fatjax  # noqa: E402
+from fatjax import _defaults  # noqa: E402
 from fatjax._options import MONTECARLO_OPTIONS  # noqa: E402
 
 T1, RTOL, ATOL, N_POINTS = 10.0, 1e-6, 1e-8, 101
@@ -147,7 +148,9 @@ def _plain_diffrax(jax_field, m):
                 None,
                 (x0, jnp.zeros((3, m))),
                 saveat=diffrax.SaveAt(ts=ts),
-                stepsize_controller=diffrax.PIDController(rtol=RTOL, atol=ATOL),
+                stepsize_controller=diffrax.PIDController(
+                    rtol=RTOL, atol=ATOL, pcoeff=_defaults.PCOEFF, icoeff=_defaults.ICOEFF
+                ),
                 max_steps=20_000,
                 throw=False,
             )

@@ -9,7 +9,7 @@ sampler, seed 0) at rtol = 1e-6, atol = 1e-8 and save the same 101-point grid:
   over a small subset of the members; its trajectories/s is 1 / (median seconds per
   trajectory), an extrapolation to the full set, and reported as such;
 - plain: the closed loop written in plain `jax.numpy` (no fatjax), `jax.vmap` of one
-  `diffrax.diffeqsolve` (Tsit5, PID controller) over all members in one call, saving
+  `diffrax.diffeqsolve` (Tsit5, fatjax's PI step control) over all members in one call, saving
   `(x, dhat)` on the grid, as one would write it by hand;
 - plain, chunked: the same function called on fatjax-sized chunks in a Python loop (to
   show how much of the difference is chunk sizing alone);
@@ -74,6 +74,7 @@ def run(quick: bool = False) -> dict:
     from scipy.integrate import solve_ivp
 
     import fatjax
+    from fatjax import _defaults
     from fatjax._options import MONTECARLO_OPTIONS
 
     _configure(None)
@@ -130,7 +131,9 @@ def run(quick: bool = False) -> dict:
                 None,
                 (x0, jnp.zeros((3, 3))),
                 saveat=diffrax.SaveAt(ts=jnp.asarray(ts)),
-                stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+                stepsize_controller=diffrax.PIDController(
+                    rtol=rtol, atol=atol, pcoeff=_defaults.PCOEFF, icoeff=_defaults.ICOEFF
+                ),
                 max_steps=20_000,
                 throw=False,
             )

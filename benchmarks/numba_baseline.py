@@ -24,9 +24,12 @@ batching overhead, scalar float64 code that LLVM compiles for this CPU. What it 
   hand: the block of generated code below, which `--write-steps` writes from the tableaus
   (benchmarks/_tableaus.py) and tests/test_benchmarks.py checks is current (the same
   steps as the hand-written Tsit5 this script had before, and within noise in time);
-- with diffrax's `PIDController` defaults (an I controller; safety 0.9, factors clipped to
-  [0.2, 10], at most 0.9 after a reject, the method's error order: 5 for Tsit5, 8 for
-  Dopri8), the RMS norm over the whole augmented state `(x, dhat)` of
+- with diffrax's `PIDController` step control, PI as fatjax's default (`pcoeff` 0.4,
+  `icoeff` 0.3; `--pcoeff 0 --icoeff 1` is diffrax's own default, the I controller): the
+  factor `0.9 e_n^-(p + i)/k e_(n-1)^(p/k)` of this step's scaled error and the last
+  accepted one's (1 before the first), clipped to [1, 10] after an accepted step and to
+  [0.2, 0.9] after a reject, `k` the method's error order (5 for Tsit5, 8 for Dopri8); the
+  RMS norm over the whole augmented state `(x, dhat)` of
   `error / (atol + rtol max(|y0|, |y1|))`, diffrax's clipping of the last step to `t1`
   (within 100 ULPs), and the first step diffrax takes: `dt0 = 0.01`, fixed. (fatjax passes
   `dt0=None`, but diffrax 0.7.2's heuristic `_select_initial_step` sees a `WrapTerm`, not
@@ -76,6 +79,9 @@ from _tableaus import METHODS, SYSTEMS  # noqa: E402
 _NUMBA_IMPORTED = time.perf_counter()
 
 T1, RTOL, ATOL, TOL, MAX_STEPS = 10.0, 1e-6, 1e-8, 1e-2, 20_000
+# fatjax's step control (fatjax/_defaults.py, which tests/test_benchmarks.py checks these
+# against: this process imports no fatjax).
+PCOEFF, ICOEFF = 0.4, 0.3
 # (states, augmented dimension: the states and dhat, 3 basis functions x the states)
 SHAPES = {"unicycle": (3, 12), "rolling-ball": (5, 20)}
 # The plants' states (as fatjax names them), and which are angles (wrapped into [-pi, pi)
@@ -144,10 +150,12 @@ def _ball_field(t, y, out):
 
 
 @numba.njit(inline="always", **_JIT)
-def _solve_member(field, step, step_error, stages, exponent, x0, t1, t1_floor, rtol, atol, max_steps, y):
+def _solve_member(field, step, step_error, stages, control, x0, t1, t1_floor, rtol, atol, max_steps, y):
     """One member from `(x0, dhat = 0)` at t = 0 to `t1` by a method's generated `step` and
-    `step_error` on the closed loop `field`, the method of `stages` stages: the final augmented state into `y`;
+    `step_error` on the closed loop `field`, the method of `stages` stages, under the step
+    control's exponents `control` (`_control`): the final augmented state into `y`;
     returns `(num_steps, num_accepted, reached_t1)`."""
+    beta1, beta2 = control
     dim = y.shape[0]
     k = np.empty((stages, dim))
     f = np.empty(dim)
@@ -159,6 +167,7 @@ def _solve_member(field, step, step_error, stages, exponent, x0, t1, t1_floor, r
     field(tprev, y, f)
     tnext = min(tprev + DT0, t1)
     steps, accepted = 0, 0
+    previous = 1.0  # the last accepted step's inverse scaled error (diffrax starts it at 1)
     while tprev < t1 and steps < max_steps:
         dt = tnext - tprev
         # f holds the field at (tprev, y): computed above, or the last accepted step's last stage.
@@ -174,7 +183,8 @@ def _solve_member(field, step, step_error, stages, exponent, x0, t1, t1_floor, r
             total += (error / (atol + max(abs(y[i]), abs(y1)) * rtol)) ** 2
         scaled_error = math.sqrt(total / dim)
         keep = scaled_error < 1.0
-        factor = SAFETY * (1.0 / scaled_error) ** exponent
+        inverse = 1.0 / scaled_error
+        factor = SAFETY * inverse**beta1 * previous**beta2
         if keep:
             factor = min(max(factor, 1.0), FACTOR_MAX)
         else:
@@ -183,6 +193,8 @@ def _solve_member(field, step, step_error, stages, exponent, x0, t1, t1_floor, r
         steps += 1
         if keep:
             accepted += 1
+            # diffrax keeps 1 instead of a zero or infinite error's (a failed or exact step)
+            previous = inverse if 0.0 < inverse < math.inf else 1.0
             for i in range(dim):
                 y[i] = stage[i]
                 f[i] = f_new[i]
@@ -222,7 +234,7 @@ def _record(member, y, n, taken, reached, angles, finals, errors, steps, accepte
 # benchmarks/numba_baseline.py --write-steps`); tests/test_benchmarks.py checks it is current.
 # BEGIN GENERATED STEPS
 STAGES = {"tsit5": 7, "dopri8": 14}
-EXPONENTS = {"tsit5": 0.2, "dopri8": 0.125}
+ERROR_ORDERS = {"tsit5": 5.0, "dopri8": 8.0}
 
 
 @numba.njit(inline="always", **_JIT)
@@ -598,7 +610,7 @@ def _dopri8_ball_step(t, dt, y, f, k, stage, f_new):
 @numba.njit(parallel=True, **_JIT)
 def _solve_tsit5_unicycle(
     stages,
-    exponent,
+    control,
     angles,
     x0s,
     t1,
@@ -619,7 +631,7 @@ def _solve_tsit5_unicycle(
             _tsit5_unicycle_step,
             _tsit5_error,
             stages,
-            exponent,
+            control,
             x0s[member],
             t1,
             t1_floor,
@@ -634,7 +646,7 @@ def _solve_tsit5_unicycle(
 @numba.njit(parallel=True, **_JIT)
 def _solve_tsit5_ball(
     stages,
-    exponent,
+    control,
     angles,
     x0s,
     t1,
@@ -655,7 +667,7 @@ def _solve_tsit5_ball(
             _tsit5_ball_step,
             _tsit5_error,
             stages,
-            exponent,
+            control,
             x0s[member],
             t1,
             t1_floor,
@@ -670,7 +682,7 @@ def _solve_tsit5_ball(
 @numba.njit(parallel=True, **_JIT)
 def _solve_dopri8_unicycle(
     stages,
-    exponent,
+    control,
     angles,
     x0s,
     t1,
@@ -691,7 +703,7 @@ def _solve_dopri8_unicycle(
             _dopri8_unicycle_step,
             _dopri8_error,
             stages,
-            exponent,
+            control,
             x0s[member],
             t1,
             t1_floor,
@@ -706,7 +718,7 @@ def _solve_dopri8_unicycle(
 @numba.njit(parallel=True, **_JIT)
 def _solve_dopri8_ball(
     stages,
-    exponent,
+    control,
     angles,
     x0s,
     t1,
@@ -727,7 +739,7 @@ def _solve_dopri8_ball(
             _dopri8_ball_step,
             _dopri8_error,
             stages,
-            exponent,
+            control,
             x0s[member],
             t1,
             t1_floor,
@@ -749,7 +761,26 @@ def _floor(t1: float, ulps: int = 100) -> float:
     return t1
 
 
-def solve(x0s, *, system="unicycle", method="tsit5", t1=T1, rtol=RTOL, atol=ATOL, tol=TOL, max_steps=MAX_STEPS) -> dict:
+def _control(method: str, pcoeff: float, icoeff: float) -> tuple[float, float]:
+    """The exponents of this step's and the last accepted step's inverse scaled errors in
+    the step factor, as diffrax's `PIDController` computes them (no derivative term)."""
+    order = ERROR_ORDERS[method]
+    return (icoeff + pcoeff) / order, -pcoeff / order
+
+
+def solve(
+    x0s,
+    *,
+    system="unicycle",
+    method="tsit5",
+    t1=T1,
+    rtol=RTOL,
+    atol=ATOL,
+    pcoeff=PCOEFF,
+    icoeff=ICOEFF,
+    tol=TOL,
+    max_steps=MAX_STEPS,
+) -> dict:
     """Every member of `x0s` (shape `(n, m)`): final states and errors, steps, success, converged."""
     x0s = np.ascontiguousarray(x0s, dtype=np.float64)
     n, states = x0s.shape
@@ -766,7 +797,7 @@ def solve(x0s, *, system="unicycle", method="tsit5", t1=T1, rtol=RTOL, atol=ATOL
     angles = np.array(ANGLES[system])
     _entry(method, system)(
         STAGES[method],
-        EXPONENTS[method],
+        _control(method, float(pcoeff), float(icoeff)),
         angles,
         x0s,
         float(t1),
@@ -809,6 +840,8 @@ def main(argv=None) -> int:
     parser.add_argument("--method", choices=tuple(METHODS), default="tsit5")
     parser.add_argument("--rtol", type=float, default=RTOL)
     parser.add_argument("--atol", type=float, default=ATOL)
+    parser.add_argument("--pcoeff", type=float, default=PCOEFF, help="step control (default %(default)s)")
+    parser.add_argument("--icoeff", type=float, default=ICOEFF, help="step control (default %(default)s)")
     parser.add_argument("--n", type=int, default=20_000, help="members (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="root random seed, as fatjax's --seed")
     parser.add_argument(
@@ -839,7 +872,9 @@ def main(argv=None) -> int:
         imported = time.perf_counter()
         x0s = _shared().draw_x0s(args.system, args.n, args.seed)
     drawn = time.perf_counter()
-    options = dict(system=args.system, method=args.method, rtol=args.rtol, atol=args.atol)
+    options = dict(
+        system=args.system, method=args.method, rtol=args.rtol, atol=args.atol, pcoeff=args.pcoeff, icoeff=args.icoeff
+    )
     solve(x0s[:1], **options)  # compile (or load from the cache) on one member
     compiled = time.perf_counter()
     out = solve(x0s, **options)
@@ -849,9 +884,11 @@ def main(argv=None) -> int:
     threads = numba.get_num_threads()
     info = {
         "system": args.system,
-        "solver": f"numba {args.method} (diffrax's tableau, PIDController defaults, dt0 = 0.01 as diffrax takes)",
+        "solver": f"numba {args.method} (diffrax's tableau and PIDController, dt0 = 0.01 as diffrax takes)",
         "rtol": args.rtol,
         "atol": args.atol,
+        "pcoeff": args.pcoeff,
+        "icoeff": args.icoeff,
         "seed": args.seed,
         "threads": threads,
         "threading_layer": numba.threading_layer(),

@@ -11,13 +11,14 @@ of the paper's plants (unicycle: 20,000 members; rolling ball: 4,000; `--quick` 
 - `fatjax montecarlo SYSTEM --n N --json --table F.npz` with its defaults (one CPU device per
   core, lockstep, JAX's persistent compilation cache), twice on a fresh cache folder
   (`FATJAX_CACHE_DIR`): the first run compiles and fills it, the second loads from it;
-  then the same with `--solver NAME --rtol R --atol A [--pcoeff P --icoeff I]` for Tsit5
-  at 1e-6 (the method numba's script was first written for) and the plant's candidates from
-  the work-precision diagram (`CANDIDATES`), where they differ from the defaults;
+  then the same with `--solver NAME --rtol R --atol A --pcoeff P --icoeff I` for Tsit5
+  at 1e-6 with diffrax's I step control (the defaults before the PI controller) and the
+  plant's candidates from the work-precision diagram (`CANDIDATES`), where they differ from
+  the defaults;
 - benchmarks/numba_baseline.py (all cores; the members drawn here and handed over as a
   file, so that its process imports numba and numpy, not JAX, as a numba user's would)
-  with each of those configurations that it has (Tsit5 and Dopri8, I step control): each
-  with its numba cache filled, and each method's first one also with an empty cache (it
+  with each of those configurations that it has (Tsit5 and Dopri8, either step control):
+  each with its numba cache filled, and each method's first one also with an empty cache (it
   compiles; the tolerances are arguments, so a method compiles once);
 - fatjax's defaults and numba's Tsit5 again, in turn, three times (`--quick`, `--smoke`:
   once), and the median of their ratios: one row of each is a single sample of a noisy
@@ -30,8 +31,8 @@ Dopri8 at the same tolerances on the first 64 members): the largest difference, 
 many members a `tol = 1e-2` decision puts on the other side.
 
 The ratios (above 1: numba is faster), for each fatjax configuration:
-- against numba's Tsit5 at 1e-6: the time to an answer at least as accurate (compare the
-  rows' accuracy);
+- against numba's Tsit5 at 1e-6 with fatjax's default step control (PI): the time to an
+  answer at least as accurate (compare the rows' accuracy);
 - against numba running the same method and tolerances: what the implementation costs.
 
 At the size of the README's headline study (the unicycle, 100,000 members; not with
@@ -69,23 +70,19 @@ TOL = 1e-2
 
 class Method(NamedTuple):
     """A configuration the CLI names: `--solver`, `--rtol`, `--atol`, `--pcoeff`, `--icoeff`
-    (diffrax's I controller unless `pcoeff`, `icoeff` say otherwise)."""
+    (fatjax's PI step control unless `pcoeff`, `icoeff` say otherwise)."""
 
     solver: str
     rtol: float
     atol: float
-    pcoeff: float = 0.0
-    icoeff: float = 1.0
-
-    @property
-    def integral(self) -> bool:
-        """Whether the step control is the I controller, the one numba's script has."""
-        return (self.pcoeff, self.icoeff) == (0.0, 1.0)
+    pcoeff: float = 0.4
+    icoeff: float = 0.3
 
     @property
     def name(self) -> str:
-        control = "" if self.integral else f"/PI {self.pcoeff:g},{self.icoeff:g}"
-        return f"{self.solver}/{self.rtol:g}/{self.atol:g}{control}"
+        integral = (self.pcoeff, self.icoeff) == (0.0, 1.0)
+        control = "I" if integral else f"PI {self.pcoeff:g},{self.icoeff:g}"
+        return f"{self.solver}/{self.rtol:g}/{self.atol:g}/{control}"
 
     def flags(self) -> list[str]:
         return [
@@ -94,17 +91,15 @@ class Method(NamedTuple):
         ]
 
 
-TSIT5 = Method("tsit5", 1e-6, 1e-8)  # what numba's script was first written for, and fatjax's default
+TSIT5 = Method("tsit5", 1e-6, 1e-8)  # fatjax's defaults, and numba's peer: the done-when's Tsit5 at 1e-6
+TSIT5_I = Method("tsit5", 1e-6, 1e-8, pcoeff=0.0, icoeff=1.0)  # diffrax's step control, the defaults before
 NUMBA_METHODS = ("tsit5", "dopri8")
 # Per plant, the configurations the work-precision diagram (benchmarks/work_precision.py,
-# section 7) found cheapest at each accuracy bar: at least as accurate as fatjax's default
-# (the unicycle's Dopri8 at 1e-5; the ball's Tsit5 with a PI controller, which takes fewer
-# steps at its stability limit), and at least as accurate as numba's Tsit5 ensemble at 1e-6
-# (the unicycle's Dopri8 at 1e-4; on the ball the PI row is also the cheapest to that bar).
-CANDIDATES = {
-    "unicycle": [Method("dopri8", 1e-5, 1e-7), Method("dopri8", 1e-4, 1e-6)],
-    "rolling-ball": [Method("tsit5", 1e-6, 1e-8, pcoeff=0.4, icoeff=0.3)],
-}
+# section 7) found cheapest at each accuracy bar, where they are not the defaults (Tsit5
+# with PI at 1e-6 is the ball's at both): at least as accurate as the defaults (the
+# unicycle's Dopri8 at 1e-5), and at least as accurate as numba's Tsit5 ensemble with the I
+# controller (the unicycle's Dopri8 at 1e-4).
+CANDIDATES = {"unicycle": [Method("dopri8", 1e-5, 1e-7), Method("dopri8", 1e-4, 1e-6)]}
 
 
 def _defaults() -> Method:
@@ -192,7 +187,8 @@ def _numba_command(system, x0s, solver, errors) -> list[str]:
     script = os.path.join(HERE, "numba_baseline.py")
     return [
         *(sys.executable, script, "--system", system, "--x0s", x0s, "--method", solver.solver),
-        *("--rtol", repr(solver.rtol), "--atol", repr(solver.atol), "--errors", errors, "--json"),
+        *("--rtol", repr(solver.rtol), "--atol", repr(solver.atol)),
+        *("--pcoeff", repr(solver.pcoeff), "--icoeff", repr(solver.icoeff), "--errors", errors, "--json"),
     ]
 
 
@@ -300,7 +296,7 @@ def _plant(system, n, rounds, scratch) -> dict:
     numba's Tsit5 and against numba running the same method and tolerances."""
 
     default = _defaults()
-    solvers = list(dict.fromkeys([default, TSIT5, *CANDIDATES.get(system, ())]))
+    solvers = list(dict.fromkeys([default, TSIT5, TSIT5_I, *CANDIDATES.get(system, ())]))
     with (
         tempfile.TemporaryDirectory(prefix="fatjax-cache-") as cache,
         tempfile.TemporaryDirectory(prefix="numba-cache-") as numba_cache,
@@ -316,7 +312,7 @@ def _plant(system, n, rounds, scratch) -> dict:
             mine[solver] = rows[f"{label}, run 2 (warm caches)"] = fat(f"{label}, run 2", solver)
         compiled = set()  # numba's methods in its cache (its tolerances are arguments, not compiled in)
         for solver in solvers:
-            if solver.solver in NUMBA_METHODS and solver.integral:
+            if solver.solver in NUMBA_METHODS:
                 label = f"numba {solver.name}"
                 if solver.solver not in compiled:
                     rows[f"{label}, empty cache (compiles)"] = peer(f"{label}, cold", solver)

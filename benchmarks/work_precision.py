@@ -45,7 +45,9 @@ import _common  # noqa: E402
 METHODS = {"Tsit5": diffrax.Tsit5, "Dopri5": diffrax.Dopri5, "Dopri8": diffrax.Dopri8, "Bosh3": diffrax.Bosh3}
 CONTROLS = {"I": {}, "PI": {"pcoeff": 0.4, "icoeff": 0.3}}
 TOL = 1e-2
-DEFAULT = ("Tsit5", "I", 1e-6)  # fatjax's default: Tsit5, diffrax's PID defaults, rtol 1e-6 / atol 1e-8
+# The bar every row is held to: Tsit5 with diffrax's integral controller at rtol 1e-6 / atol
+# 1e-8, fatjax's default until this diagram chose the PI controller (12-24).
+DEFAULT = ("Tsit5", "I", 1e-6)
 
 
 def _study(setup, n, method, control, rtol):

@@ -30,7 +30,14 @@ WIDTH = 0.05  # the smooth robust terms' boundary layer
 # a batch waits for its slowest member (a stuck one fails instead of holding the batch).
 SOLVER = "tsit5"
 RTOL, ATOL = 1e-6, 1e-8
-PCOEFF, ICOEFF = 0.0, 1.0  # diffrax.PIDController's: an integral (I) step control
+# A PI step control (diffrax.PIDController's pcoeff, icoeff): of the methods and step controls
+# on the work-precision diagram, the cheapest at least as accurate as Tsit5 with the I
+# controller on both paper plants (0.90x the ball's time, 0.99x the unicycle's).
+PCOEFF, ICOEFF = 0.4, 0.3
+# Tuning's gradient path keeps the I controller (pcoeff 0, icoeff 1) until the tuning claims,
+# hours of optimisation, are measured again under PI; on the unicycle, where they all are,
+# the two take the same time.
+TUNING_PCOEFF, TUNING_ICOEFF = 0.0, 1.0
 MAX_STEPS = 100_000  # fatjax.simulate
 STUDY_MAX_STEPS = 20_000  # fatjax.montecarlo, fatjax.worst_case
 TUNING_MAX_STEPS = 4096  # fatjax.loss.Objective (its memory, with the stored-steps adjoint)

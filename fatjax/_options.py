@@ -28,10 +28,12 @@ class SolveOptions(eqx.Module):
 
     - `solver`: default `fatjax.Tsit5Unrolled()` (diffrax's Tsit5, its stages unrolled;
       the same steps, 2-3x faster on these small closed loops).
-    - `stepsize_controller`: default `diffrax.PIDController(rtol=1e-6, atol=1e-8)`, an
-      integral (I) controller. `rtol=`, `atol=`, `pcoeff=`, `icoeff=` are a shortcut for a
-      PID controller with those fields (`pcoeff=0.4, icoeff=0.3`: a PI controller, about
-      12 % fewer steps on the stiff rolling ball, benchmarks/README.md section 7).
+    - `stepsize_controller`: default `diffrax.PIDController(rtol=1e-6, atol=1e-8,
+      pcoeff=0.4, icoeff=0.3)`, a PI controller (about 11 % fewer steps than diffrax's
+      integral controller on the stiff rolling ball, and more accurate on both paper plants:
+      benchmarks/README.md section 7). `rtol=`, `atol=`, `pcoeff=`, `icoeff=` are a shortcut
+      for a PID controller with those fields (`pcoeff=0, icoeff=1`: diffrax's own default,
+      the I controller).
     - `adjoint`: default `diffrax.RecursiveCheckpointAdjoint()` (memory bounded through
       `max_steps`); `fatjax.StoredStepsAdjoint()`, the same gradient for less time and
       `max_steps` states of memory (`fatjax.loss.Objective`'s default);
@@ -167,4 +169,9 @@ COMPARE_OPTIONS = SolveOptions()
 # A tuning batch's gradient waits for its slowest member, so a modest budget makes a stuck
 # member fail (and be penalised); the stored-steps adjoint is the cheaper reverse pass here
 # (benchmarks/gradients.py), its memory that budget's.
-OBJECTIVE_OPTIONS = SolveOptions(adjoint=StoredStepsAdjoint(), max_steps=_defaults.TUNING_MAX_STEPS)
+OBJECTIVE_OPTIONS = SolveOptions(
+    adjoint=StoredStepsAdjoint(),
+    pcoeff=_defaults.TUNING_PCOEFF,
+    icoeff=_defaults.TUNING_ICOEFF,
+    max_steps=_defaults.TUNING_MAX_STEPS,
+)

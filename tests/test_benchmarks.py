@@ -100,6 +100,18 @@ def test_numba_steps_are_what_diffrax_tableaus_give(tmp_path):
     assert not _tableaus.is_current(str(stale))
 
 
+def test_numba_step_control_is_fatjaxs_default():
+    """The numba baseline (which imports no fatjax) takes fatjax's default step control and
+    tolerances, read from its source: numba is not a test dependency."""
+    from fatjax import _defaults
+
+    with open(os.path.join(ROOT, "benchmarks", "numba_baseline.py")) as file:
+        source = file.read()
+    assert re.search(r"^PCOEFF, ICOEFF = (.+)$", source, re.M).group(1) == f"{_defaults.PCOEFF}, {_defaults.ICOEFF}"
+    constants = re.search(r"^T1, RTOL, ATOL, TOL, MAX_STEPS = (.+)$", source, re.M).group(1).split(", ")
+    assert [float(c) for c in constants[1:3]] == [_defaults.RTOL, _defaults.ATOL]
+
+
 @pytest.mark.parametrize("name", sorted(f for f in os.listdir(RESULTS) if f.endswith(".json") and f != "claims.json"))
 def test_every_published_benchmark_file_is_one_record(name):
     """Every benchmark's JSON has one shape: what ran, where, when, at which commit, and its

@@ -607,13 +607,13 @@ def test_the_method_is_part_of_the_configuration(setup, tmp_path, capsys):
     is one line and exit 2."""
     argv = ["montecarlo", "unicycle", "--n", "8", "--chunk", "8", "--t1", "0.5", "--json", "--out", str(tmp_path)]
     method = ["--solver", "dopri8", "--rtol", "1e-5"]
-    assert main([*argv, *method, "--pcoeff", "0.4", "--icoeff", "0.3"]) == 0
+    assert main([*argv, *method, "--pcoeff", "0", "--icoeff", "1"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["n"] == 8
     config = json.loads((tmp_path / "config.json").read_text())["config"]
     assert config["solver"] == "Unrolled(Dopri8)" and config["rtol"] == 1e-5
-    assert (config["pcoeff"], config["icoeff"]) == (0.4, 0.3)
-    for changed in (["--solver", "tsit5", "--rtol", "1e-5", "--pcoeff", "0.4", "--icoeff", "0.3"], method):
+    assert (config["pcoeff"], config["icoeff"]) == (0.0, 1.0)
+    for changed in (["--solver", "tsit5", "--rtol", "1e-5", "--pcoeff", "0", "--icoeff", "1"], method):
         assert main([*argv, *changed]) == 2
         assert "different configuration" in capsys.readouterr().err
     for flag, value in (("--solver", "euler"), ("--icoeff", "0"), ("--pcoeff", "-1")):

@@ -149,20 +149,26 @@ def test_solve_options_replace_keeps_the_rest():
         fatjax.SolveOptions(stepsize_controller=diffrax.ConstantStepSize()).replace(atol=1.0)
 
 
-def test_the_step_control_shortcut_is_diffraxs_pi_controller():
-    """`pcoeff=`/`icoeff=` build the PID controller a user would pass: the same steps and
-    final state, bit for bit, as `diffrax.PIDController(..., pcoeff, icoeff)`; and a
-    study's description tells a PI controller from the default I controller."""
+def test_the_step_control_shortcut_is_diffraxs_pid_controller():
+    """The default step control is diffrax's PI controller (pcoeff 0.4, icoeff 0.3), the
+    same steps and final state, bit for bit, as `diffrax.PIDController(..., pcoeff,
+    icoeff)`; `pcoeff=0, icoeff=1` is diffrax's I controller, other steps; a study's
+    description tells the two apart."""
     setup = fatjax.paper.rolling_ball(t1=3.0)
-    shortcut = fatjax.SolveOptions(rtol=1e-6, atol=1e-8).replace(pcoeff=0.4, icoeff=0.3)
+    default = fatjax.SolveOptions()
     spelled = fatjax.SolveOptions(
         stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-8, pcoeff=0.4, icoeff=0.3)
     )
-    pi, explicit, integral = (fatjax.simulate(*setup, options=o) for o in (shortcut, spelled, fatjax.SolveOptions()))
-    assert int(pi.num_steps) == int(explicit.num_steps) != int(integral.num_steps)
+    integral = fatjax.SolveOptions(rtol=1e-6, atol=1e-8).replace(pcoeff=0.0, icoeff=1.0)
+    pi, explicit, i = (fatjax.simulate(*setup, options=o) for o in (default, spelled, integral))
+    assert int(pi.num_steps) == int(explicit.num_steps) != int(i.num_steps)
     np.testing.assert_array_equal(pi.final_state, explicit.final_state)
-    assert shortcut.describe() != fatjax.SolveOptions().describe()
-    assert (shortcut.describe()["pcoeff"], shortcut.describe()["icoeff"]) == (0.4, 0.3)
+    assert integral.describe() != default.describe()
+    assert (default.describe()["pcoeff"], default.describe()["icoeff"]) == (0.4, 0.3)
+    assert (integral.describe()["pcoeff"], integral.describe()["icoeff"]) == (0.0, 1.0)
+    # Tuning's gradient path keeps the I controller (fatjax/_defaults.py says why).
+    objective = fatjax.OBJECTIVE_OPTIONS.describe()
+    assert (objective["pcoeff"], objective["icoeff"]) == (0.0, 1.0)
 
 
 def test_non_finite_state_is_its_own_result():

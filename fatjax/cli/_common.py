@@ -233,10 +233,10 @@ def add_setup_arguments(parser: argparse.ArgumentParser, *, x0: bool = True, con
     )
 
 
-def add_solve_arguments(parser) -> None:
+def add_solve_arguments(parser, pcoeff: float = _defaults.PCOEFF, icoeff: float = _defaults.ICOEFF) -> None:
     """How each rollout is integrated: the method (unrolled), its tolerances and its step
-    control. A study records them in its configuration, so a resume refuses a changed
-    method."""
+    control (`pcoeff`, `icoeff`: the command's default, as its Python entry point's). A
+    study records them in its configuration, so a resume refuses a changed method."""
     parser.add_argument(
         "--solver",
         choices=SOLVER_NAMES,
@@ -252,14 +252,14 @@ def add_solve_arguments(parser) -> None:
     parser.add_argument(
         "--pcoeff",
         type=nonnegative_float,
-        default=_defaults.PCOEFF,
-        help="the step control's proportional coefficient (default %(default)s; 0.4 with --icoeff 0.3 is a PI "
-        "controller, fewer steps on a stiff loop)",
+        default=pcoeff,
+        help="the step control's proportional coefficient (default %(default)s; 0 with --icoeff 1 is diffrax's "
+        "integral controller, 0.4 with 0.3 a PI controller: fewer steps on a stiff loop)",
     )
     parser.add_argument(
         "--icoeff",
         type=positive_float,
-        default=_defaults.ICOEFF,
+        default=icoeff,
         help="the step control's integral coefficient (default %(default)s)",
     )
 

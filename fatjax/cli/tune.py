@@ -88,7 +88,7 @@ def default_names(system: str, controller_name: str, controller, objective: str 
 def add_parser(subparsers):
     parser = subparsers.add_parser("tune", help="tune a controller's gains by gradient descent on a closed-loop cost")
     add_setup_arguments(parser, x0=False)
-    add_solve_arguments(parser)
+    add_solve_arguments(parser, pcoeff=_defaults.TUNING_PCOEFF, icoeff=_defaults.TUNING_ICOEFF)
     # One start is one device's program, so `start_jax` makes one device for it; restarts
     # are split over a device per core.
     parser.set_defaults(t1=_defaults.TUNING_T1, devices=lambda args: 1 if args.restarts == 1 else None)
