@@ -7,8 +7,12 @@ diffrax's Runge-Kutta solvers evaluate their stages in an inner loop over a `k` 
 sums. For a small closed loop under `vmap` that loop structure, not the arithmetic, is
 most of a step's cost (benchmarks/README.md, "Where the time goes"). This solver runs the
 method's own tableau, error estimate and first-same-as-last reuse, and hands diffrax the
-method's own dense output (`method.interpolation_cls`), so a PID controller takes the same
-steps and the solutions agree to rounding; the tests check both against the method.
+method's own dense output (`method.interpolation_cls`), so diffrax's integral controller
+takes the same steps and the solutions agree to rounding; the tests check both against the
+method. Under the PI controller (the default) they agree to the tolerance: its next step
+depends on the last one's, so a last-digit difference in one error estimate (the stages
+sum in another order) travels along the step sequence, where the integral controller
+forgets it in a step.
 
 Use it like any diffrax solver: `fatjax.SolveOptions(fatjax.Unrolled(diffrax.Dopri8()))`.
 `Tsit5Unrolled()` is `SolveOptions`'s default solver: 2-3x faster under `vmap`

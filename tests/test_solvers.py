@@ -25,22 +25,30 @@ def test_it_is_the_default_and_every_method_it_takes_is_fsal():
 @pytest.mark.parametrize("method", [diffrax.Dopri5, diffrax.Dopri8, diffrax.Bosh3], ids=lambda m: m.__name__)
 def test_every_method_unrolled_takes_its_steps_and_dense_output(method):
     """The other methods, held to diffrax's own on the paper's unicycle (in lockstep too):
-    the same accepted steps, the saved points (dense output) to rounding."""
+    under diffrax's integral controller the same accepted steps and the saved points (dense
+    output) to rounding; under the default PI controller the same solution to the
+    tolerance."""
     setup = fatjax.paper.unicycle(t1=3.0)
     x0s = jax.random.uniform(jax.random.key(1), (4, 3), minval=-3.0, maxval=3.0)
 
-    def run(solver, batch):
-        options = fatjax.SolveOptions(solver)
+    def run(solver, batch, **control):
+        options = fatjax.SolveOptions(solver, **control)
         if batch:
             return fatjax.simulate_batch(setup.system, setup.controller, x0s, 3.0, n_points=31, options=options)
         return jax.vmap(
             lambda x0: fatjax.simulate(setup.system, setup.controller, x0, 3.0, n_points=31, options=options)
         )(x0s)
 
+    # The integral controller's next step does not depend on the last one's, so a
+    # last-digit difference in an error estimate (the unrolled stages sum in another order)
+    # is forgotten in a step; the PI controller carries it along the step sequence.
+    integral = dict(pcoeff=0.0, icoeff=1.0)
     for batch in (False, True):
-        unrolled, reference = run(fatjax.Unrolled(method()), batch), run(method(), batch)
+        unrolled, reference = run(fatjax.Unrolled(method()), batch, **integral), run(method(), batch, **integral)
         np.testing.assert_array_equal(unrolled.num_steps, reference.num_steps)
         np.testing.assert_allclose(unrolled.xs, reference.xs, rtol=1e-9, atol=1e-10)
+        unrolled, reference = run(fatjax.Unrolled(method()), batch), run(method(), batch)
+        np.testing.assert_allclose(unrolled.xs, reference.xs, rtol=0, atol=1e-4)
 
 
 def test_closed_form_and_dense_output():

@@ -111,7 +111,11 @@ def test_gradient_matches_central_differences(every_objective):
     flat, unflatten = ravel_pytree(theta)
     (loss, members), gradient = smooth["value_and_grad"](theta, X0S)
     gradient = ravel_pytree(gradient)[0]
-    assert not np.any(members.failed) and loss == smooth["batch"](theta, X0S)
+    assert not np.any(members.failed)
+    # The same loss as the plain batch, to rounding: the gradient's program rounds its
+    # forward pass differently, and the PI step control carries a last-digit difference
+    # along the step sequence (diffrax's integral controller forgets it in one step).
+    np.testing.assert_allclose(loss, smooth["batch"](theta, X0S), rtol=1e-12)
     assert np.all(np.isfinite(gradient))
     assert np.count_nonzero(gradient == 0) == 3  # only the unused upper triangle of W's factor
     h = 1e-4
