@@ -65,6 +65,8 @@ sys.path.insert(0, HERE)
 
 import _common  # noqa: E402  (no JAX: the numba rows' members come from a file)
 
+from fatjax import _defaults as fatjax_defaults  # noqa: E402  (plain values, no JAX)
+
 TOL = 1e-2
 
 
@@ -75,8 +77,8 @@ class Method(NamedTuple):
     solver: str
     rtol: float
     atol: float
-    pcoeff: float = 0.4
-    icoeff: float = 0.3
+    pcoeff: float = fatjax_defaults.PCOEFF
+    icoeff: float = fatjax_defaults.ICOEFF
 
     @property
     def name(self) -> str:
@@ -93,6 +95,7 @@ class Method(NamedTuple):
 
 TSIT5 = Method("tsit5", 1e-6, 1e-8)  # fatjax's defaults, and numba's peer: the done-when's Tsit5 at 1e-6
 TSIT5_I = Method("tsit5", 1e-6, 1e-8, pcoeff=0.0, icoeff=1.0)  # diffrax's step control, the defaults before
+DEFAULTS = Method(fatjax_defaults.SOLVER, fatjax_defaults.RTOL, fatjax_defaults.ATOL)  # what the CLI runs unasked
 NUMBA_METHODS = ("tsit5", "dopri8")
 # Per plant, the configurations the work-precision diagram (benchmarks/work_precision.py,
 # section 7) found cheapest at each accuracy bar, where they are not the defaults (Tsit5
@@ -100,12 +103,6 @@ NUMBA_METHODS = ("tsit5", "dopri8")
 # unicycle's Dopri8 at 1e-5), and at least as accurate as numba's Tsit5 ensemble with the I
 # controller (the unicycle's Dopri8 at 1e-4).
 CANDIDATES = {"unicycle": [Method("dopri8", 1e-5, 1e-7), Method("dopri8", 1e-4, 1e-6)]}
-
-
-def _defaults() -> Method:
-    from fatjax import _defaults
-
-    return Method(_defaults.SOLVER, _defaults.RTOL, _defaults.ATOL, _defaults.PCOEFF, _defaults.ICOEFF)
 
 
 def _fatjax_command() -> list[str]:
@@ -155,7 +152,7 @@ def _accuracy(errors: np.ndarray, reference: np.ndarray) -> dict:
 def _montecarlo_command(system: str, n: int, solver: Method) -> list[str]:
     """`fatjax montecarlo SYSTEM --n N --json`, with the method's flags where it is not the defaults."""
     command = [*_fatjax_command(), "montecarlo", system, "--n", str(n), "--json"]
-    return command if solver == _defaults() else command + solver.flags()
+    return command if solver == DEFAULTS else command + solver.flags()
 
 
 def _fatjax_row(label, system, n, solver, reference, scratch, *, cache: str = "off") -> dict:
@@ -295,7 +292,7 @@ def _plant(system, n, rounds, scratch) -> dict:
     Tsit5 at 1e-6, the plant's candidates from the work-precision diagram), fatjax against
     numba's Tsit5 and against numba running the same method and tolerances."""
 
-    default = _defaults()
+    default = DEFAULTS
     solvers = list(dict.fromkeys([default, TSIT5, TSIT5_I, *CANDIDATES.get(system, ())]))
     with (
         tempfile.TemporaryDirectory(prefix="fatjax-cache-") as cache,
@@ -353,7 +350,7 @@ def _at_scale(n: int, rounds: int, scratch: str) -> dict:
     study of the same programs (they do not depend on `n`)."""
     members = _common.draw_x0s("unicycle", n)
     errors = os.path.join(scratch, "errors-scale.npy")
-    fatjax_solvers = (_defaults(), CANDIDATES["unicycle"][0])
+    fatjax_solvers = (DEFAULTS, CANDIDATES["unicycle"][0])
 
     def commands(size: int) -> dict[str, tuple[list[str], dict]]:
         x0s = os.path.join(scratch, f"x0s-{size}.npy")
@@ -412,7 +409,7 @@ def run(quick: bool = False, smoke: bool = False) -> dict:
     if not _common.have("numba"):
         return _common.skipped("numba")
     rounds = 1 if quick or smoke else 3
-    out = {"load_average_before": os.getloadavg()[0], "defaults": list(_defaults()), "tol": TOL, "plants": {}}
+    out = {"load_average_before": os.getloadavg()[0], "defaults": list(DEFAULTS), "tol": TOL, "plants": {}}
     with tempfile.TemporaryDirectory(prefix="whole-process-") as scratch:
         for system, n in sizes.items():
             out["plants"][system] = _plant(system, n, rounds, scratch)
@@ -420,10 +417,10 @@ def run(quick: bool = False, smoke: bool = False) -> dict:
         with tempfile.TemporaryDirectory(prefix="fatjax-cache-") as cache:
             # The plain script is compared by its statistics, not against a reference.
             cold = _fatjax_row(
-                "fatjax, plain's members, no cache", "unicycle", small, _defaults(), None, scratch, cache=cache
+                "fatjax, plain's members, no cache", "unicycle", small, DEFAULTS, None, scratch, cache=cache
             )
             warm = _fatjax_row(
-                "fatjax, plain's members, warm cache", "unicycle", small, _defaults(), None, scratch, cache=cache
+                "fatjax, plain's members, warm cache", "unicycle", small, DEFAULTS, None, scratch, cache=cache
             )
         plain = _plain_row(f"plain n={small}", small)
         if not (quick or smoke):
