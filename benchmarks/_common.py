@@ -242,9 +242,9 @@ def draw_x0s(system: str, n: int, seed: int = 0) -> np.ndarray:
 
 def final_errors(system, final_state) -> np.ndarray:
     """Each member's `max_j |error_j(x(t1))|` (angles wrapped), what a study decides on."""
-    import jax.numpy as jnp
+    from fatjax import statistics
 
-    return np.max(np.abs(np.asarray(system.error(jnp.asarray(final_state)))), axis=-1)
+    return np.max(statistics.final_error(final_state, system.state_units), axis=-1)
 
 
 def tight_reference(setup, x0s) -> np.ndarray:

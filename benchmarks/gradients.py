@@ -16,7 +16,9 @@ of a plain `SolveOptions`, whose memory is bounded through `max_steps`, also wit
 1,024 checkpoints; `BacksolveAdjoint`, which solves a second ODE backwards;
 `DirectAdjoint`; `ForwardMode`, `jacfwd`), with the XLA peak temporary memory of each
 compiled program (`memory_analysis()`) and its gradient's largest relative difference
-from the default's.
+from the default's. Last, the objective's step control (diffrax's integral controller)
+against the studies' default, the PI controller: the default gradient under each, timed
+in turn, with their step counts and how far their loss and gradient differ.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from jax.flatten_util import ravel_pytree  # noqa: E402
 
 import fatjax  # noqa: E402
 from fatjax import tune as tuning  # noqa: E402
-from fatjax._defaults import TUNING_T1  # noqa: E402
+from fatjax._defaults import ICOEFF, PCOEFF, TUNING_T1  # noqa: E402
 from fatjax._options import OBJECTIVE_OPTIONS  # noqa: E402
 from fatjax.cli.tune import default_names  # noqa: E402
 from fatjax.loss import Cost, Objective  # noqa: E402
@@ -103,9 +105,8 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
     x0s = fatjax.box_batches(*default_box(setup.system), batch)(jax.random.PRNGKey(0))
     cost = Cost(1.0, 0.01, 10.0)
 
-    def objective(adjoint=None):
-        options = OBJECTIVE_OPTIONS if adjoint is None else OBJECTIVE_OPTIONS.replace(adjoint=adjoint)
-        return Objective(setup.system, cost, TUNING_T1, options=options)
+    def objective(**changes):
+        return Objective(setup.system, cost, TUNING_T1, options=OBJECTIVE_OPTIONS.replace(**changes))
 
     def parameterise(theta):
         return fatjax.with_values(controller, tuning.constrain(theta, start, controller))
@@ -115,8 +116,13 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
     gradients = {}
     for adjoint_name in adjoints:
         adjoint = ADJOINTS[adjoint_name]()
-        step = jax.jit(lambda theta, x0s: objective(adjoint).value_and_grad(parameterise, theta, x0s))
+        step = jax.jit(lambda theta, x0s: objective(adjoint=adjoint).value_and_grad(parameterise, theta, x0s))
         gradients[adjoint_name] = _compile(step, args)
+    # The objective's step control (the integral controller) against the studies' default
+    # (the PI controller): the default gradient under each, timed in turn.
+    pi = jax.jit(lambda theta, x0s: objective(pcoeff=PCOEFF, icoeff=ICOEFF).value_and_grad(parameterise, theta, x0s))
+    pi = _compile(pi, args)
+    _time_pair(gradients["stored_steps"], pi, repeats)
     # The forward's figures are those of the headline (the first) adjoint's pair.
     paired = [_time_pair(forward, measured, repeats) for measured in gradients.values()]
     forward.update(paired[0])
@@ -143,6 +149,17 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
         measured["failed"] = int(np.sum(grad_members.failed))
         row["adjoints"][adjoint_name] = measured
     row["grad_over_forward"] = row["adjoints"]["stored_steps"]["grad_over_forward"]
+    (pi_loss, pi_members), pi_grads = pi.pop("value")
+    row["pi_control"] = {
+        "pcoeff": PCOEFF,
+        "icoeff": ICOEFF,
+        "run_ms_median": pi["run_ms_median"],
+        "over_objective": pi["grad_over_forward"],  # its time over the objective's gradient's
+        "solver_steps_mean": float(np.mean(pi_members.num_steps)),
+        "loss_rel_diff": abs(float(pi_loss) - row["loss"]) / abs(row["loss"]),
+        "grad_rel_diff": float(np.max(np.abs(np.asarray(ravel_pytree(pi_grads)[0]) - reference)))
+        / float(np.max(np.abs(reference))),
+    }
     return row
 
 
@@ -174,6 +191,12 @@ def print_table(results: dict) -> None:
         print(
             f"{'':<13} batch {row['batch']}, solver steps mean "
             f"{row['solver_steps_mean']:.0f}, max {row['solver_steps_max']}"
+        )
+        pi = row["pi_control"]
+        print(
+            f"{'':<13} under the PI controller: {pi['run_ms_median']:.1f} ms, {pi['over_objective']:.2f}x the "
+            f"objective's gradient; steps mean {pi['solver_steps_mean']:.0f}; loss differs by "
+            f"{pi['loss_rel_diff']:.1e}, gradient by {pi['grad_rel_diff']:.1e} (relative)"
         )
 
 

@@ -34,9 +34,9 @@ RTOL, ATOL = 1e-6, 1e-8
 # on the work-precision diagram, the cheapest at least as accurate as Tsit5 with the I
 # controller on both paper plants (0.90x the ball's time, 0.99x the unicycle's).
 PCOEFF, ICOEFF = 0.4, 0.3
-# Tuning's gradient path keeps the I controller (pcoeff 0, icoeff 1) until the tuning claims,
-# hours of optimisation, are measured again under PI; on the unicycle, where they all are,
-# the two take the same time.
+# Tuning's gradient path keeps the I controller (pcoeff 0, icoeff 1): under PI a tuning step
+# took 1.15x and 1.09x its time on the unicycle and the ball for 1-3 % fewer steps
+# (benchmarks/gradients.py), so PI would buy nothing for the tuning results already measured.
 TUNING_PCOEFF, TUNING_ICOEFF = 0.0, 1.0
 MAX_STEPS = 100_000  # fatjax.simulate
 STUDY_MAX_STEPS = 20_000  # fatjax.montecarlo, fatjax.worst_case
