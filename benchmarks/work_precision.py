@@ -16,12 +16,15 @@ of every member alone (Dopri8 at rtol 1e-12): the largest difference of the memb
 final errors `max_j |e_j(t1)|`, and how many members a `tol = 1e-2` decision puts on the
 other side. Work is the study's time per member, compile apart (the median of repeats).
 
-Then the cheapest configurations as accurate as the default on each plant are timed again
-against it in paired rounds (`--rounds`, 5): the median ratio is what the choice rests on.
+Then the candidates (per plant the cheapest at least as accurate as the bar, Tsit5 with the
+integral controller at rtol 1e-6; and the best for both plants) are timed again against the
+bar in paired rounds (`--rounds`, 5). The choice for one default on both plants rests on
+their median ratios: the configuration whose slower plant is fastest (`choose`).
 
 Writes `work_precision.json` and `work_precision.png` (time per member against the
 largest final-error difference, a line per method and step control, one panel a plant; the
-default starred, left of its dotted line the configurations at least as accurate).
+bar starred, left of its dotted line the configurations at least as accurate; the choice
+for both plants ringed).
 """
 
 from __future__ import annotations
@@ -121,25 +124,25 @@ def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dic
                     results["rows"].append({"system": name, **row})
                     print(_line(results["rows"][-1]), file=sys.stderr, flush=True)
                     _common.save(out, "work_precision", results)
-    results["choice"] = choose(results["rows"])
+    results["choice"] = choose(results["confirm"]) if "confirm" in results else None
     return results
 
 
 def confirm(results: dict, rounds: int = 5, candidates: int = 3) -> dict:
-    """The cheapest configurations as accurate as the default, timed again against it in
-    rounds (each round every configuration once, the order rotated): the median over
-    rounds of each one's time over the default's in the same round. One timing of each
-    configuration, minutes apart, moves by 10-20 % on a shared machine; a paired ratio less."""
+    """The candidates timed again against the bar in rounds (each round every configuration
+    once, the order rotated): the median over rounds of each one's time over the bar's in
+    the same round. One timing of each configuration, minutes apart, moves by 10-20 % on a
+    shared machine (by up to 1.6x between neighbouring rows on 12-24); a paired ratio less.
+    The candidates, by the single timings: on each plant its `candidates` cheapest at least
+    as accurate as the bar there, and on both plants the `candidates` best for both
+    (`choose`'s order)."""
+    single = _key_ratios(results["rows"])
+    slower = _slower_plant(single)
+    for_both = sorted((k for k in slower if k != DEFAULT), key=slower.get)
     out = {}
-    both = results["choice"]["both"]
     for name, make in (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball)):
-        rows = [r for r in results["rows"] if r["system"] == name]
-        default = next(r for r in rows if (r["method"], r["control"], r["rtol"]) == DEFAULT)
-        good = sorted((r for r in rows if _as_good(r, default)), key=lambda r: r["us_per_member"])
-        keys = [(r["method"], r["control"], r["rtol"]) for r in good[:candidates]]
-        if both is not None and (both["method"], both["control"], both["rtol"]) not in keys:
-            keys.append((both["method"], both["control"], both["rtol"]))
-        keys = [DEFAULT, *(k for k in keys if k != DEFAULT)]
+        here = sorted((k for k in single if name in single[k] and k != DEFAULT), key=lambda k: single[k][name])
+        keys = [DEFAULT, *dict.fromkeys(here[:candidates] + for_both[:candidates])]
         setup = make()
         studies = {key: _study(setup, results["n"], *key) for key in keys}
         for study in studies.values():
@@ -160,39 +163,55 @@ def confirm(results: dict, rounds: int = 5, candidates: int = 3) -> dict:
         for row in out[name]:
             print(
                 f"{name:<13} {row['method']:<7} {row['control']:<3} rtol {row['rtol']:.0e}: "
-                f"{row['median_ratio']:.2f}x the default's time (median of {rounds} paired rounds)",
+                f"{row['median_ratio']:.2f}x the bar's time (median of {rounds} paired rounds)",
                 file=sys.stderr,
                 flush=True,
             )
     return out
 
 
-def _as_good(row, default) -> bool:
-    """Whether `row` is at least as accurate as the default's row of its plant, by both measures."""
+def _as_good(row, bar) -> bool:
+    """Whether `row` is at least as accurate as the bar's row of its plant, by both measures."""
     return (
         row["failed"] == 0
         and row["max_final_error_difference"] is not None
-        and row["max_final_error_difference"] <= default["max_final_error_difference"]
-        and row["misclassified"] <= default["misclassified"]
+        and row["max_final_error_difference"] <= bar["max_final_error_difference"]
+        and row["misclassified"] <= bar["misclassified"]
     )
 
 
-def choose(rows) -> dict:
-    """Per plant, the cheapest configuration at least as accurate as the default (both
-    measures of accuracy no worse), and the cheapest that is so on both plants."""
-    default = {row["system"]: row for row in rows if (row["method"], row["control"], row["rtol"]) == DEFAULT}
-
-    key = lambda row: (row["method"], row["control"], row["rtol"])  # noqa: E731
-    good = {}
+def _key_ratios(rows) -> dict:
+    """`{(method, control, rtol): {plant: time over the bar's}}` from the single timings, for
+    each configuration on each plant where it is at least as accurate as the bar."""
+    bar = {row["system"]: row for row in rows if (row["method"], row["control"], row["rtol"]) == DEFAULT}
+    ratios = {}
     for row in rows:
-        good.setdefault(key(row), {})[row["system"]] = row if _as_good(row, default[row["system"]]) else None
-    both = [k for k, by in good.items() if len(by) == len(default) and all(by.values())]
-    cost = lambda k: sum(good[k][s]["us_per_member"] / default[s]["us_per_member"] for s in default)  # noqa: E731
-    best = min(both, key=cost) if both else None
-    return {
-        "both": None if best is None else {"method": best[0], "control": best[1], "rtol": best[2]},
-        "relative_cost": None if best is None else cost(best) / len(default),
-    }
+        if _as_good(row, bar[row["system"]]):
+            key = (row["method"], row["control"], row["rtol"])
+            ratios.setdefault(key, {})[row["system"]] = row["us_per_member"] / bar[row["system"]]["us_per_member"]
+    return ratios
+
+
+def _slower_plant(ratios: dict) -> dict:
+    """Each configuration with a ratio on every plant, and its ratio on the slower one."""
+    plants = {plant for by in ratios.values() for plant in by}
+    return {key: max(by.values()) for key, by in ratios.items() if set(by) == plants}
+
+
+def choose(confirmed: dict) -> dict:
+    """From the paired rounds (`confirm`'s result), the configuration timed on both plants
+    whose time over the bar's is least on its slower plant; the bar itself (1 on both)
+    when none is faster on both. One default serves both plants, so it must not buy one
+    plant's speed with the other's time: the mean of the two ratios would (12-24: Dopri8
+    at rtol 1e-5 takes 0.5x the unicycle's time and 1.2x the ball's, a mean of 0.86 and a
+    total time of both studies above the bar's)."""
+    ratios = {DEFAULT: {plant: 1.0 for plant in confirmed}}
+    for plant, rows in confirmed.items():
+        for row in rows:
+            ratios.setdefault((row["method"], row["control"], row["rtol"]), {})[plant] = row["median_ratio"]
+    slower = _slower_plant(ratios)
+    best = min(slower, key=slower.get)
+    return {"both": {"method": best[0], "control": best[1], "rtol": best[2]}, "slower_plant_ratio": slower[best]}
 
 
 def _line(row) -> str:
@@ -208,12 +227,12 @@ def print_table(results: dict) -> None:
     print(f"{results['n']} members per study; accuracy against Dopri8 at rtol 1e-12; tol {results['tol']:g}")
     for row in results["rows"]:
         print(_line(row))
-    print("cheapest as accurate as the default on both plants:", results["choice"])
+    print("cheapest as accurate as the bar (Tsit5, I, rtol 1e-6) on both plants:", results["choice"])
     for system, rows in results.get("confirm", {}).items():
         for row in rows:
             print(
                 f"confirmed, {system}: {row['method']} {row['control']} rtol {row['rtol']:.0e} takes "
-                f"{row['median_ratio']:.2f}x the default's time (median of {len(row['ratios'])} paired rounds)"
+                f"{row['median_ratio']:.2f}x the bar's time (median of {len(row['ratios'])} paired rounds)"
             )
 
 
@@ -224,7 +243,7 @@ def plot(results: dict, path: str) -> None:
     import matplotlib.pyplot as plt
 
     systems = sorted({row["system"] for row in results["rows"]})
-    figure, axes = plt.subplots(1, len(systems), figsize=(6 * len(systems), 4.2), squeeze=False)
+    figure, axes = plt.subplots(1, len(systems), figsize=(6 * len(systems), 6), squeeze=False)
     for axis, system in zip(axes[0], systems):
         for method in METHODS:
             for control, style in zip(CONTROLS, ("-", "--")):
@@ -242,19 +261,41 @@ def plot(results: dict, path: str) -> None:
                         marker="o",
                         label=f"{method}, {control}",
                     )
-        default = next(
-            r for r in results["rows"] if r["system"] == system and (r["method"], r["control"], r["rtol"]) == DEFAULT
-        )
-        axis.axvline(default["max_final_error_difference"], color="grey", linestyle=":", linewidth=1)
+        by_key = {(r["method"], r["control"], r["rtol"]): r for r in results["rows"] if r["system"] == system}
+        bar = by_key[DEFAULT]
+        axis.axvline(bar["max_final_error_difference"], color="grey", linestyle=":", linewidth=1)
         axis.plot(
-            default["max_final_error_difference"], default["us_per_member"], "k*", markersize=14, label="the default"
+            bar["max_final_error_difference"],
+            bar["us_per_member"],
+            "k*",
+            markersize=14,
+            label="the bar: {}, {}, rtol {:.0e}".format(*DEFAULT),
         )
+        if results["choice"] is not None:
+            key = tuple(results["choice"]["both"][k] for k in ("method", "control", "rtol"))
+            chosen = by_key[key]
+            paired = next(
+                (
+                    r["median_ratio"]
+                    for r in results["confirm"][system]
+                    if (r["method"], r["control"], r["rtol"]) == key
+                ),
+                1.0,
+            )
+            axis.plot(
+                chosen["max_final_error_difference"],
+                chosen["us_per_member"],
+                "kD",
+                markersize=9,
+                fillstyle="none",
+                label=f"chosen for both plants: {paired:.2f}x the bar, paired",
+            )
         axis.set(
             xlabel="largest final-error difference to the reference",
             ylabel="time per member [us]",
             title=f"{system}: work against precision",
         )
-        axis.legend(fontsize="small")
+        axis.legend(fontsize="small", ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.14))
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)
@@ -277,6 +318,7 @@ def main():
     results = run(args.quick, args.smoke, args.out)
     if args.rounds and "confirm" not in results:
         results["confirm"] = confirm(results, args.rounds)
+        results["choice"] = choose(results["confirm"])
     print_table(results)
     _common.save(args.out, "work_precision", results)
     os.makedirs(args.out, exist_ok=True)

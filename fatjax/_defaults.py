@@ -31,8 +31,9 @@ WIDTH = 0.05  # the smooth robust terms' boundary layer
 SOLVER = "tsit5"
 RTOL, ATOL = 1e-6, 1e-8
 # A PI step control (diffrax.PIDController's pcoeff, icoeff): of the methods and step controls
-# on the work-precision diagram, the cheapest at least as accurate as Tsit5 with the I
-# controller on both paper plants (0.90x the ball's time, 0.99x the unicycle's).
+# on the work-precision diagram, of those at least as accurate as Tsit5 with the I controller
+# on both paper plants, the one whose slower plant is fastest (0.89x the ball's time, 0.97x
+# the unicycle's, paired).
 PCOEFF, ICOEFF = 0.4, 0.3
 # Tuning's gradient path keeps the I controller (pcoeff 0, icoeff 1): under PI a tuning step
 # took 1.15x and 1.09x its time on the unicycle and the ball for 1-3 % fewer steps

@@ -151,3 +151,55 @@ def test_the_stabilized_method_is_second_order_and_stable_far_past_tsit5s_interv
     y, _, count = stabilized.rkc(lambda t, y: rates * y, np.ones(3), 1.0, 1e-6, 1e-8)
     np.testing.assert_allclose(y, np.exp(rates), atol=2e-5)
     assert count < 6 * 1e4 / 3.5 / 2  # half of what stability alone costs Tsit5
+
+
+def test_the_work_precision_choice_serves_both_plants():
+    """benchmarks/work_precision.py's choice for one default: among the configurations
+    paired on both plants, the one whose slower plant is cheapest. One that halves one
+    plant's time and slows the other loses to one a little faster on both, although its mean
+    ratio is lower; with nothing faster on both the bar stays. Candidates for both plants
+    are only those at least as accurate as the bar on each, by both measures."""
+    import work_precision
+
+    bar = work_precision.DEFAULT
+
+    def paired(*rows):
+        return {
+            plant: [
+                {"method": m, "control": "PI", "rtol": 1e-5, "median_ratio": by[plant]} for m, by in rows if plant in by
+            ]
+            for plant in ("a", "b")
+        }
+
+    halves_a = ("halves-a", {"a": 0.5, "b": 1.2})
+    little = ("little", {"a": 0.95, "b": 0.9})
+    one_plant = ("one-plant", {"a": 0.1})
+    choice = work_precision.choose(paired(halves_a, little, one_plant))
+    assert choice == {"both": {"method": "little", "control": "PI", "rtol": 1e-5}, "slower_plant_ratio": 0.95}
+    choice = work_precision.choose(paired(halves_a, ("slower", {"a": 0.9, "b": 1.05})))
+    assert choice["both"] == dict(zip(("method", "control", "rtol"), bar)) and choice["slower_plant_ratio"] == 1.0
+
+    def row(plant, method, error, misclassified=0):
+        us = 100.0 if method == bar[0] else 10.0
+        fields = {"method": method, "control": "PI" if method != bar[0] else bar[1], "rtol": bar[2]}
+        return {
+            "system": plant,
+            **fields,
+            "us_per_member": us,
+            "max_final_error_difference": error,
+            "misclassified": misclassified,
+            "failed": 0,
+        }
+
+    rows = [
+        row("a", bar[0], 1e-6),
+        row("b", bar[0], 1e-5),
+        row("a", "good", 1e-6),
+        row("b", "good", 1e-5),
+        row("a", "inaccurate", 2e-6),
+        row("b", "inaccurate", 1e-5),
+        row("a", "misclassifies", 1e-6),
+        row("b", "misclassifies", 1e-5, misclassified=1),
+    ]
+    slower = work_precision._slower_plant(work_precision._key_ratios(rows))
+    assert slower == {bar: 1.0, ("good", "PI", bar[2]): 0.1}
