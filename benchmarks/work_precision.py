@@ -203,7 +203,7 @@ def choose(confirmed: dict) -> dict:
     whose time over the bar's is least on its slower plant; the bar itself (1 on both)
     when none is faster on both. One default serves both plants, so it must not buy one
     plant's speed with the other's time: the mean of the two ratios would (12-24: Dopri8
-    at rtol 1e-5 takes 0.5x the unicycle's time and 1.2x the ball's, a mean of 0.86 and a
+    at rtol 1e-5 takes 0.49x the unicycle's time and 1.26x the ball's, a mean of 0.88 and a
     total time of both studies above the bar's)."""
     ratios = {DEFAULT: {plant: 1.0 for plant in confirmed}}
     for plant, rows in confirmed.items():
