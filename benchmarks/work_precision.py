@@ -124,7 +124,6 @@ def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dic
                     results["rows"].append({"system": name, **row})
                     print(_line(results["rows"][-1]), file=sys.stderr, flush=True)
                     _common.save(out, "work_precision", results)
-    results["choice"] = choose(results["confirm"]) if "confirm" in results else None
     return results
 
 
@@ -227,7 +226,10 @@ def print_table(results: dict) -> None:
     print(f"{results['n']} members per study; accuracy against Dopri8 at rtol 1e-12; tol {results['tol']:g}")
     for row in results["rows"]:
         print(_line(row))
-    print("cheapest as accurate as the bar (Tsit5, I, rtol 1e-6) on both plants:", results["choice"])
+    print(
+        "chosen for both plants (as accurate as the bar, Tsit5, I, 1e-6; its slower plant fastest, paired):",
+        results["choice"],
+    )
     for system, rows in results.get("confirm", {}).items():
         for row in rows:
             print(
@@ -318,7 +320,7 @@ def main():
     results = run(args.quick, args.smoke, args.out)
     if args.rounds and "confirm" not in results:
         results["confirm"] = confirm(results, args.rounds)
-        results["choice"] = choose(results["confirm"])
+    results["choice"] = choose(results["confirm"]) if "confirm" in results else None
     print_table(results)
     _common.save(args.out, "work_precision", results)
     os.makedirs(args.out, exist_ok=True)
