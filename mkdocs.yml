@@ -17,6 +17,9 @@ plugins:
   - mkdocs-jupyter:
       execute: false
       include_source: true
+      # A notebook's prose cells render their sentence from the values above: show the sentence.
+      remove_tag_config:
+        remove_input_tags: [prose]
   - mkdocstrings:
       handlers:
         python:
@@ -41,15 +44,18 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Guides:
-      - From Python: guides/python.md
-      - Reproducing the paper: guides/paper.md
-      - Monte-Carlo studies: guides/montecarlo.md
-      - Worst-case search: guides/worst-case.md
+      - Your own plant in 20 lines: guides/own-plant.md
+      - Simulating from Python: guides/python.md
+      - Does every state converge?: guides/paper.md
+      - How often does it converge?: guides/montecarlo.md
+      - Process noise: guides/noise.md
+      - Many machines: guides/many-machines.md
+      - Where does it do worst?: guides/worst-case.md
       - Tuning: guides/tuning.md
       - Why FAT stalls: guides/stall.md
-      - More plants, baselines, comparison: guides/plants-and-baselines.md
-      - Your own plant, basis, controller: guides/extending.md
-      - Choosing solver options: guides/defaults.md
+      - Other plants and controllers: guides/plants-and-baselines.md
+      - Extending fatjax: guides/extending.md
+      - Defaults, and when to change them: guides/defaults.md
       - The command line: guides/command-line.md
   - Examples:
       - Reproducing the paper: notebooks/01_reproducing_the_paper.ipynb

@@ -1,6 +1,6 @@
-"""Helpers shared by the benchmark scripts: timing (warm-up, repeats, median and spread),
-the machine's description, and writing results in the one shape every script's JSON
-has. Not part of the fatjax package."""
+"""What the benchmark scripts share: timing, the machine's description, the one record every
+script writes, the members every comparison solves, and the marked blocks of the documents
+that are rendered from records. Not part of the fatjax package."""
 
 from __future__ import annotations
 
@@ -18,12 +18,13 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(ROOT, "benchmarks", "results")
+TOL = 1e-2  # what a study calls converged: max_j |e_j(t1)| < TOL
 
 
 def use_cpu_cores(k: int | None = None) -> None:
-    """The CLI's devices: `fatjax.use_cpu_cores(k)` (one device per core by default, XLA's
-    thread pool one thread), or the devices of a JAX already started (a script's `run()`
-    called from run.py, which set them first)."""
+    """`k` JAX CPU devices (one per core by default), as the CLI starts JAX; a no-op where JAX
+    has started."""
     import fatjax
 
     try:
@@ -33,8 +34,7 @@ def use_cpu_cores(k: int | None = None) -> None:
 
 
 def timed(function):
-    """`(value, seconds)` of one call, waiting for every array it returns (when JAX is in
-    the process: the numba script times itself without it)."""
+    """`(value, seconds)` of one call, waiting for every array it returns."""
     start = time.perf_counter()
     value = function()
     if "jax" in sys.modules:
@@ -42,36 +42,21 @@ def timed(function):
     return value, time.perf_counter() - start
 
 
-def repeat(function, repeats: int):
-    """`(value, first_s, times)`: the first call's value and seconds (it compiles, where
-    there is anything to compile), then `repeats` more calls' seconds."""
+def steady(function, repeats: int) -> tuple[object, dict]:
+    """The first call's value (it compiles) and the seconds of it and of `repeats` more calls."""
     value, first = timed(function)
-    return value, first, [timed(function)[1] for _ in range(repeats)]
-
-
-def measure(function, repeats: int, *, warmup: bool = True) -> dict:
-    """Time `function` `repeats` times after one warm-up call (whose time, less the
-    median, is reported as `compile_s` when the warm-up compiles). Seconds."""
-    if warmup:
-        _, first, times = repeat(function, repeats)
-    else:
-        first, times = None, [timed(function)[1] for _ in range(repeats)]
+    times = [timed(function)[1] for _ in range(repeats)]
     median = statistics.median(times)
-    out = {
-        "median_s": median,
-        "min_s": min(times),
-        "max_s": max(times),
-        "spread_s": max(times) - min(times),
-        "repeats": repeats,
-    }
-    if first is not None:
-        out["first_call_s"] = first
-        out["compile_s"] = max(first - median, 0.0)
-    return out
+    return value, {"first_call_s": first, "run_s": times, "run_s_median": median, "compile_s": max(first - median, 0)}
+
+
+def spread(values) -> dict:
+    """The median and range of a ratio over alternating rounds."""
+    values = [float(v) for v in values]
+    return {"median": statistics.median(values), "min": min(values), "max": max(values), "rounds": values}
 
 
 def have(module: str) -> bool:
-    """Whether an optional package is importable."""
     try:
         __import__(module)
     except ImportError:
@@ -84,62 +69,49 @@ def skipped(package: str) -> dict:
 
 
 def machine() -> dict:
-    """The CPU model, core count, memory, the device that ran the benchmarks and library
-    versions, for the README's table."""
-    import jax
-
-    info = {
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-        "platform": jax.default_backend(),
-        "devices": jax.device_count(),
-        "device_kind": jax.devices()[0].device_kind,  # e.g. "cpu", "NVIDIA H100 80GB HBM3"
-    }
-    model, flags = None, ""
+    """The CPU, cores, memory and library versions: every record's `machine`."""
+    info = {"python": platform.python_version(), "cores": os.cpu_count()}
     try:
         with open("/proc/cpuinfo") as file:
-            text = file.read()
-        found = re.search(r"model name\s*:\s*(.+)", text)
-        model = found.group(1).strip() if found else None
-        found = re.search(r"flags\s*:\s*(.+)", text)
-        flags = found.group(1) if found else ""
-        found = re.search(r"cpu MHz\s*:\s*([\d.]+)", text)
-        info["cpu_mhz"] = float(found.group(1)) if found else None
-    except OSError:
-        pass
-    info["cpu_model"] = model or platform.processor() or platform.machine()
-    info["cores"] = os.cpu_count()
-    info["simd"] = (
-        "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "sse" if "sse2" in flags else "unknown"
-    )
-    info["fma"] = "fma" in flags.split()
-    try:
+            found = re.search(r"model name\s*:\s*(.+)", file.read())
+        info["cpu_model"] = found.group(1).strip() if found else platform.machine()
         with open("/proc/meminfo") as file:
-            found = re.search(r"MemTotal:\s*(\d+) kB", file.read())
-        info["memory_gib"] = round(int(found.group(1)) / 2**20, 1) if found else None
-    except OSError:
-        info["memory_gib"] = None
-    for name in ("diffrax", "equinox", "numpy", "scipy", "control", "casadi"):
+            info["memory_gib"] = round(int(re.search(r"MemTotal:\s*(\d+) kB", file.read()).group(1)) / 2**20, 1)
+    except (OSError, AttributeError):
+        info.setdefault("cpu_model", platform.machine())
+    for name in ("jax", "diffrax", "equinox", "numpy", "scipy", "numba", "control", "casadi"):
         try:
             info[name] = __import__(name).__version__
         except (ImportError, AttributeError):
             info[name] = None
-    try:
-        info["load_average"] = os.getloadavg()[0]
-    except OSError:
-        pass
+    if "jax" in sys.modules:
+        import jax
+
+        info["device_kind"] = jax.devices()[0].device_kind
+        info["devices"] = jax.device_count()
+    info["load_average"] = os.getloadavg()[0]
     return info
 
 
-# Every benchmark's JSON: what ran and where, with the script's own numbers under "results".
-SCHEMA = "fatjax-benchmark/1"
+# --- the record ---------------------------------------------------------------------------
+
+SCHEMA = "fatjax-benchmark/2"
 RECORD_KEYS = ("schema", "benchmark", "command", "date", "commit", "machine", "seconds", "results")
 
 
+def commit() -> str:
+    """The checkout's commit, with `+` when tracked files have uncommitted changes."""
+    git = dict(capture_output=True, text=True, cwd=ROOT)
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], **git)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], **git)
+    except OSError:
+        return "unknown"
+    return sha.stdout.strip() + ("+" if dirty.stdout.strip() else "") if sha.returncode == 0 else "unknown"
+
+
 def record(benchmark: str, results, seconds: float | None = None) -> dict:
-    """`results` in the shape every benchmark writes: the benchmark's name, the command that
-    ran (this process's), the date, the commit, the machine, the whole run's wall clock
-    (`seconds`, None where not timed) and the script's own numbers under `results`."""
+    """`results` with what ran, where, when and at which commit."""
     return {
         "schema": SCHEMA,
         "benchmark": benchmark,
@@ -152,40 +124,33 @@ def record(benchmark: str, results, seconds: float | None = None) -> dict:
     }
 
 
+def check_publishable(out: str | None) -> None:
+    """A record goes into benchmarks/results/ only from a clean commit: it must name the code
+    that gave it. Checked before a run starts as well as when it saves."""
+    if out is not None and os.path.realpath(out) == os.path.realpath(RESULTS) and commit().endswith("+"):
+        raise SystemExit("benchmarks/results/ holds records of clean commits: commit first, or give another --out")
+
+
 def save(out: str | None, name: str, results, seconds: float | None = None) -> None:
-    """Write `record(name, results, seconds)` to `out/name.json` atomically (nothing if
-    `out` is None)."""
+    """Write `record(name, results, seconds)` to `out/name.json` atomically (nothing if `out` is None)."""
     if out is None:
         return
+    check_publishable(out)
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, f"{name}.json")
     with open(f"{path}.tmp", "w") as file:
-        json.dump(record(name, results, seconds), file, indent=2, default=_plain)
+        json.dump(record(name, results, seconds), file, indent=1, default=_plain)
         file.write("\n")
     os.replace(f"{path}.tmp", path)
 
 
 def load(path: str) -> dict:
-    """The record a benchmark wrote to `path` (ValueError if it is not one)."""
+    """The record at `path` (ValueError if it is not one)."""
     with open(path) as file:
         data = json.load(file)
     if not isinstance(data, dict) or data.get("schema") != SCHEMA or set(data) != set(RECORD_KEYS):
         raise ValueError(f"{path}: not a benchmark record of schema {SCHEMA!r} (keys {', '.join(RECORD_KEYS)})")
     return data
-
-
-def commit() -> str:
-    """The checkout's commit, with `+` when it has uncommitted changes (`unknown` outside git)."""
-    try:
-        sha = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, cwd=ROOT
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return sha + ("+" if dirty else "")
 
 
 def _plain(value):
@@ -195,56 +160,51 @@ def _plain(value):
         return str(value)
 
 
-def child(code: str, env: dict | None = None, timeout: float = 1800) -> dict:
-    """Run `code` (which prints one JSON object last) in a fresh interpreter: for settings
-    that must be fixed before JAX starts (XLA_FLAGS, the number of host devices)."""
-    environment = dict(os.environ, **(env or {}))
-    done = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=environment, timeout=timeout
-    )
-    if done.returncode != 0:
-        return {"error": done.stderr.strip().splitlines()[-1] if done.stderr.strip() else f"exit {done.returncode}"}
-    return json.loads(done.stdout.strip().splitlines()[-1])
+def script_main(doc: str, run, name: str) -> None:
+    """The command line every script shares: `[--quick | --smoke] [--out DIR]`; its tables
+    (benchmarks/_timings.py, what the documents show) on stdout, its record in `DIR/name.json`
+    (`--out benchmarks/results` publishes)."""
+    import _timings
 
-
-def script_main(doc: str, run, print_table, name: str, *, smoke: bool = True) -> None:
-    """The command line every part shares: `[--quick] [--smoke] [--out DIR]`, a table on
-    stdout, the results recorded in `DIR/name.json`. `smoke=False` for a part that has no
-    smoke size: no `--smoke`, and `run(quick)`."""
     parser = argparse.ArgumentParser(description=doc.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    if smoke:
-        parser.add_argument("--smoke", action="store_true")
-    parser.add_argument("--out", default="benchmarks/results")
+    size = parser.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="smaller sizes, fewer rounds: minutes")
+    size.add_argument("--smoke", action="store_true", help="tiny sizes: checks that it runs, its numbers mean nothing")
+    parser.add_argument("--out", default=None, help="folder for NAME.json (benchmarks/results publishes)")
     args = parser.parse_args()
-    results, seconds = timed(lambda: run(args.quick, args.smoke) if smoke else run(args.quick))
-    print_table(results)
+    check_publishable(args.out)
+    if args.out is not None:
+        os.makedirs(args.out, exist_ok=True)
+    results, seconds = timed(lambda: run(quick=args.quick, smoke=args.smoke, out=args.out))
+    if "skipped" in results:
+        print(f"{name}: {results['skipped']}")
+    else:
+        records = {name: record(name, results, seconds)}
+        for needs, render in _timings.TABLES.values():
+            if needs == (name,):
+                print(render(records), end="\n\n")
     save(args.out, name, results, seconds)
 
 
-def _system(name: str):
-    import fatjax
-
-    return fatjax.zoo.SETUPS[name]().system
+# --- the members every comparison solves --------------------------------------------------
 
 
 def draw_x0s(system: str, n: int, seed: int = 0) -> np.ndarray:
     """Members 0..n-1's initial states exactly as `fatjax montecarlo SYSTEM --seed S` draws
-    them (`fatjax.initial_states` of the default box), in float64 (JAX's x64 must be on),
-    so that baselines run the same members."""
+    them, in float64 (JAX's x64 must be on)."""
     import jax
 
     import fatjax
 
-    box = fatjax.Box.default(_system(system))
+    box = fatjax.Box.default(fatjax.zoo.SETUPS[system]().system)
     return np.asarray(fatjax.initial_states(box, jax.random.key(seed), n))
 
 
 def final_errors(system, final_state) -> np.ndarray:
     """Each member's `max_j |error_j(x(t1))|` (angles wrapped), what a study decides on."""
-    from fatjax import statistics
+    from fatjax import statistics as fatjax_statistics
 
-    return np.max(statistics.final_error(final_state, system.state_units), axis=-1)
+    return np.max(fatjax_statistics.final_error(final_state, system.state_units), axis=-1)
 
 
 def tight_reference(setup, x0s) -> np.ndarray:
@@ -257,47 +217,60 @@ def tight_reference(setup, x0s) -> np.ndarray:
     import fatjax
 
     options = fatjax.SolveOptions(diffrax.Dopri8(), rtol=1e-12, atol=1e-14, max_steps=2_000_000)
-    final = jax.jit(
-        jax.vmap(lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, n_points=2, options=options))
-    )(jnp.asarray(x0s))
+    one = lambda x0: fatjax.simulate(setup.system, setup.controller, x0, setup.t1, n_points=2, options=options)  # noqa: E731
+    final = jax.jit(jax.vmap(one))(jnp.asarray(x0s))
     assert bool(jnp.all(final.successful)), "the reference must not fail"
     return final_errors(setup.system, final.final_state)
 
 
-def quantiles(values: np.ndarray, qs) -> dict[str, float]:
-    """`fatjax.montecarlo`'s quantiles: no interpolation (`inverted_cdf`), `nan` if empty."""
-    if values.size == 0:
-        return {f"p{100 * q:g}": float("nan") for q in qs}
-    return {f"p{100 * q:g}": float(np.quantile(values, q, method="inverted_cdf")) for q in qs}
-
-
-def member_statistics(
-    state_names, angles, final_state, successful, num_steps, tol: float = 1e-2, converged=None
-) -> dict:
-    """What `fatjax.statistics.summary(result)` (`fatjax montecarlo SYSTEM --json`) says about
-    members solved elsewhere (states `state_names`, `angles` flagging the angles, as the
-    plant's units say): counts, the converged fraction (`max_j |error_j(x(t1))| < tol`, the
-    angles wrapped into [-pi, pi) as `AbstractSystem.error` does; `converged` if the solver
-    computed it), quantiles of `|error_j(x(t1))|` and of the steps over successful members.
-    Needs no JAX: the numba script computes it alone."""
-    final_state, successful = np.asarray(final_state), np.asarray(successful, bool)
-    angles = np.asarray(angles, bool)
-    inside = (final_state >= -np.pi) & (final_state < np.pi)
-    wrapped = np.where(inside, final_state, np.mod(final_state + np.pi, 2 * np.pi) - np.pi)
-    error = np.abs(np.where(angles, wrapped, final_state))
-    if converged is None:
-        with np.errstate(invalid="ignore"):
-            converged = successful & (np.max(error, axis=1) < tol)
-    ok = int(np.sum(successful))
+def accuracy(errors: np.ndarray, reference: np.ndarray) -> dict:
+    """Final errors against the reference's: the largest difference over the members both
+    solved, how many a `TOL` decision puts on the other side, and how many failed."""
+    ok = np.isfinite(errors)
     return {
-        "n": int(successful.size),
-        "n_failed": int(successful.size - ok),
-        "n_converged": int(np.sum(converged)),
-        "converged_fraction": float(np.sum(converged) / ok) if ok else float("nan"),
-        "tol": tol,
-        "final_abs_quantiles": {
-            name: quantiles(error[successful, j], (0.5, 0.9, 0.99)) for j, name in enumerate(state_names)
-        },
-        "num_steps_quantiles": quantiles(np.asarray(num_steps)[successful].astype(float), (0.5, 0.99, 1.0)),
-        "num_steps_total": int(np.sum(num_steps)),
+        "max_final_error_difference": float(np.max(np.abs(errors[ok] - reference[ok]))) if ok.any() else None,
+        "misclassified": int(np.sum((errors < TOL) != (reference < TOL))),
+        "failed": int(np.sum(~ok)),
     }
+
+
+# --- marked blocks: tables rendered into the documents -----------------------------------
+
+# The README and the site's pages, where rendered tables live.
+_PAGES = [os.path.join(f, n) for f, _, ns in os.walk(os.path.join(ROOT, "docs")) for n in ns if n.endswith(".md")]
+DOCUMENTS = (os.path.join(ROOT, "README.md"), *sorted(_PAGES))
+
+
+def _pattern(kind: str) -> re.Pattern:
+    return re.compile(rf"(<!-- {kind}: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /{kind} -->)", re.S)
+
+
+def rewrite(text: str, kind: str, tables: dict[str, str]) -> str:
+    """`text` with each `<!-- KIND: NAME -->` block's body replaced by `tables[NAME]`."""
+    return _pattern(kind).sub(
+        lambda m: m.group(1) + tables[m["name"]].rstrip("\n") + "\n" + m.group(4) if m["name"] in tables else m[0],
+        text,
+    )
+
+
+def stale(kind: str, tables: dict[str, str], documents=DOCUMENTS) -> list[str]:
+    """`path: NAME` for each block of `kind` that is not its rendering, or names no table."""
+    found = []
+    for path in documents:
+        with open(path) as file:
+            for match in _pattern(kind).finditer(file.read()):
+                if match["name"] not in tables:
+                    found.append(f"{os.path.relpath(path, ROOT)}: {match['name']} (no such table)")
+                elif match["body"].rstrip("\n") != tables[match["name"]].rstrip("\n"):
+                    found.append(f"{os.path.relpath(path, ROOT)}: {match['name']}")
+    return found
+
+
+def write_documents(kind: str, tables: dict[str, str], documents=DOCUMENTS) -> None:
+    for path in documents:
+        with open(path) as file:
+            text = file.read()
+        new = rewrite(text, kind, tables)
+        if new != text:
+            with open(path, "w") as file:
+                file.write(new)

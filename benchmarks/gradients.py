@@ -1,7 +1,7 @@
 """What a tuning step costs: `value_and_grad` of the batch loss against the forward
 rollout of the same batch, and diffrax's adjoints against each other.
 
-    python benchmarks/gradients.py [--quick] [--out DIR]
+    python benchmarks/gradients.py [--quick | --smoke] [--out DIR]
 
 For each of the paper's plants, at `fatjax tune`'s defaults (t1 = 5 s, batch 32, its
 default parameters and cost; JAX started as `fatjax tune` starts it, one CPU device on
@@ -9,7 +9,7 @@ one thread, `fatjax.use_cpu_cores(1)`): the forward loss and `value_and_grad` (a
 with it: per-member gradients, failed ones masked), each jit-compiled, compile time
 apart from the median of repeats (each gradient timed in turn with the forward, round
 after round, its ratio to the forward runs of its own rounds), and
-their ratio `grad_over_forward` (under the objective's default adjoint,
+their ratio `time_vs_forward` (under the objective's default adjoint,
 `fatjax.StoredStepsAdjoint`). Then the same gradient under
 each adjoint (`StoredStepsAdjoint`; diffrax's `RecursiveCheckpointAdjoint`, the default
 of a plain `SolveOptions`, whose memory is bounded through `max_steps`, also with 16 and
@@ -78,13 +78,10 @@ def _median_spread(seconds: list) -> dict:
 
 
 def _time_pair(forward: dict, gradient: dict, repeats: int) -> dict:
-    """Time `repeats` runs of the forward loss and of one gradient, in turn (one of each
-    per round), so that a slow spell of this shared machine falls on both alike; the
-    gradient's ratio is to the forward runs of its own pair, whose figures are returned.
-    Pairs, not one round of every program: a forward run right after a large program
-    (forward mode, `DirectAdjoint`) starts with cold caches, which made it up to 1.7x
-    slower (rolling ball: 34.8 ms in rounds of all eight, 21 ms in pairs) and every
-    ratio to it flattering."""
+    """Time `repeats` runs of the forward loss and of one gradient, in turn, so that a slow
+    spell of the machine falls on both alike; the gradient's ratio is to the forward runs of
+    its own pair, whose figures are returned. Pairs, not rounds of every program: a forward
+    run right after a large program starts with cold caches, which flatters every ratio."""
     forward_s, gradient_s = [], []
     for _ in range(repeats):
         forward_s.append(_common.timed(forward["program"])[1])
@@ -92,7 +89,7 @@ def _time_pair(forward: dict, gradient: dict, repeats: int) -> dict:
     del gradient["program"]
     gradient.update(_median_spread(gradient_s))
     paired = _median_spread(forward_s)
-    gradient["grad_over_forward"] = gradient["run_ms_median"] / paired["run_ms_median"]
+    gradient["time_vs_forward"] = gradient["run_ms_median"] / paired["run_ms_median"]
     return paired
 
 
@@ -148,13 +145,13 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
         measured["grad_rel_diff"] = float(np.max(np.abs(flat - reference)) / np.max(np.abs(reference)))
         measured["failed"] = int(np.sum(grad_members.failed))
         row["adjoints"][adjoint_name] = measured
-    row["grad_over_forward"] = row["adjoints"]["stored_steps"]["grad_over_forward"]
+    row["time_vs_forward"] = row["adjoints"]["stored_steps"]["time_vs_forward"]
     (pi_loss, pi_members), pi_grads = pi.pop("value")
     row["pi_control"] = {
         "pcoeff": PCOEFF,
         "icoeff": ICOEFF,
         "run_ms_median": pi["run_ms_median"],
-        "over_objective": pi["grad_over_forward"],  # its time over the objective's gradient's
+        "time_vs_integral": pi["time_vs_forward"],  # its time over the objective's (integral) gradient's
         "solver_steps_mean": float(np.mean(pi_members.num_steps)),
         "loss_rel_diff": abs(float(pi_loss) - row["loss"]) / abs(row["loss"]),
         "grad_rel_diff": float(np.max(np.abs(np.asarray(ravel_pytree(pi_grads)[0]) - reference)))
@@ -163,46 +160,12 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
     return row
 
 
-def run(quick: bool = False) -> dict:
-    repeats = 2 if quick else 5
-    batch = 8 if quick else 32
-    adjoints = ("stored_steps", "recursive_checkpoint") if quick else tuple(ADJOINTS)
+def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dict:
+    repeats, batch = (1, 4) if smoke else (2, 8) if quick else (5, 32)
+    adjoints = ("stored_steps",) if smoke else ("stored_steps", "recursive_checkpoint") if quick else tuple(ADJOINTS)
     cases = (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball))
     return {name: _case(name, make, batch, repeats, adjoints) for name, make in cases}
 
 
-def print_table(results: dict) -> None:
-    print(
-        f"{'system':<13} {'what':<24} {'run ms':>9} {'spread':>8} "
-        f"{'compile s':>9} {'temp MiB':>9} {'x fwd':>6} {'grad diff':>9}"
-    )
-    for row in results.values():
-        forward = row["forward"]
-        print(
-            f"{row['system']:<13} {'forward':<24} {forward['run_ms_median']:>9.1f} {forward['run_ms_spread']:>8.1f} "
-            f"{forward['compile_s']:>9.2f} {forward['temp_mib'] or float('nan'):>9.2f} {1.0:>6.2f} {'':>9}"
-        )
-        for name, item in row["adjoints"].items():
-            print(
-                f"{'':<13} {'grad/' + name:<24} {item['run_ms_median']:>9.1f} {item['run_ms_spread']:>8.1f} "
-                f"{item['compile_s']:>9.2f} {item['temp_mib'] or float('nan'):>9.2f} {item['grad_over_forward']:>6.2f} "
-                f"{item['grad_rel_diff']:>9.1e}"
-            )
-        print(
-            f"{'':<13} batch {row['batch']}, solver steps mean "
-            f"{row['solver_steps_mean']:.0f}, max {row['solver_steps_max']}"
-        )
-        pi = row["pi_control"]
-        print(
-            f"{'':<13} under the PI controller: {pi['run_ms_median']:.1f} ms, {pi['over_objective']:.2f}x the "
-            f"objective's gradient; steps mean {pi['solver_steps_mean']:.0f}; loss differs by "
-            f"{pi['loss_rel_diff']:.1e}, gradient by {pi['grad_rel_diff']:.1e} (relative)"
-        )
-
-
-def main():
-    _common.script_main(__doc__, run, print_table, "gradients", smoke=False)
-
-
 if __name__ == "__main__":
-    main()
+    _common.script_main(__doc__, run, "gradients")

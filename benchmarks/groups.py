@@ -9,12 +9,13 @@ per core) for `chunk_size` (members per device, one lockstep group) 64 ... 2048,
 without lockstep, in alternating rounds:
 
 - the steady-state study's median wall and CPU time (its chunk compiled first by a small
-  study). One timing on this machine moves by 10 to 20 %; CPU time less than wall time,
-  as another machine's load on the host does not count in it;
+  study); CPU time moves less than wall time on a shared machine;
 - mean solver steps (a group steps as its hardest member needs) and the cost of one
   member-step on one core (`run s x devices / sum of members' steps`);
 - the accuracy: the largest final-error difference to every member solved alone by
   Dopri8 at 1e-12, and the members a `1e-2` decision puts on the other side.
+
+`cpu_time_vs_default` is each configuration's CPU time over the default group's (256).
 
 montecarlo's default group on a CPU (256, `fatjax.Execution.chunk_size=None`) is chosen
 from it.
@@ -39,12 +40,12 @@ import _common  # noqa: E402
 _common.use_cpu_cores()
 
 import fatjax  # noqa: E402
+from fatjax._defaults import CPU_CHUNK_SIZE  # noqa: E402
 
 SETUPS = {"unicycle": fatjax.paper.unicycle, "rolling-ball": fatjax.paper.rolling_ball}
-TOL = 1e-2  # what a study calls converged
 
 
-def run(quick: bool = False, smoke: bool = False) -> dict:
+def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dict:
     """`{"rows": [...]}`, a row per plant and configuration (the module docstring says what
     each holds)."""
     if smoke:
@@ -98,29 +99,14 @@ def run(quick: bool = False, smoke: bool = False) -> dict:
                     "steps_mean": float(result.num_steps.mean()),
                     "us_per_member_step_per_core": 1e6 * run_s * len(devices) / float(result.num_steps.sum()),
                     "max_final_error_difference": float(np.max(np.abs(errors - reference))),
-                    "misclassified": int(np.sum((errors < TOL) != (reference < TOL))),
+                    "misclassified": int(np.sum((errors < _common.TOL) != (reference < _common.TOL))),
                 }
             )
+    for row in rows:  # CPU time against montecarlo's default group on a CPU, where it was measured
+        default = [r for r in rows if (r["system"], r["group"], r["lockstep"]) == (row["system"], CPU_CHUNK_SIZE, True)]
+        row["cpu_time_vs_default"] = row["cpu_s"] / default[0]["cpu_s"] if default else None
     return {"rows": rows}
 
 
-def print_table(results: dict) -> None:
-    print("lockstep group size (every device, steady state, medians over alternating rounds)")
-    print(
-        f"  {'system':<13} {'group':>6} {'lockstep':>8} {'n':>6} {'run s':>6} {'cpu s':>6} {'steps mean':>10} "
-        f"{'us/member-step/core':>19} {'max error diff':>14} {'misclassified':>13}"
-    )
-    for row in results["rows"]:
-        print(
-            f"  {row['system']:<13} {row['group']:>6} {str(row['lockstep']):>8} {row['n']:>6} {row['run_s']:>6.2f} "
-            f"{row['cpu_s']:>6.2f} {row['steps_mean']:>10.0f} {row['us_per_member_step_per_core']:>19.3f} "
-            f"{row['max_final_error_difference']:>14.2e} {row['misclassified']:>13}"
-        )
-
-
-def main():
-    _common.script_main(__doc__, run, print_table, "groups")
-
-
 if __name__ == "__main__":
-    main()
+    _common.script_main(__doc__, run, "groups")

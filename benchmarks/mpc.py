@@ -2,7 +2,7 @@
 approaches", tested: the FAT law against a nonlinear MPC of the unicycle, per control step
 and in closed loop from the same initial state.
 
-    python benchmarks/mpc.py [--quick] [--smoke] [--out DIR]
+    python benchmarks/mpc.py [--quick | --smoke] [--out DIR]
 
 - FAT: the paper's unicycle controller (Fig. 2 gains, N = 2). Per control step: one
   evaluation of the law `(t, x, dhat) -> (u, dhat')`, jitted, called from Python (what a
@@ -79,14 +79,13 @@ def fat(repeats: int) -> dict:
     inner = [_common.timed(lambda: many(x0))[1] / 10_000 for _ in range(repeats)]
 
     call = lambda: fatjax.simulate(system, controller, x0, t1, n_points=int(T1 / DT) + 1)  # noqa: E731
-    rollout = call()
-    timing = _common.measure(call, repeats, warmup=False)
+    rollout, timing = _common.steady(call, repeats)
     ts, xs, us = np.asarray(rollout.ts), np.asarray(rollout.xs), np.asarray(rollout.us)
     return {
         "law_call_us": 1e6 * statistics.median(calls),
         "law_in_loop_us": 1e6 * statistics.median(inner),
-        "closed_loop_step_us": 1e6 * timing["median_s"] / int(rollout.num_steps),
-        "rollout_ms": 1e3 * timing["median_s"],
+        "closed_loop_step_us": 1e6 * timing["run_s_median"] / int(rollout.num_steps),
+        "rollout_ms": 1e3 * timing["run_s_median"],
         "num_steps": int(rollout.num_steps),
         "final_state": xs[-1].tolist(),
         "peak_abs_input": np.max(np.abs(us), axis=0).tolist(),
@@ -184,54 +183,24 @@ def mpc(horizon: int, bounds, steps: int) -> dict:
     }
 
 
-def run(quick: bool = False, smoke: bool = False) -> dict:
+def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dict:
     out = {"fat": fat(1 if smoke else 3 if quick else 7)}
     if not _common.have("casadi"):
         out["mpc"] = _common.skipped("casadi")
         return out
     steps = 5 if smoke else int(T1 / DT)
     out["mpc"] = mpc(15, out["fat"]["peak_abs_input"], steps)
-    out["mpc_step_over_fat_law_call"] = out["mpc"]["solve_ms_median"] * 1e3 / out["fat"]["law_call_us"]
-    out["mpc_step_over_fat_law_in_loop"] = out["mpc"]["solve_ms_median"] * 1e3 / out["fat"]["law_in_loop_us"]
-    # The FAT loop needs many solver steps per MPC interval (its gains grow like e^t);
-    # the fair whole-run comparison is the wall time of each 10 s closed loop.
-    out["mpc_closed_loop_s"] = out["mpc"]["solve_ms_median"] * 1e-3 * steps
-    out["fat_closed_loop_s"] = out["fat"]["rollout_ms"] * 1e-3
+    # FAT's time over MPC's: one control step (a law call from Python, or inside a compiled
+    # loop), and the whole 10 s closed loop, where the FAT loop takes many solver steps per
+    # MPC interval (its gains grow like e^t).
+    mpc_step_us = out["mpc"]["solve_ms_median"] * 1e3
+    out["time_vs_mpc"] = {
+        "law_call": out["fat"]["law_call_us"] / mpc_step_us,
+        "law_in_loop": out["fat"]["law_in_loop_us"] / mpc_step_us,
+        "closed_loop": out["fat"]["rollout_ms"] * 1e3 / (mpc_step_us * steps),
+    }
     return out
 
 
-def print_table(results: dict) -> None:
-    f = results["fat"]
-    print("per control step")
-    print(f"  FAT law, one jitted call from Python:   {f['law_call_us']:10.1f} us")
-    print(f"  FAT law, inside a compiled loop:        {f['law_in_loop_us']:10.3f} us")
-    print(
-        f"  FAT closed loop, per solver step:       {f['closed_loop_step_us']:10.2f} "
-        f"us ({f['num_steps']} steps, {f['rollout_ms']:.1f} ms per 10 s)"
-    )
-    m = results["mpc"]
-    if "skipped" in m:
-        print(f"  MPC: {m['skipped']}")
-        return
-    print(
-        f"  MPC (IPOPT, H = {m['horizon']}, warm start): {1e3 * m['solve_ms_median']:10.1f} us median, "
-        f"p90 {m['solve_ms_p90']:.1f} ms, max {m['solve_ms_max']:.1f} ms, {m['ipopt_iterations_median']:g} iterations"
-    )
-    print(
-        f"  MPC step / FAT law call: {results['mpc_step_over_fat_law_call']:.0f}x; "
-        f"/ FAT law in loop: {results['mpc_step_over_fat_law_in_loop']:.0f}x"
-    )
-    print("closed loop from (5, 5, pi) over 10 s")
-    for name, row in (("FAT", f), ("MPC", m)):
-        final = ", ".join(f"{v:.2e}" for v in row["final_state"])
-        settle = ", ".join(f"<{th}: {'never' if s is None else f'{s:.1f} s'}" for th, s in row["settling_time"].items())
-        peak = ", ".join(f"{v:.1f}" for v in row["peak_abs_input"])
-        print(f"  {name}: x(10) = ({final}); settles {settle}; peak |u| = ({peak})")
-
-
-def main():
-    _common.script_main(__doc__, run, print_table, "mpc")
-
-
 if __name__ == "__main__":
-    main()
+    _common.script_main(__doc__, run, "mpc")

@@ -2,23 +2,21 @@
 the plot of how the paper's FAT controller, a tuned one and the baselines degrade as
 `sigma` grows.
 
-    python benchmarks/noise.py [--check-n 4000] [--out DIR]
+    python benchmarks/noise.py [--quick | --smoke] [--out DIR]
 
-1. `fatjax montecarlo unicycle --n CHECK_N --noise 0.05` (in process) against a plain
+1. `fatjax montecarlo unicycle --n 4000 --noise 0.05` (in process; `--quick` 1,000) against a plain
    numpy Euler-Maruyama loop of the same equations (tests/reference.py; step 1.25e-4,
    its own random numbers and its own uniform starts from the same box): the fraction of
    members whose final error `max_j |e_j(10)|` is below each threshold, with 95 % Wilson
    intervals and a two-proportion z.
-2. The published sweep (the `noise` claim of benchmarks/claims.py: one `fatjax montecarlo
+2. The published sweep (the `noise` claim of benchmarks/claims: one `fatjax montecarlo
    unicycle --noise SIGMA` study per controller and `sigma`), plotted: the converged
    fraction at `--tol 0.01` with its interval, and the largest over the states of the
-   median `|e_j(10)|`. The plot and the agreement's JSON go to `--out` (default
-   benchmarks/results).
+   median `|e_j(10)|`, into DIR/noise.png.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -98,27 +96,13 @@ def plot(published: dict, path: str) -> None:
     figure.savefig(path, dpi=120)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--check-n", type=int, default=4000, help="members of the agreement check (default %(default)s)"
-    )
-    parser.add_argument("--out", default=os.path.join(HERE, "results"), help="folder for noise.json and noise.png")
-    args = parser.parse_args()
-    results, seconds = _common.timed(lambda: {"agreement": agreement(args.check_n)})
-    print(f"1. fatjax (ShARK, dt 1e-3) against Euler-Maruyama (dt 1.25e-4), sigma 0.05, n {args.check_n}:")
-    for row in results["agreement"]["rows"]:
-        print(f"  final error < {row['threshold']:<5g} fatjax {100 * row['fatjax']:5.1f} %  "
-              f"reference {100 * row['reference']:5.1f} %  z {row['z']:+.2f}")  # fmt: skip
-    _common.save(args.out, "noise", results, seconds)
-    with open(os.path.join(HERE, "results", "claims.json")) as handle:
-        published = json.load(handle)["noise"]
-    print(
-        f"2. the published sweep ({published['command']}; {published['date']}, commit {published['commit']}), plotted"
-    )
-    plot(published, os.path.join(args.out, "noise.png"))
-    print(f"wrote {os.path.join(args.out, 'noise.json')} and noise.png")
+def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dict:
+    results = {"agreement": agreement(32 if smoke else 1000 if quick else 4000)}
+    if out is not None:
+        with open(os.path.join(HERE, "results", "claims.json")) as handle:
+            plot(json.load(handle)["noise"], os.path.join(out, "noise.png"))
+    return results
 
 
 if __name__ == "__main__":
-    main()
+    _common.script_main(__doc__, run, "noise")

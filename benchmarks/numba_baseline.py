@@ -1,59 +1,20 @@
-"""A hand-written numba baseline: the paper's two closed loops (Fig. 2's unicycle, Fig. 4's
-rolling ball; N = 2, t1 = 10 s) under an adaptive explicit Runge-Kutta method, compiled by
-numba, one member per thread.
+"""The strongest CPU peer we could write for `fatjax.montecarlo`: the paper's two closed
+loops (Fig. 2's unicycle, Fig. 4's rolling ball; N = 2, t1 = 10 s) under an adaptive explicit
+Runge-Kutta method, compiled by numba, one member per thread, no Python in the loop.
 
     python benchmarks/numba_baseline.py [--system unicycle|rolling-ball] [--method tsit5|dopri8]
-        [--rtol R] [--atol A] [--n N] [--seed S] [--threads T] [--json]
+        [--rtol R] [--atol A] [--pcoeff P] [--icoeff I] [--n N | --x0s FILE] [--errors FILE] [--json]
 
-The strongest CPU peer we could write for `fatjax.montecarlo`: no Python in the loop, no
-batching overhead, scalar float64 code that LLVM compiles for this CPU. What it solves:
+It solves the equations of `fatjax.paper.unicycle()` and `fatjax.paper.rolling_ball()`
+(`psi = (1, t, t^2)`, Gamma = 1, delta = 0, `dhat(0) = 0`) by diffrax's tableaus written out
+stage by stage (benchmarks/_tableaus.py) under diffrax's `PIDController` as fatjax uses it:
+the RMS norm over the augmented state, the factor clipped as diffrax clips it, the last step
+clipped to `t1`, a first step of 0.01. Each member ends as a study reduces it: final state,
+steps, success (t1 within 20,000 steps, finite) and `max_j |e_j(t1)|`, angles wrapped.
 
-- the closed loop of eqs. (11)-(13), (18), (20)-(22) with the figures' gains,
-  `u* = -K(t) x - psi(t) @ dhat`, `psi = (1, t, t^2)`, `x' = P(x) u*` (`P = G G*`, the
-  plants' closed forms for W = I), `dhat' = psi x^T` (Gamma = 1, delta = 0), from
-  `dhat(0) = 0`:
-  - unicycle: `K(t) = diag(5, 5, e^(t + 0.5) / 50)`, `x' = (cos theta v, sin theta v, u*_3)`
-    with `v = cos theta u*_1 + sin theta u*_2`;
-  - rolling ball (R = 1): `K(t) = e^(t + 0.5) diag(1/10, 1/10, 1/10, 1/2, 1/25)`, `P` the
-    repaired eq. (30) as `fatjax.RollingBall.closed_form_projector` writes it;
-  the same equations as `fatjax.paper.unicycle()` and `fatjax.paper.rolling_ball()`;
-- by an explicit Runge-Kutta method whose last stage is taken at the solution (Tsit5 or
-  Dopri8), with diffrax's tableau (`diffrax.Tsit5.tableau`, `diffrax.Dopri8.tableau`), its
-  error estimate (`b_error`) and first-same-as-last reuse of the last stage. Each method's
-  step is written out stage by stage with its coefficients as literals, as one writes it by
-  hand: the block of generated code below, which `--write-steps` writes from the tableaus
-  (benchmarks/_tableaus.py) and tests/test_benchmarks.py checks is current (the same
-  steps as the hand-written Tsit5 this script had before, and within noise in time);
-- with diffrax's `PIDController` step control, PI as fatjax's default (`pcoeff` 0.4,
-  `icoeff` 0.3; `--pcoeff 0 --icoeff 1` is diffrax's own default, the I controller): the
-  factor `0.9 e_n^-(p + i)/k e_(n-1)^(p/k)` of this step's scaled error and the last
-  accepted one's (1 before the first), clipped to [1, 10] after an accepted step and to
-  [0.2, 0.9] after a reject, `k` the method's error order (5 for Tsit5, 8 for Dopri8); the
-  RMS norm over the whole augmented state `(x, dhat)` of
-  `error / (atol + rtol max(|y0|, |y1|))`, diffrax's clipping of the last step to `t1`
-  (within 100 ULPs), and the first step diffrax takes: `dt0 = 0.01`, fixed. (fatjax passes
-  `dt0=None`, but diffrax 0.7.2's heuristic `_select_initial_step` sees a `WrapTerm`, not
-  an `ODETerm`, and returns 0.01.)
-- per member, what `fatjax.montecarlo` reduces a member to: the final state, the number
-  of steps (attempted, as diffrax's `num_steps`), success (reached t1 within
-  `max_steps` = 20,000, finite), and the final error `max_j |error_j(x(t1))|` with the angles
-  wrapped into [-pi, pi) as `AbstractSystem.error` does (converged: below tol, 1e-2).
-  It does less than fatjax does: no save grid, no dense output, no settling time or peaks.
-
-Members run in a `numba.prange` loop (`parallel=True`): one member per thread at a time,
-all threads (numba's default: one per core). The initial states are the ones
-`fatjax.montecarlo`'s default sampler draws (uniform on the plant's default box, member
-`i` from `fold_in(key(seed), i)`), so that the members are the same: drawn here with JAX by
-`fatjax.initial_states`, or given as a file (`--x0s`, what benchmarks/whole_process.py
-does, so that the numba process imports no JAX, as a numba user's would not). Compiled
-functions are cached on disk (`cache=True`, in benchmarks/__pycache__ or
-`NUMBA_CACHE_DIR`): a second process loads them instead of compiling. IEEE arithmetic (no fastmath).
-
-Run alone it prints what `fatjax montecarlo SYSTEM --n N --json` prints about the
-statistics (converged fraction, final-error quantiles, steps) and a breakdown of the
-whole process's time (imports, drawing, compile or cache load, run); `--errors FILE`
-writes every member's final error (`.npy`), what benchmarks/whole_process.py compares with
-a tight reference.
+Members run in a `numba.prange` loop on every core, IEEE arithmetic, no fastmath, compiled
+functions cached on disk. `--x0s FILE` takes the members from a file (saved by
+benchmarks/whole_process.py) so that this process imports no JAX, as a numba user's would not.
 """
 
 from __future__ import annotations
@@ -63,7 +24,8 @@ import time
 _START = time.perf_counter()
 
 import argparse  # noqa: E402
-import importlib  # noqa: E402
+import hashlib  # noqa: E402
+import importlib.util  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import os  # noqa: E402
@@ -73,6 +35,7 @@ import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common  # noqa: E402  (numpy alone: no JAX in this process)
 import _tableaus  # noqa: E402
 from _tableaus import METHODS, SYSTEMS  # noqa: E402
 
@@ -84,9 +47,7 @@ T1, RTOL, ATOL, TOL, MAX_STEPS = 10.0, 1e-6, 1e-8, 1e-2, 20_000
 PCOEFF, ICOEFF = 0.4, 0.3
 # (states, augmented dimension: the states and dhat, 3 basis functions x the states)
 SHAPES = {"unicycle": (3, 12), "rolling-ball": (5, 20)}
-# The plants' states (as fatjax names them), and which are angles (wrapped into [-pi, pi)
-# in the error), by plant.
-NAMES = {"unicycle": ("x", "y", "theta"), "rolling-ball": ("u_b", "v_b", "u_o", "v_o", "psi")}
+# Which states are angles (wrapped into [-pi, pi) in the error), by plant.
 ANGLES = {"unicycle": (False, False, True), "rolling-ball": (False, False, True, True, True)}
 
 
@@ -230,528 +191,36 @@ def _record(member, y, n, taken, reached, angles, finals, errors, steps, accepte
     errors[member] = error if reached and finite else math.nan
 
 
-# Generated from diffrax's tableaus by benchmarks/_tableaus.py (`python
-# benchmarks/numba_baseline.py --write-steps`); tests/test_benchmarks.py checks it is current.
-# BEGIN GENERATED STEPS
-STAGES = {"tsit5": 7, "dopri8": 14}
-ERROR_ORDERS = {"tsit5": 5.0, "dopri8": 8.0}
+# The steps, written out from diffrax's tableaus (benchmarks/_tableaus.py), as a module of
+# their own beside this one's compiled cache: generated once per version of this file and of
+# the tableaus, so that numba's on-disk cache, which does not see a change in a function that
+# a cached one calls, is never stale.
+_TABLEAUS = _tableaus.load()
+STAGES = {name: len(tableau["a"]) for name, tableau in _TABLEAUS.items()}
+ERROR_ORDERS = {name: tableau["error_order"] for name, tableau in _TABLEAUS.items()}
 
 
-@numba.njit(inline="always", **_JIT)
-def _tsit5_error(k, i):
-    return (
-        0.0017800110522257773 * k[0, i]
-        + 0.0008164344596567463 * k[1, i]
-        + -0.007880878010261994 * k[2, i]
-        + 0.1447110071732629 * k[3, i]
-        + -0.5823571654525552 * k[4, i]
-        + 0.45808210592918686 * k[5, i]
-        + -0.015151515151515152 * k[6, i]
-    )
+def _generated():
+    source = _tableaus.source(_TABLEAUS)
+    with open(__file__, "rb") as file:
+        digest = hashlib.sha256(file.read() + source.encode()).hexdigest()[:16]
+    folder = os.path.join(os.path.dirname(os.path.abspath(__file__)), "__pycache__")
+    path = os.path.join(folder, f"numba_steps_{digest}.py")
+    if not os.path.exists(path):
+        os.makedirs(folder, exist_ok=True)
+        with open(f"{path}.{os.getpid()}.tmp", "w") as file:
+            file.write(source)
+        os.replace(f"{path}.{os.getpid()}.tmp", path)
+    spec = importlib.util.spec_from_file_location(f"numba_steps_{digest}", path)
+    module = importlib.util.module_from_spec(spec)
+    names = ("_JIT", "_unicycle_field", "_ball_field", "_solve_member", "_record")
+    vars(module).update(numba=numba, np=np, **{name: globals()[name] for name in names})
+    sys.modules[spec.name] = module  # where numba's cache finds the functions' globals
+    spec.loader.exec_module(module)
+    return module
 
 
-@numba.njit(inline="always", **_JIT)
-def _dopri8_error(k, i):
-    return (
-        0.012194277465176744 * k[0, i]
-        + 0.7731539478765578 * k[5, i]
-        + -0.07192809284993823 * k[6, i]
-        + -1.763834521196444 * k[7, i]
-        + 1.787182038027448 * k[8, i]
-        + -0.7829855527544889 * k[9, i]
-        + 0.07877188662899604 * k[10, i]
-        + -0.28255398319730723 * k[11, i]
-        + 0.25 * k[12, i]
-    )
-
-
-@numba.njit(inline="always", **_JIT)
-def _tsit5_unicycle_step(t, dt, y, f, k, stage, f_new):
-    for i in range(y.shape[0]):
-        k[0, i] = f[i] * dt
-        stage[i] = y[i] + (0.161 * k[0, i])
-    _unicycle_field(t + 0.161 * dt, stage, k[1])
-    for i in range(y.shape[0]):
-        k[1, i] *= dt
-        stage[i] = y[i] + (-0.008480655492356989 * k[0, i] + 0.335480655492357 * k[1, i])
-    _unicycle_field(t + 0.327 * dt, stage, k[2])
-    for i in range(y.shape[0]):
-        k[2, i] *= dt
-        stage[i] = y[i] + (2.8971530571054935 * k[0, i] + -6.359448489975075 * k[1, i] + 4.3622954328695815 * k[2, i])
-    _unicycle_field(t + 0.9 * dt, stage, k[3])
-    for i in range(y.shape[0]):
-        k[3, i] *= dt
-        stage[i] = y[i] + (
-            5.325864828439257 * k[0, i]
-            + -11.748883564062828 * k[1, i]
-            + 7.4955393428898365 * k[2, i]
-            + -0.09249506636175525 * k[3, i]
-        )
-    _unicycle_field(t + 0.9800255409045097 * dt, stage, k[4])
-    for i in range(y.shape[0]):
-        k[4, i] *= dt
-        stage[i] = y[i] + (
-            5.86145544294642 * k[0, i]
-            + -12.92096931784711 * k[1, i]
-            + 8.159367898576159 * k[2, i]
-            + -0.071584973281401 * k[3, i]
-            + -0.028269050394068383 * k[4, i]
-        )
-    _unicycle_field(t + 1.0 * dt, stage, k[5])
-    for i in range(y.shape[0]):
-        k[5, i] *= dt
-        stage[i] = y[i] + (
-            0.09646076681806523 * k[0, i]
-            + 0.01 * k[1, i]
-            + 0.4798896504144996 * k[2, i]
-            + 1.379008574103742 * k[3, i]
-            + -3.290069515436081 * k[4, i]
-            + 2.324710524099774 * k[5, i]
-        )
-    _unicycle_field(t + 1.0 * dt, stage, f_new)
-    for i in range(y.shape[0]):
-        k[6, i] = f_new[i] * dt
-
-
-@numba.njit(inline="always", **_JIT)
-def _tsit5_ball_step(t, dt, y, f, k, stage, f_new):
-    for i in range(y.shape[0]):
-        k[0, i] = f[i] * dt
-        stage[i] = y[i] + (0.161 * k[0, i])
-    _ball_field(t + 0.161 * dt, stage, k[1])
-    for i in range(y.shape[0]):
-        k[1, i] *= dt
-        stage[i] = y[i] + (-0.008480655492356989 * k[0, i] + 0.335480655492357 * k[1, i])
-    _ball_field(t + 0.327 * dt, stage, k[2])
-    for i in range(y.shape[0]):
-        k[2, i] *= dt
-        stage[i] = y[i] + (2.8971530571054935 * k[0, i] + -6.359448489975075 * k[1, i] + 4.3622954328695815 * k[2, i])
-    _ball_field(t + 0.9 * dt, stage, k[3])
-    for i in range(y.shape[0]):
-        k[3, i] *= dt
-        stage[i] = y[i] + (
-            5.325864828439257 * k[0, i]
-            + -11.748883564062828 * k[1, i]
-            + 7.4955393428898365 * k[2, i]
-            + -0.09249506636175525 * k[3, i]
-        )
-    _ball_field(t + 0.9800255409045097 * dt, stage, k[4])
-    for i in range(y.shape[0]):
-        k[4, i] *= dt
-        stage[i] = y[i] + (
-            5.86145544294642 * k[0, i]
-            + -12.92096931784711 * k[1, i]
-            + 8.159367898576159 * k[2, i]
-            + -0.071584973281401 * k[3, i]
-            + -0.028269050394068383 * k[4, i]
-        )
-    _ball_field(t + 1.0 * dt, stage, k[5])
-    for i in range(y.shape[0]):
-        k[5, i] *= dt
-        stage[i] = y[i] + (
-            0.09646076681806523 * k[0, i]
-            + 0.01 * k[1, i]
-            + 0.4798896504144996 * k[2, i]
-            + 1.379008574103742 * k[3, i]
-            + -3.290069515436081 * k[4, i]
-            + 2.324710524099774 * k[5, i]
-        )
-    _ball_field(t + 1.0 * dt, stage, f_new)
-    for i in range(y.shape[0]):
-        k[6, i] = f_new[i] * dt
-
-
-@numba.njit(inline="always", **_JIT)
-def _dopri8_unicycle_step(t, dt, y, f, k, stage, f_new):
-    for i in range(y.shape[0]):
-        k[0, i] = f[i] * dt
-        stage[i] = y[i] + (0.05555555555555555 * k[0, i])
-    _unicycle_field(t + 0.05555555555555555 * dt, stage, k[1])
-    for i in range(y.shape[0]):
-        k[1, i] *= dt
-        stage[i] = y[i] + (0.020833333333333332 * k[0, i] + 0.0625 * k[1, i])
-    _unicycle_field(t + 0.08333333333333333 * dt, stage, k[2])
-    for i in range(y.shape[0]):
-        k[2, i] *= dt
-        stage[i] = y[i] + (0.03125 * k[0, i] + 0.09375 * k[2, i])
-    _unicycle_field(t + 0.125 * dt, stage, k[3])
-    for i in range(y.shape[0]):
-        k[3, i] *= dt
-        stage[i] = y[i] + (0.3125 * k[0, i] + -1.171875 * k[2, i] + 1.171875 * k[3, i])
-    _unicycle_field(t + 0.3125 * dt, stage, k[4])
-    for i in range(y.shape[0]):
-        k[4, i] *= dt
-        stage[i] = y[i] + (0.0375 * k[0, i] + 0.1875 * k[3, i] + 0.15 * k[4, i])
-    _unicycle_field(t + 0.375 * dt, stage, k[5])
-    for i in range(y.shape[0]):
-        k[5, i] *= dt
-        stage[i] = y[i] + (
-            0.04791013711111111 * k[0, i]
-            + 0.11224871277777777 * k[3, i]
-            + -0.02550567377777778 * k[4, i]
-            + 0.012846823888888888 * k[5, i]
-        )
-    _unicycle_field(t + 0.1475 * dt, stage, k[6])
-    for i in range(y.shape[0]):
-        k[6, i] *= dt
-        stage[i] = y[i] + (
-            0.01691798978729228 * k[0, i]
-            + 0.3878482784860432 * k[3, i]
-            + 0.03597736985150033 * k[4, i]
-            + 0.19697021421566607 * k[5, i]
-            + -0.17271385234050185 * k[6, i]
-        )
-    _unicycle_field(t + 0.465 * dt, stage, k[7])
-    for i in range(y.shape[0]):
-        k[7, i] *= dt
-        stage[i] = y[i] + (
-            0.0690957533591923 * k[0, i]
-            + -0.6342479767288541 * k[3, i]
-            + -0.16119757522460407 * k[4, i]
-            + 0.13865030945882525 * k[5, i]
-            + 0.9409286140357562 * k[6, i]
-            + 0.21163632648194397 * k[7, i]
-        )
-    _unicycle_field(t + 0.5648654513822595 * dt, stage, k[8])
-    for i in range(y.shape[0]):
-        k[8, i] *= dt
-        stage[i] = y[i] + (
-            0.1835569968390454 * k[0, i]
-            + -2.4687680843155926 * k[3, i]
-            + -0.29128688781630047 * k[4, i]
-            + -0.026473020233117376 * k[5, i]
-            + 2.8478387641928005 * k[6, i]
-            + 0.2813873314698498 * k[7, i]
-            + 0.12374489986331466 * k[8, i]
-        )
-    _unicycle_field(t + 0.65 * dt, stage, k[9])
-    for i in range(y.shape[0]):
-        k[9, i] *= dt
-        stage[i] = y[i] + (
-            -1.2154248173958881 * k[0, i]
-            + 16.672608665945774 * k[3, i]
-            + 0.915741828416818 * k[4, i]
-            + -6.056605804357471 * k[5, i]
-            + -16.00357359415618 * k[6, i]
-            + 14.849303086297663 * k[7, i]
-            + -13.371575735289849 * k[8, i]
-            + 5.134182648179638 * k[9, i]
-        )
-    _unicycle_field(t + 0.9246562776405044 * dt, stage, k[10])
-    for i in range(y.shape[0]):
-        k[10, i] *= dt
-        stage[i] = y[i] + (
-            0.25886091643826425 * k[0, i]
-            + -4.774485785489205 * k[3, i]
-            + -0.4350930137770325 * k[4, i]
-            + -3.0494833320722416 * k[5, i]
-            + 5.5779200399360995 * k[6, i]
-            + 6.15583158986104 * k[7, i]
-            + -5.062104586736939 * k[8, i]
-            + 2.193926173180679 * k[9, i]
-            + 0.13462799865933495 * k[10, i]
-        )
-    _unicycle_field(t + 1.0 * dt, stage, k[11])
-    for i in range(y.shape[0]):
-        k[11, i] *= dt
-        stage[i] = y[i] + (
-            0.8224275996265075 * k[0, i]
-            + -11.658673257277664 * k[3, i]
-            + -0.7576221166909362 * k[4, i]
-            + 0.7139735881595816 * k[5, i]
-            + 12.075774986890057 * k[6, i]
-            + -2.127659113920403 * k[7, i]
-            + 1.9901662070489554 * k[8, i]
-            + -0.23428647154404028 * k[9, i]
-            + 0.17589857770794226 * k[10, i]
-        )
-    _unicycle_field(t + 1.0 * dt, stage, k[12])
-    for i in range(y.shape[0]):
-        k[12, i] *= dt
-        stage[i] = y[i] + (
-            0.041747491141530244 * k[0, i]
-            + -0.05545232861123931 * k[5, i]
-            + 0.2393128072011801 * k[6, i]
-            + 0.703510669403443 * k[7, i]
-            + -0.7597596138144609 * k[8, i]
-            + 0.6605630309222863 * k[9, i]
-            + 0.15818748251012332 * k[10, i]
-            + -0.2381095387528628 * k[11, i]
-            + 0.25 * k[12, i]
-        )
-    _unicycle_field(t + 1.0 * dt, stage, f_new)
-    for i in range(y.shape[0]):
-        k[13, i] = f_new[i] * dt
-
-
-@numba.njit(inline="always", **_JIT)
-def _dopri8_ball_step(t, dt, y, f, k, stage, f_new):
-    for i in range(y.shape[0]):
-        k[0, i] = f[i] * dt
-        stage[i] = y[i] + (0.05555555555555555 * k[0, i])
-    _ball_field(t + 0.05555555555555555 * dt, stage, k[1])
-    for i in range(y.shape[0]):
-        k[1, i] *= dt
-        stage[i] = y[i] + (0.020833333333333332 * k[0, i] + 0.0625 * k[1, i])
-    _ball_field(t + 0.08333333333333333 * dt, stage, k[2])
-    for i in range(y.shape[0]):
-        k[2, i] *= dt
-        stage[i] = y[i] + (0.03125 * k[0, i] + 0.09375 * k[2, i])
-    _ball_field(t + 0.125 * dt, stage, k[3])
-    for i in range(y.shape[0]):
-        k[3, i] *= dt
-        stage[i] = y[i] + (0.3125 * k[0, i] + -1.171875 * k[2, i] + 1.171875 * k[3, i])
-    _ball_field(t + 0.3125 * dt, stage, k[4])
-    for i in range(y.shape[0]):
-        k[4, i] *= dt
-        stage[i] = y[i] + (0.0375 * k[0, i] + 0.1875 * k[3, i] + 0.15 * k[4, i])
-    _ball_field(t + 0.375 * dt, stage, k[5])
-    for i in range(y.shape[0]):
-        k[5, i] *= dt
-        stage[i] = y[i] + (
-            0.04791013711111111 * k[0, i]
-            + 0.11224871277777777 * k[3, i]
-            + -0.02550567377777778 * k[4, i]
-            + 0.012846823888888888 * k[5, i]
-        )
-    _ball_field(t + 0.1475 * dt, stage, k[6])
-    for i in range(y.shape[0]):
-        k[6, i] *= dt
-        stage[i] = y[i] + (
-            0.01691798978729228 * k[0, i]
-            + 0.3878482784860432 * k[3, i]
-            + 0.03597736985150033 * k[4, i]
-            + 0.19697021421566607 * k[5, i]
-            + -0.17271385234050185 * k[6, i]
-        )
-    _ball_field(t + 0.465 * dt, stage, k[7])
-    for i in range(y.shape[0]):
-        k[7, i] *= dt
-        stage[i] = y[i] + (
-            0.0690957533591923 * k[0, i]
-            + -0.6342479767288541 * k[3, i]
-            + -0.16119757522460407 * k[4, i]
-            + 0.13865030945882525 * k[5, i]
-            + 0.9409286140357562 * k[6, i]
-            + 0.21163632648194397 * k[7, i]
-        )
-    _ball_field(t + 0.5648654513822595 * dt, stage, k[8])
-    for i in range(y.shape[0]):
-        k[8, i] *= dt
-        stage[i] = y[i] + (
-            0.1835569968390454 * k[0, i]
-            + -2.4687680843155926 * k[3, i]
-            + -0.29128688781630047 * k[4, i]
-            + -0.026473020233117376 * k[5, i]
-            + 2.8478387641928005 * k[6, i]
-            + 0.2813873314698498 * k[7, i]
-            + 0.12374489986331466 * k[8, i]
-        )
-    _ball_field(t + 0.65 * dt, stage, k[9])
-    for i in range(y.shape[0]):
-        k[9, i] *= dt
-        stage[i] = y[i] + (
-            -1.2154248173958881 * k[0, i]
-            + 16.672608665945774 * k[3, i]
-            + 0.915741828416818 * k[4, i]
-            + -6.056605804357471 * k[5, i]
-            + -16.00357359415618 * k[6, i]
-            + 14.849303086297663 * k[7, i]
-            + -13.371575735289849 * k[8, i]
-            + 5.134182648179638 * k[9, i]
-        )
-    _ball_field(t + 0.9246562776405044 * dt, stage, k[10])
-    for i in range(y.shape[0]):
-        k[10, i] *= dt
-        stage[i] = y[i] + (
-            0.25886091643826425 * k[0, i]
-            + -4.774485785489205 * k[3, i]
-            + -0.4350930137770325 * k[4, i]
-            + -3.0494833320722416 * k[5, i]
-            + 5.5779200399360995 * k[6, i]
-            + 6.15583158986104 * k[7, i]
-            + -5.062104586736939 * k[8, i]
-            + 2.193926173180679 * k[9, i]
-            + 0.13462799865933495 * k[10, i]
-        )
-    _ball_field(t + 1.0 * dt, stage, k[11])
-    for i in range(y.shape[0]):
-        k[11, i] *= dt
-        stage[i] = y[i] + (
-            0.8224275996265075 * k[0, i]
-            + -11.658673257277664 * k[3, i]
-            + -0.7576221166909362 * k[4, i]
-            + 0.7139735881595816 * k[5, i]
-            + 12.075774986890057 * k[6, i]
-            + -2.127659113920403 * k[7, i]
-            + 1.9901662070489554 * k[8, i]
-            + -0.23428647154404028 * k[9, i]
-            + 0.17589857770794226 * k[10, i]
-        )
-    _ball_field(t + 1.0 * dt, stage, k[12])
-    for i in range(y.shape[0]):
-        k[12, i] *= dt
-        stage[i] = y[i] + (
-            0.041747491141530244 * k[0, i]
-            + -0.05545232861123931 * k[5, i]
-            + 0.2393128072011801 * k[6, i]
-            + 0.703510669403443 * k[7, i]
-            + -0.7597596138144609 * k[8, i]
-            + 0.6605630309222863 * k[9, i]
-            + 0.15818748251012332 * k[10, i]
-            + -0.2381095387528628 * k[11, i]
-            + 0.25 * k[12, i]
-        )
-    _ball_field(t + 1.0 * dt, stage, f_new)
-    for i in range(y.shape[0]):
-        k[13, i] = f_new[i] * dt
-
-
-@numba.njit(parallel=True, **_JIT)
-def _solve_tsit5_unicycle(
-    stages,
-    control,
-    angles,
-    x0s,
-    t1,
-    t1_floor,
-    rtol,
-    atol,
-    max_steps,
-    finals,
-    errors,
-    steps,
-    accepted,
-    success,
-):
-    for member in numba.prange(x0s.shape[0]):
-        y = np.empty(x0s.shape[1] * 4)
-        n, taken, reached = _solve_member(
-            _unicycle_field,
-            _tsit5_unicycle_step,
-            _tsit5_error,
-            stages,
-            control,
-            x0s[member],
-            t1,
-            t1_floor,
-            rtol,
-            atol,
-            max_steps,
-            y,
-        )
-        _record(member, y, n, taken, reached, angles, finals, errors, steps, accepted, success)
-
-
-@numba.njit(parallel=True, **_JIT)
-def _solve_tsit5_ball(
-    stages,
-    control,
-    angles,
-    x0s,
-    t1,
-    t1_floor,
-    rtol,
-    atol,
-    max_steps,
-    finals,
-    errors,
-    steps,
-    accepted,
-    success,
-):
-    for member in numba.prange(x0s.shape[0]):
-        y = np.empty(x0s.shape[1] * 4)
-        n, taken, reached = _solve_member(
-            _ball_field,
-            _tsit5_ball_step,
-            _tsit5_error,
-            stages,
-            control,
-            x0s[member],
-            t1,
-            t1_floor,
-            rtol,
-            atol,
-            max_steps,
-            y,
-        )
-        _record(member, y, n, taken, reached, angles, finals, errors, steps, accepted, success)
-
-
-@numba.njit(parallel=True, **_JIT)
-def _solve_dopri8_unicycle(
-    stages,
-    control,
-    angles,
-    x0s,
-    t1,
-    t1_floor,
-    rtol,
-    atol,
-    max_steps,
-    finals,
-    errors,
-    steps,
-    accepted,
-    success,
-):
-    for member in numba.prange(x0s.shape[0]):
-        y = np.empty(x0s.shape[1] * 4)
-        n, taken, reached = _solve_member(
-            _unicycle_field,
-            _dopri8_unicycle_step,
-            _dopri8_error,
-            stages,
-            control,
-            x0s[member],
-            t1,
-            t1_floor,
-            rtol,
-            atol,
-            max_steps,
-            y,
-        )
-        _record(member, y, n, taken, reached, angles, finals, errors, steps, accepted, success)
-
-
-@numba.njit(parallel=True, **_JIT)
-def _solve_dopri8_ball(
-    stages,
-    control,
-    angles,
-    x0s,
-    t1,
-    t1_floor,
-    rtol,
-    atol,
-    max_steps,
-    finals,
-    errors,
-    steps,
-    accepted,
-    success,
-):
-    for member in numba.prange(x0s.shape[0]):
-        y = np.empty(x0s.shape[1] * 4)
-        n, taken, reached = _solve_member(
-            _ball_field,
-            _dopri8_ball_step,
-            _dopri8_error,
-            stages,
-            control,
-            x0s[member],
-            t1,
-            t1_floor,
-            rtol,
-            atol,
-            max_steps,
-            y,
-        )
-        _record(member, y, n, taken, reached, angles, finals, errors, steps, accepted, success)
-
-
-# END GENERATED STEPS
+_STEPS = _generated()
 
 
 def _floor(t1: float, ulps: int = 100) -> float:
@@ -795,25 +264,16 @@ def solve(
     )
     arrays = (out["final_state"], out["final_error"], out["num_steps"], out["num_accepted_steps"], out["successful"])
     angles = np.array(ANGLES[system])
-    _entry(method, system)(
-        STAGES[method],
-        _control(method, float(pcoeff), float(icoeff)),
-        angles,
-        x0s,
-        float(t1),
-        _floor(float(t1)),
-        float(rtol),
-        float(atol),
-        int(max_steps),
-        *arrays,
-    )
+    control = _control(method, float(pcoeff), float(icoeff))
+    t1, rtol, atol = float(t1), float(rtol), float(atol)
+    _entry(method, system)(STAGES[method], control, angles, x0s, t1, _floor(t1), rtol, atol, int(max_steps), *arrays)
     with np.errstate(invalid="ignore"):
         out["converged"] = out["successful"] & (out["final_error"] < tol)
     return out
 
 
 def _entry(method: str, system: str):
-    return globals()[f"_solve_{_tableaus.kind_name(method, system)}"]
+    return getattr(_STEPS, f"_solve_{_tableaus.kind_name(method, system)}")
 
 
 def cache_state(method: str, system: str) -> dict:
@@ -822,16 +282,18 @@ def cache_state(method: str, system: str) -> dict:
     return {"cache_hits": sum(stats.cache_hits.values()), "cache_misses": sum(stats.cache_misses.values())}
 
 
-def statistics(out: dict, system: str = "unicycle", tol: float = TOL) -> dict:
-    """What `fatjax.statistics.summary(result)` says about these members (see `_common.member_statistics`)."""
-    return _shared().member_statistics(
-        NAMES[system], ANGLES[system], out["final_state"], out["successful"], out["num_steps"], tol, out["converged"]
-    )
-
-
-def _shared():
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    return importlib.import_module("_common")
+def statistics(out: dict) -> dict:
+    """The counts `fatjax montecarlo SYSTEM --json` gives for these members."""
+    n, ok, converged = len(out["successful"]), int(np.sum(out["successful"])), int(np.sum(out["converged"]))
+    fraction = converged / ok if ok else float("nan")
+    steps = int(np.sum(out["num_steps"]))
+    return {
+        "n": n,
+        "n_failed": n - ok,
+        "n_converged": converged,
+        "converged_fraction": fraction,
+        "num_steps_total": steps,
+    }
 
 
 def main(argv=None) -> int:
@@ -844,19 +306,11 @@ def main(argv=None) -> int:
     parser.add_argument("--icoeff", type=float, default=ICOEFF, help="step control (default %(default)s)")
     parser.add_argument("--n", type=int, default=20_000, help="members (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="root random seed, as fatjax's --seed")
-    parser.add_argument(
-        "--x0s",
-        metavar="FILE",
-        help="the members' initial states (.npy, n x m; --n and --seed then unused): no JAX in this process",
-    )
+    parser.add_argument("--x0s", metavar="FILE", help="the members' initial states (.npy, n x m): no JAX imported")
     parser.add_argument("--threads", type=int, help="numba threads (default: numba's, one per core)")
     parser.add_argument("--errors", metavar="FILE", help="write every member's final error (.npy)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--write-steps", action="store_true", help="regenerate the stages from diffrax's tableaus")
     args = parser.parse_args(argv)
-    if args.write_steps:
-        _tableaus.write(os.path.abspath(__file__))
-        return 0
     if args.threads:
         numba.set_num_threads(args.threads)
     if args.x0s:
@@ -870,11 +324,9 @@ def main(argv=None) -> int:
         import fatjax  # noqa: F401  (for the draw; timed as an import)
 
         imported = time.perf_counter()
-        x0s = _shared().draw_x0s(args.system, args.n, args.seed)
+        x0s = _common.draw_x0s(args.system, args.n, args.seed)
     drawn = time.perf_counter()
-    options = dict(
-        system=args.system, method=args.method, rtol=args.rtol, atol=args.atol, pcoeff=args.pcoeff, icoeff=args.icoeff
-    )
+    options = {k: getattr(args, k) for k in ("system", "method", "rtol", "atol", "pcoeff", "icoeff")}
     solve(x0s[:1], **options)  # compile (or load from the cache) on one member
     compiled = time.perf_counter()
     out = solve(x0s, **options)
@@ -883,16 +335,12 @@ def main(argv=None) -> int:
         np.save(args.errors, out["final_error"])
     threads = numba.get_num_threads()
     info = {
-        "system": args.system,
+        **options,
         "solver": f"numba {args.method} (diffrax's tableau and PIDController, dt0 = 0.01 as diffrax takes)",
-        "rtol": args.rtol,
-        "atol": args.atol,
-        "pcoeff": args.pcoeff,
-        "icoeff": args.icoeff,
         "seed": args.seed,
         "threads": threads,
         "threading_layer": numba.threading_layer(),
-        **statistics(out, args.system),
+        **statistics(out),
         **cache_state(args.method, args.system),
         "seconds": {
             "import_numba": _NUMBA_IMPORTED - _START,
@@ -902,17 +350,9 @@ def main(argv=None) -> int:
             "run": done - compiled,
             "in_process_total": done - _START,
         },
-        "throughput_traj_per_s": len(x0s) / (done - compiled),
         "us_per_member_step": (done - compiled) * threads / max(int(np.sum(out["num_steps"])), 1) * 1e6,
-        "numba": numba.__version__,
-        "cache_dir": os.environ.get("NUMBA_CACHE_DIR", "benchmarks/__pycache__"),
     }
-    if args.json:
-        json.dump(info, sys.stdout)
-        sys.stdout.write("\n")
-    else:
-        for name, value in info.items():
-            print(f"{name}: {value}")
+    print(json.dumps(info) if args.json else "\n".join(f"{name}: {value}" for name, value in info.items()))
     return 0
 
 

@@ -1,30 +1,23 @@
 """Work against precision for a study: which method and step control give a study's answer
 at the least cost.
 
-    python benchmarks/work_precision.py [--quick] [--smoke] [--out DIR]
+    python benchmarks/work_precision.py [--quick | --smoke] [--out DIR]
 
 Rows are written to `DIR/work_precision.json` as they are measured; a run started again
 measures only the configurations missing there.
 
-For each plant of the paper (t1 = 10), `n` members from the default box (the same for every
-configuration: `fatjax.initial_states`, key 0) are solved by `fatjax.montecarlo` (lockstep,
-as a study runs) with each explicit method unrolled (`fatjax.Unrolled`: Tsit5, Dopri5,
-Dopri8, Bosh3), each tolerance `rtol` (with `atol = rtol / 100`), and two step controls:
-diffrax's `PIDController` defaults (an integral controller) and a PI controller
-(`pcoeff = 0.4, icoeff = 0.3`). Accuracy is what a study reports, against a tight reference
-of every member alone (Dopri8 at rtol 1e-12): the largest difference of the members'
-final errors `max_j |e_j(t1)|`, and how many members a `tol = 1e-2` decision puts on the
-other side. Work is the study's time per member, compile apart (the median of repeats).
+For each paper plant (t1 = 10), `n` members of the default box (key 0) are solved by
+`fatjax.montecarlo` in lockstep with each unrolled explicit method (Tsit5, Dopri5, Dopri8,
+Bosh3), each `rtol` (`atol = rtol / 100`) and two step controls: diffrax's integral controller
+(`I`) and a PI controller (`pcoeff = 0.4, icoeff = 0.3`). Accuracy is what a study reports
+against every member alone at Dopri8, rtol 1e-12: the largest final-error difference, and how
+many members a `tol = 1e-2` decision puts on the other side. Work is the study's time per
+member, compile apart. The candidates (per plant the cheapest at least as accurate as the bar,
+Tsit5, I, rtol 1e-6, and the best for both) are then timed against the bar in five paired
+rounds, and `choose` picks the configuration whose slower plant is fastest.
 
-Then the candidates (per plant the cheapest at least as accurate as the bar, Tsit5 with the
-integral controller at rtol 1e-6; and the best for both plants) are timed again against the
-bar in paired rounds (`--rounds`, 5). The choice for one default on both plants rests on
-their median ratios: the configuration whose slower plant is fastest (`choose`).
-
-Writes `work_precision.json` and `work_precision.png` (time per member against the
-largest final-error difference, a line per method and step control, one panel a plant; the
-bar starred, left of its dotted line the configurations at least as accurate; the choice
-for both plants ringed).
+Writes `work_precision.json` and `work_precision.png` (time per member against accuracy, a
+panel a plant; the bar starred, the choice ringed).
 """
 
 from __future__ import annotations
@@ -49,7 +42,7 @@ METHODS = {"Tsit5": diffrax.Tsit5, "Dopri5": diffrax.Dopri5, "Dopri8": diffrax.D
 CONTROLS = {"I": {}, "PI": {"pcoeff": 0.4, "icoeff": 0.3}}
 TOL = 1e-2
 # The bar every row is held to: Tsit5 with diffrax's integral controller at rtol 1e-6 / atol
-# 1e-8, fatjax's default until this diagram chose the PI controller (12-24).
+# 1e-8, diffrax's own default step control at fatjax's tolerances.
 DEFAULT = ("Tsit5", "I", 1e-6)
 
 
@@ -60,8 +53,8 @@ def _study(setup, n, method, control, rtol):
         diffrax.PIDController(rtol=rtol, atol=rtol / 100, **CONTROLS[control]),
         max_steps=200_000,
     )
-    # One group of 1,024 on one device: what the diagram was measured with (a study's
-    # default group on a CPU is 256 since 12-24; section 2 of benchmarks/README).
+    # One group of 1,024 on one device, the same for every configuration: the diagram
+    # compares methods, not group sizes (benchmarks/groups.py does).
     execution = fatjax.Execution(chunk_size=1024, progress=False)
     key = jax.random.key(0)
     return lambda: fatjax.montecarlo(
@@ -124,14 +117,19 @@ def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dic
                     results["rows"].append({"system": name, **row})
                     print(_line(results["rows"][-1]), file=sys.stderr, flush=True)
                     _common.save(out, "work_precision", results)
+    if "confirm" not in results:
+        results["confirm"] = confirm(results, rounds=1 if smoke else 5)
+    results["choice"] = choose(results["confirm"])
+    if out is not None:
+        plot(results, os.path.join(out, "work_precision.png"))
     return results
 
 
 def confirm(results: dict, rounds: int = 5, candidates: int = 3) -> dict:
     """The candidates timed again against the bar in rounds (each round every configuration
     once, the order rotated): the median over rounds of each one's time over the bar's in
-    the same round. One timing of each configuration, minutes apart, moves by 10-20 % on a
-    shared machine (by up to 1.6x between neighbouring rows on 12-24); a paired ratio less.
+    the same round: single timings minutes apart move more on a shared machine than a
+    paired ratio does.
     The candidates, by the single timings: on each plant its `candidates` cheapest at least
     as accurate as the bar there, and on both plants the `candidates` best for both
     (`choose`'s order)."""
@@ -156,16 +154,12 @@ def confirm(results: dict, rounds: int = 5, candidates: int = 3) -> dict:
             for key in keys[1:]:
                 ratios[key].append(seconds[key] / seconds[DEFAULT])
         out[name] = [
-            {"method": k[0], "control": k[1], "rtol": k[2], "ratios": v, "median_ratio": statistics.median(v)}
+            {"method": k[0], "control": k[1], "rtol": k[2], "ratios": v, "time_vs_bar": statistics.median(v)}
             for k, v in ratios.items()
         ]
         for row in out[name]:
-            print(
-                f"{name:<13} {row['method']:<7} {row['control']:<3} rtol {row['rtol']:.0e}: "
-                f"{row['median_ratio']:.2f}x the bar's time (median of {rounds} paired rounds)",
-                file=sys.stderr,
-                flush=True,
-            )
+            where = f"{name:<13} {row['method']:<7} {row['control']:<3} rtol {row['rtol']:.0e}"
+            print(f"{where}: {row['time_vs_bar']:.2f}x the bar's time, paired", file=sys.stderr, flush=True)
     return out
 
 
@@ -201,13 +195,11 @@ def choose(confirmed: dict) -> dict:
     """From the paired rounds (`confirm`'s result), the configuration timed on both plants
     whose time over the bar's is least on its slower plant; the bar itself (1 on both)
     when none is faster on both. One default serves both plants, so it must not buy one
-    plant's speed with the other's time: the mean of the two ratios would (12-24: Dopri8
-    at rtol 1e-5 takes 0.49x the unicycle's time and 1.26x the ball's, a mean of 0.88 and a
-    total time of both studies above the bar's)."""
+    plant's speed with the other's time, as the mean of the two ratios can."""
     ratios = {DEFAULT: {plant: 1.0 for plant in confirmed}}
     for plant, rows in confirmed.items():
         for row in rows:
-            ratios.setdefault((row["method"], row["control"], row["rtol"]), {})[plant] = row["median_ratio"]
+            ratios.setdefault((row["method"], row["control"], row["rtol"]), {})[plant] = row["time_vs_bar"]
     slower = _slower_plant(ratios)
     best = min(slower, key=slower.get)
     return {"both": {"method": best[0], "control": best[1], "rtol": best[2]}, "slower_plant_ratio": slower[best]}
@@ -222,22 +214,6 @@ def _line(row) -> str:
     )
 
 
-def print_table(results: dict) -> None:
-    print(f"{results['n']} members per study; accuracy against Dopri8 at rtol 1e-12; tol {results['tol']:g}")
-    for row in results["rows"]:
-        print(_line(row))
-    print(
-        "chosen for both plants (as accurate as the bar, Tsit5, I, 1e-6; its slower plant fastest, paired):",
-        results["choice"],
-    )
-    for system, rows in results.get("confirm", {}).items():
-        for row in rows:
-            print(
-                f"confirmed, {system}: {row['method']} {row['control']} rtol {row['rtol']:.0e} takes "
-                f"{row['median_ratio']:.2f}x the bar's time (median of {len(row['ratios'])} paired rounds)"
-            )
-
-
 def plot(results: dict, path: str) -> None:
     import matplotlib
 
@@ -247,51 +223,27 @@ def plot(results: dict, path: str) -> None:
     systems = sorted({row["system"] for row in results["rows"]})
     figure, axes = plt.subplots(1, len(systems), figsize=(6 * len(systems), 6), squeeze=False)
     for axis, system in zip(axes[0], systems):
-        for method in METHODS:
-            for control, style in zip(CONTROLS, ("-", "--")):
-                rows = [
-                    r
-                    for r in results["rows"]
-                    if (r["system"], r["method"], r["control"]) == (system, method, control)
-                    and r["max_final_error_difference"] is not None
-                ]
-                if rows:
-                    axis.loglog(
-                        [r["max_final_error_difference"] for r in rows],
-                        [r["us_per_member"] for r in rows],
-                        style,
-                        marker="o",
-                        label=f"{method}, {control}",
-                    )
+        for (method, control), style in zip(((m, c) for m in METHODS for c in CONTROLS), ("-", "--") * len(METHODS)):
+            rows = [r for r in results["rows"] if (r["system"], r["method"], r["control"]) == (system, method, control)]
+            rows = [r for r in rows if r["max_final_error_difference"] is not None]
+            if rows:
+                xy = [r["max_final_error_difference"] for r in rows], [r["us_per_member"] for r in rows]
+                axis.loglog(*xy, style, marker="o", label=f"{method}, {control}")
         by_key = {(r["method"], r["control"], r["rtol"]): r for r in results["rows"] if r["system"] == system}
         bar = by_key[DEFAULT]
         axis.axvline(bar["max_final_error_difference"], color="grey", linestyle=":", linewidth=1)
-        axis.plot(
-            bar["max_final_error_difference"],
-            bar["us_per_member"],
-            "k*",
-            markersize=14,
-            label="the bar: {}, {}, rtol {:.0e}".format(*DEFAULT),
-        )
-        if results["choice"] is not None:
+        bar_label = "the bar: {}, {}, rtol {:.0e}".format(*DEFAULT)
+        axis.plot(bar["max_final_error_difference"], bar["us_per_member"], "k*", markersize=14, label=bar_label)
+        if results["choice"]:
             key = tuple(results["choice"]["both"][k] for k in ("method", "control", "rtol"))
             chosen = by_key[key]
             paired = next(
-                (
-                    r["median_ratio"]
-                    for r in results["confirm"][system]
-                    if (r["method"], r["control"], r["rtol"]) == key
-                ),
+                (r["time_vs_bar"] for r in results["confirm"][system] if (r["method"], r["control"], r["rtol"]) == key),
                 1.0,
             )
-            axis.plot(
-                chosen["max_final_error_difference"],
-                chosen["us_per_member"],
-                "kD",
-                markersize=9,
-                fillstyle="none",
-                label=f"chosen for both plants: {paired:.2f}x the bar, paired",
-            )
+            xy = chosen["max_final_error_difference"], chosen["us_per_member"]
+            label = f"chosen for both plants: {paired:.2f}x the bar, paired"
+            axis.plot(*xy, "kD", markersize=9, fillstyle="none", label=label)
         axis.set(
             xlabel="largest final-error difference to the reference",
             ylabel="time per member [us]",
@@ -303,29 +255,5 @@ def plot(results: dict, path: str) -> None:
     plt.close(figure)
 
 
-def main():
-    import argparse
-
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--smoke", action="store_true")
-    parser.add_argument("--out", default="benchmarks/results")
-    parser.add_argument(
-        "--rounds",
-        type=int,
-        default=5,
-        help="paired rounds of the confirmation, when it is not already measured (0: none)",
-    )
-    args = parser.parse_args()
-    results = run(args.quick, args.smoke, args.out)
-    if args.rounds and "confirm" not in results:
-        results["confirm"] = confirm(results, args.rounds)
-    results["choice"] = choose(results["confirm"]) if "confirm" in results else None
-    print_table(results)
-    _common.save(args.out, "work_precision", results)
-    os.makedirs(args.out, exist_ok=True)
-    plot(results, os.path.join(args.out, "work_precision.png"))
-
-
 if __name__ == "__main__":
-    main()
+    _common.script_main(__doc__, run, "work_precision")

@@ -14,7 +14,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 # Reference pages: title -> the defining modules they cover (fatjax/__init__.py's table).
 API_PAGES = {
     "Simulation": ("_simulate", "_options", "_results", "solvers", "_adjoint"),
-    "Plants": ("systems",),
+    "Plants": ("systems", "_plants"),
     "Controllers": ("controller", "baselines", "gains", "robust", "basis"),
     "Disturbances and samplers": ("disturbances", "noise", "samplers"),
     "Studies": ("_montecarlo", "_settings", "_compare", "_worst_case"),
@@ -30,11 +30,14 @@ MODULES = {
     "fatjax.export": "Export",
     "fatjax.plot": "Figures",
 }
+# Public modules shown on another's page: what constrains a tunable parameter, beside tuning.
+ALSO_ON = {"fatjax.constraints": "fatjax.tune"}
 
 
 def api_pages() -> dict[str, str]:
     """`{path: markdown}`: one page per group of `API_PAGES` (each public name of
-    `fatjax.__all__` defined there) and one per public module of `MODULES`."""
+    `fatjax.__all__` defined there) and one per public module of `MODULES` (with the
+    modules `ALSO_ON` shows there)."""
     import fatjax
 
     where = fatjax._WHERE
@@ -45,9 +48,11 @@ def api_pages() -> dict[str, str]:
         body = "\n\n".join(f"::: fatjax.{name}" for name in names)
         pages[f"api/{_slug(title)}.md"] = f"# {title}\n\n{body}\n"
     for module, title in MODULES.items():
-        pages[f"api/{module.split('.')[-1]}.md"] = f"# {title}: `{module}`\n\n::: {module}\n"
+        shown = [module, *(other for other, page in ALSO_ON.items() if page == module)]
+        body = "\n\n".join(f"::: {name}" for name in shown)
+        pages[f"api/{module.split('.')[-1]}.md"] = f"# {title}: `{module}`\n\n{body}\n"
     # Names of a public module (fatjax.Cost is fatjax.loss.Cost) are on that module's page.
-    covered = seen | {name for name in fatjax.__all__ if f"fatjax.{where.get(name, name)}" in MODULES}
+    covered = seen | {name for name in fatjax.__all__ if f"fatjax.{where.get(name, name)}" in MODULES | ALSO_ON}
     missing = sorted(name for name in fatjax.__all__ if name not in covered)
     if missing:
         raise RuntimeError(f"public names with no reference page: {missing}; add their module to API_PAGES")
@@ -66,7 +71,9 @@ def cli_page() -> str:
         "# Command line",
         "",
         "Generated from the parsers (`fatjax COMMAND --help` prints the same). Bad input is one",
-        "line on stderr and exit code 2, before any work.",
+        "line on stderr and exit code 2, before any work; a failure of the machine (a full disk,",
+        "no coordinator) one line and exit code 1 (a study with `--out` resumes when run again);",
+        "a bug in fatjax its traceback, a line asking for a report, and exit code 1.",
         "",
     ]
     for name in cli.COMMANDS:
@@ -87,8 +94,10 @@ def cli_page() -> str:
 
 
 def copies() -> dict[str, pathlib.Path]:
-    """Files kept elsewhere that the site shows: the figures and the notebooks."""
-    files = {f"figures/{path.name}": path for path in sorted((ROOT / "notebooks" / "figures").glob("*.png"))}
+    """Files kept elsewhere that the site shows: the figures (the notebooks' and the
+    benchmarks') and the notebooks."""
+    figures = [*(ROOT / "notebooks" / "figures").glob("*.png"), *(ROOT / "benchmarks" / "results").glob("*.png")]
+    files = {f"figures/{path.name}": path for path in sorted(figures)}
     files |= {f"notebooks/{path.name}": path for path in sorted((ROOT / "notebooks").glob("*.ipynb"))}
     return files
 

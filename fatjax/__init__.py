@@ -68,22 +68,12 @@ _NAMES = {
     "robust": ("ROBUST_NAMES", "AbstractRobust", "Saturation", "Sign", "Tanh", "make_robust"),
     "_simulate": ("Rollout", "closed_loop", "simulate", "simulate_batch"),
     "solvers": ("Tsit5Unrolled", "Unrolled"),
-    "systems": (
-        "AbstractSystem",
-        "BrockettIntegrator",
-        "ChainedForm",
-        "ControlAffine",
-        "KinematicCar",
-        "RollingBall",
-        "Unicycle",
-        "UnicycleTrailer",
-        "weighted_pseudoinverse",
-        "wrap_angle",
-        "wrap_angles",
-    ),
+    "systems": ("AbstractSystem", "ControlAffine", "weighted_pseudoinverse", "wrap_angle", "wrap_angles"),
+    "_plants": ("BrockettIntegrator", "ChainedForm", "KinematicCar", "RollingBall", "Unicycle", "UnicycleTrailer"),
     "_worst_case": ("WorstCaseResult", "worst_case"),
 }
-_MODULES = ("export", "loss", "paper", "statistics", "tune", "zoo")  # public as modules: fatjax.paper.unicycle(), ...
+# Public as modules: fatjax.paper.unicycle(), ...
+_MODULES = ("constraints", "export", "loss", "paper", "statistics", "tune", "zoo")
 _WHERE = {name: module for module, names in _NAMES.items() for name in names}
 __all__ = sorted([*_WHERE, *_MODULES])
 
@@ -104,11 +94,12 @@ def __dir__():
 
 
 if TYPE_CHECKING:  # what static tools see: the eager imports the table above stands for
-    from . import export, loss, paper, statistics, tune, zoo
+    from . import constraints, export, loss, paper, statistics, tune, zoo
     from ._adjoint import StoredStepsAdjoint
     from ._compare import Summary, compare, summarize
     from ._montecarlo import MonteCarloResult, montecarlo
     from ._options import COMPARE_OPTIONS, MONTECARLO_OPTIONS, OBJECTIVE_OPTIONS, SolveOptions
+    from ._plants import BrockettIntegrator, ChainedForm, KinematicCar, RollingBall, Unicycle, UnicycleTrailer
     from ._results import RESULTS, result_name
     from ._settings import (
         AbstractSolving,
@@ -159,16 +150,4 @@ if TYPE_CHECKING:  # what static tools see: the eager imports the table above st
         initial_states,
     )
     from .solvers import Tsit5Unrolled, Unrolled
-    from .systems import (
-        AbstractSystem,
-        BrockettIntegrator,
-        ChainedForm,
-        ControlAffine,
-        KinematicCar,
-        RollingBall,
-        Unicycle,
-        UnicycleTrailer,
-        weighted_pseudoinverse,
-        wrap_angle,
-        wrap_angles,
-    )
+    from .systems import AbstractSystem, ControlAffine, weighted_pseudoinverse, wrap_angle, wrap_angles

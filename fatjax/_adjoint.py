@@ -4,8 +4,8 @@ Why another adjoint. diffrax differentiates a solve by reversing its whole loop:
 iteration of its `while` (accepted or rejected steps, the step-size controller, the
 saving of `ts`) is replayed backwards, with recomputation from a few checkpoints
 (`RecursiveCheckpointAdjoint`). On these small closed loops that bookkeeping, not the
-vector field, is most of the backward pass's cost: a tuning step cost 4x (unicycle) to
-7x (rolling ball) its forward pass (benchmarks/README.md, "Gradients").
+vector field, is most of the backward pass's cost (the benchmarks page has the
+measurement, docs/benchmarks.md).
 
 `StoredStepsAdjoint` computes the same gradient (the derivative of the discrete solution
 with the step sizes held fixed, which is what diffrax's adjoints give, since its step-size

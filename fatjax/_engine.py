@@ -1,4 +1,5 @@
-"""The engine under every chunked study (`montecarlo`, `compare`, sequential studies).
+"""The engine under every chunked study (`montecarlo`, `compare`, sequential studies, the
+worst-case search's batches).
 
 A study is a *member function* `members(problem, key, indices) -> records`: from the
 study's key and the members' global indices, a dict of per-member arrays (leading axis
@@ -13,9 +14,9 @@ owns everything else, once:
   (and, traced, for the next process: `_programs`);
 - a `Mesh` of the local devices (`shard_map`: each device runs its own share), and with
   `jax.distributed`, chunk `k` on process `k % process_count`;
-- the study folder (`Store`): `config.json` and one `.npz` per finished chunk, written
-  atomically; resume; a chunk from another configuration refused; a damaged chunk
-  reported and computed again (chunks are derived data);
+- the study folder (`fatjax._store.Store`): `config.json` and one `.npz` per finished
+  chunk, written atomically; resume; a chunk from another configuration refused; a
+  damaged chunk reported and computed again (chunks are derived data);
 - the dispatch pipeline (the next chunk launched before the last is fetched), the
   progress bar, and a stopping rule checked at fixed looks (sequential studies).
 """
@@ -23,14 +24,11 @@ owns everything else, once:
 from __future__ import annotations
 
 import dataclasses
-import glob
 import hashlib
 import json
 import os
 import sys
 import time
-import warnings
-import zipfile
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -41,6 +39,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import _programs
+from ._store import Store, StudyFolderWarning
 
 __all__ = ["Engine", "Fallback", "Records", "Study", "StudyFolderWarning", "fingerprint"]
 
@@ -48,12 +47,12 @@ _AXIS = "batch"
 # Lanes per device come in multiples of this. With whole SIMD vectors, no member lands in
 # a vector loop's scalar remainder, whose rounding can differ in the last bit: then each
 # member's numbers are bitwise the same whatever the chunk size or device count (checked
-# by the tests on CPU), not merely close.
+# by the tests on CPU, on the unicycle), not merely close. Not across one device and
+# several for every plant: XLA compiles a program for a mesh of several devices apart,
+# and for a plant solved through the generic pseudoinverse (the Brockett integrator) its
+# last bits can differ from the one-device program's, which the step-size control then
+# carries to the tolerance; every count of several devices gives the same numbers.
 LANE_MULTIPLE = 8
-
-
-class StudyFolderWarning(UserWarning):
-    """A file in a study folder could not be used and is being computed again."""
 
 
 def fingerprint(tree) -> str:
@@ -79,110 +78,6 @@ def chunk_length(size: int, devices: int, lanes: int = LANE_MULTIPLE) -> int:
     """`size` rounded up to whole multiples of `lanes` on each of `devices`."""
     per_device = -(-size // devices)
     return devices * -(-per_device // lanes) * lanes
-
-
-def write_atomically(path: str, writer) -> None:
-    temporary = f"{path}.{os.getpid()}.tmp"
-    try:
-        with open(temporary, "wb") as file:
-            writer(file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        # Interrupted (Ctrl-C, SIGTERM) or failed (a full disk): leave no half file.
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-        raise
-
-
-class Store:
-    """A study's folder: `config.json` and one `.npz` file per finished chunk, each written
-    to a temporary name and renamed, so that a killed run leaves only whole files."""
-
-    def __init__(self, folder: str, config: dict, config_hash: str, *, label: str = "out"):
-        self.folder, self.config_hash = folder, config_hash
-        if os.path.exists(folder) and not os.path.isdir(folder):
-            raise ValueError(f"{label}={folder!r} is a file, not a folder: name a folder for the study")
-        try:
-            os.makedirs(folder, exist_ok=True)
-        except OSError as error:
-            raise ValueError(f"{label}={folder!r} cannot be created: {error.strerror or error}") from None
-        if not os.access(folder, os.W_OK | os.X_OK):
-            raise ValueError(f"{label}={folder!r} is not writable")
-        path = os.path.join(folder, "config.json")
-        if os.path.exists(path):
-            try:
-                with open(path, "rb") as file:
-                    stored = json.loads(file.read().decode())
-                stored_hash = stored["config_hash"]
-            except (OSError, ValueError, KeyError, TypeError) as error:
-                raise ValueError(
-                    f"{path} is damaged ({type(error).__name__}): if you know the study's settings, delete "
-                    "config.json and run them again to resume (chunk files of other settings are refused), "
-                    f"or use a new folder; the chunk files in {folder!r} are kept"
-                ) from None
-            if stored_hash != config_hash:
-                raise ValueError(
-                    f"{label}={folder!r} holds a study with a different configuration "
-                    f"(hash {str(stored_hash)[:12]}, this one {config_hash[:12]}); "
-                    "use a new folder to start a new study, or the same settings to resume that one"
-                )
-        else:
-            document = json.dumps({"config_hash": config_hash, "config": config}, indent=2).encode()
-            write_atomically(path, lambda file: file.write(document))
-
-    def save(self, stage: str, first: int, arrays: dict) -> None:
-        path = os.path.join(self.folder, f"{stage}-{first:010d}.npz")
-        write_atomically(path, lambda file: np.savez(file, config_hash=np.asarray(self.config_hash), **arrays))
-
-    def load(self, stage: str, expected: dict[str, tuple[tuple, np.dtype]], n: int) -> list[dict]:
-        """The chunks of `stage` that are whole and belong to this study. `expected` gives
-        each array's per-member shape and dtype; a file that cannot be read or does not
-        fit is reported (`StudyFolderWarning`) and left to be computed again."""
-        chunks = []
-        for path in sorted(glob.glob(os.path.join(self.folder, f"{stage}-*.npz"))):
-            try:
-                with np.load(path, allow_pickle=False) as data:
-                    stored_hash = str(data["config_hash"])
-                    if stored_hash == self.config_hash:
-                        chunk = {name: data[name] for name in data.files if name != "config_hash"}
-            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
-                # ValueError: numpy refusing an object array (pickle) or a bad header.
-                warnings.warn(f"{path} is unreadable ({_reason(error)}); computing it again", StudyFolderWarning)
-                continue
-            if stored_hash != self.config_hash:
-                raise ValueError(
-                    f"{path} belongs to a different study (configuration hash mismatch): "
-                    "move it out of the folder, or use a new folder"
-                )
-            problem = _misfit(chunk, expected, n)
-            if problem:
-                warnings.warn(f"{path} is damaged ({problem}); computing it again", StudyFolderWarning)
-                continue
-            chunks.append(chunk)
-        return chunks
-
-
-def _reason(error: BaseException) -> str:
-    text = str(error).splitlines()[0] if str(error) else ""
-    return f"{type(error).__name__}: {text}" if text else type(error).__name__
-
-
-def _misfit(chunk: dict, expected: dict, n: int) -> str:
-    """What is wrong with a loaded chunk ('' if nothing)."""
-    indices = chunk.get("indices")
-    if indices is None or indices.ndim != 1 or not np.issubdtype(indices.dtype, np.integer):
-        return "no member indices"
-    if indices.size and (indices.min() < 0 or indices.max() >= n):
-        return "member indices outside the study"
-    for name, (shape, dtype) in expected.items():
-        array = chunk.get(name)
-        if array is None:
-            return f"no {name!r}"
-        if array.shape != (indices.size, *shape) or array.dtype != dtype:
-            return f"{name!r} has shape {array.shape} {array.dtype}, expected {(indices.size, *shape)} {dtype}"
-    return ""
 
 
 @dataclasses.dataclass
@@ -301,8 +196,8 @@ class Engine:
 
     def _shapes(self, study: Study) -> dict[str, tuple[tuple, np.dtype]]:
         """Per-member shape and dtype of each array the members return, read off the traced
-        chunk program (tracing a diffrax solve takes about a second: the study traces it
-        once, for its shapes and, if any member is left to run, its compile)."""
+        chunk program (tracing a diffrax solve is costly, docs/benchmarks.md: the study
+        traces it once, for its shapes and, if any member is left to run, its compile)."""
         shapes = self._program(study, self.chunk).out_info
         return {name: (s.shape[1:], np.dtype(s.dtype)) for name, s in shapes.items()}
 

@@ -3,21 +3,19 @@
 Why: a model is written as matrices (`P(x) @ u*`, `psi @ dhat`), and on a CPU XLA gives
 every `dot` a kernel of its own, which the elementwise work around it cannot fuse into.
 With the small products written out as multiply-adds, XLA fuses them with the rest of the
-field: a unicycle's compiled step has 54 kernels against 86. Fused, though, a value is
-computed again for every output entry that reads it, and a `sin` or `cos` costs about
-10 ns a float64 on this CPU against under 1 for a multiply-add: the unicycle's `P(x)`, an
-entry at a time, took six of them a member where two are needed. So each transcendental is
-computed once, in a kernel whose result the rest reads (`_materialised`): a lockstep step
-about a quarter faster on both paper plants. And XLA's float64 `sin` and `cos` call the C
-library an element at a time: the two of an angle come instead from one range reduction in
-arithmetic that XLA vectorises (`_sin_cos`, within an ulp), about half their time
-(benchmarks/README.md, "What was done").
+field, and a step has far fewer kernels. Fused, though, a value is computed again for every
+output entry that reads it, and a `sin` or `cos` costs many multiply-adds: the unicycle's
+`P(x)`, an entry at a time, would compute six of them a member where two are needed. So
+each transcendental is computed once, in a kernel whose result the rest reads
+(`_materialised`). And XLA's float64 `sin` and `cos` call the C library an element at a
+time: the two of an angle come instead from one range reduction in arithmetic that XLA
+vectorises (`_sin_cos`, within an ulp). The benchmarks page has what each of these saves
+(docs/benchmarks.md).
 
 The rewrite is applied to batches only, the lockstep field and a study's independent
 members (`vmap` of one-member solves): under reverse mode the products as `dot`s are the
-cheaper (the rolling ball's tuning gradient was 1.5x slower with them written out), and
-the one-member path, which tuning and worst-case search differentiate, keeps the model as
-it is written.
+cheaper, and the one-member path, which tuning and worst-case search differentiate, keeps
+the model as it is written.
 """
 
 from __future__ import annotations
@@ -59,8 +57,8 @@ def for_fusion(fn, axis_name=None):
     An angle beyond `_sin_cos`'s reduction (`_REDUCIBLE`, or infinite) sends the
     evaluation to a branch that evaluates the field again with XLA's own `sin` and `cos`.
     One branch for the whole field, not one for each angle: a branch is a kernel boundary,
-    and one per angle split the field into pieces (the rolling ball's step, two angles, 118
-    kernels against 94). `axis_name`: the name of a `vmap` that `fn` runs under, if any.
+    and one per angle would split the field into pieces (more kernels a step for the
+    rolling ball's two angles). `axis_name`: the name of a `vmap` that `fn` runs under, if any.
     Its members then decide together, so that the decision stays a branch, not the two
     ways computed for every member; the branch's values go to the members with an angle
     beyond only, so that each member's values depend on it alone."""
@@ -152,7 +150,7 @@ def _materialised(value):
     """`value` itself, through a reduction, which XLA's CPU fusion does not fuse into a
     consumer: computed once in its own kernel and read by every consumer, where fused it
     would be computed again for each output entry (the maximum with minus infinity is the
-    value, a NaN's too). `lax.optimization_barrier` was tried: it is gone before fusion."""
+    value, a NaN's too). Not `lax.optimization_barrier`: it is gone before fusion."""
     if not jnp.issubdtype(value.dtype, jnp.floating):
         return value  # a complex maximum is not defined
     return lax.reduce_max(jnp.stack([value, jnp.full_like(value, -jnp.inf)]), (0,))
@@ -191,9 +189,9 @@ _TINY = 2.0**-27  # sin(x) = x to rounding below it (and -0.0 keeps its sign)
 def _sin_cos(x):
     """`stack([sin(x), cos(x)])` of a float64 array with `|x| < _REDUCIBLE`, within an ulp
     of the correctly rounded values (beyond it, or infinite: NaN). Why: XLA's CPU `sin`
-    and `cos` call the C library a float64 at a time, about 10 ns each on this CPU; this,
-    elementwise arithmetic that XLA vectorises, is about 4.6 ns for both, and reads `x`
-    once for the two (benchmarks/README.md, "What was done"). fdlibm's method:
+    and `cos` call the C library a float64 at a time; this is elementwise arithmetic that
+    XLA vectorises, and it reads `x` once for the two (the benchmarks page has the
+    measurement, docs/benchmarks.md). fdlibm's method:
     `x = n pi/2 + (y0 + y1)` with `|y0| <= pi/4` and `y1` the tail `y0` cannot hold, the
     polynomials at `y0` corrected by `y1`, and the quadrant `n mod 4` choosing and signing
     them. Left to XLA's fusion, not materialised: XLA computes it in a kernel of its own

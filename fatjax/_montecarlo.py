@@ -28,11 +28,11 @@ import numpy as np
 
 from . import _defaults, statistics
 from ._checks import as_key, check_int, check_positive
-from ._engine import LANE_MULTIPLE, Engine, Study, chunk_length, fingerprint
+from ._engine import Engine, Study, chunk_length, fingerprint
+from ._montecarlo_result import MonteCarloResult
 from ._options import MONTECARLO_OPTIONS, SolveOptions
-from ._results import RESULTS, result_code
+from ._results import is_successful
 from ._settings import AbstractSolving, AbstractStoppingRule, Execution, FixedSize, Independent, Lockstep, UntilInterval
-from ._simulate import MEMBERS, simulate_batch, simulate_member
 from .controller import AbstractController
 from .noise import ProcessNoise
 from .noise import checked as noise_checked
@@ -44,7 +44,6 @@ __all__ = ["MEMBER_FIELDS", "MonteCarloResult", "montecarlo"]
 # What is kept of each member, in every chunk file and in `MonteCarloResult`.
 MEMBER_FIELDS = ("x0", "final_state", "result", "num_steps", "settling_time", "peak_input", "peak_dhat")
 _FORMAT = 3  # chunk-file version, part of the configuration hash (3: typed results, per-member curves)
-_SUCCESS = int(result_code(RESULTS.successful))
 
 
 class _Problem(eqx.Module):
@@ -58,7 +57,8 @@ class _Problem(eqx.Module):
     ts: Any
     tol: Any
     options: SolveOptions
-    lockstep: bool = eqx.field(static=True)
+    # How its members are solved (without the study's `retry`, which is the retry's problem).
+    solving: AbstractSolving = eqx.field(static=True)
     noise: ProcessNoise | None = None
 
 
@@ -135,162 +135,36 @@ def _reduce(problem: _Problem, x0, rollout):
     )
 
 
-def _member(problem: _Problem, key, index):
-    """One member on its own: draw, simulate, reduce."""
-    x0, system = _draw(problem, key, index)
-    rollout = simulate_member(
-        system,
-        problem.controller,
-        x0,
-        problem.t1,
-        t0=0.0,
-        ts=problem.ts,
-        n_points=problem.ts.shape[0],
-        options=problem.options,
-        throw=False,
-        noise=problem.noise,
-        key=None if problem.noise is None else noise_key(key, index),
-        members=MEMBERS,
-    )
-    return _reduce(problem, x0, rollout)
-
-
-def _group(problem: _Problem, key, indices):
-    """The members `indices` solved together, in lockstep (`simulate_batch`)."""
-    x0s, systems = eqx.filter_vmap(_draw, in_axes=(None, None, 0), out_axes=eqx.if_array(0))(problem, key, indices)
-    rollouts = simulate_batch(
-        systems, problem.controller, x0s, problem.t1, batch_system=True, ts=problem.ts, options=problem.options
-    )
-    return jax.vmap(_reduce, in_axes=(None, 0, 0))(problem, x0s, rollouts)
-
-
 def _members(problem: _Problem, key, indices):
-    """One device's share of a chunk: each member solved on its own (`vmap`), or, in
-    lockstep, the share as one group (the engine makes a share exactly one group)."""
-    if problem.lockstep:
-        return _group(problem, key, indices)
-    return jax.vmap(_member, in_axes=(None, None, 0), axis_name=MEMBERS)(problem, key, indices)
+    """One device's share of a chunk: its members drawn, solved as `problem.solving`
+    says, and reduced."""
+
+    def draw(index):
+        x0, system = _draw(problem, key, index)
+        return x0, system, None if problem.noise is None else noise_key(key, index)
+
+    return problem.solving.solve_share(
+        draw,
+        functools.partial(_reduce, problem),
+        problem.controller,
+        indices,
+        t1=problem.t1,
+        ts=problem.ts,
+        options=problem.options,
+        noise=problem.noise,
+    )
 
 
 @dataclasses.dataclass(frozen=True)
 class _SolveAlone:
-    """A lockstep chunk shares one solve: if it failed, its members are solved again one
-    by one (`study`), so that each failure is its own, as without lockstep."""
+    """A chunk whose members share a solve (lockstep): if one failed, the chunk is solved
+    again the way its solving strategy falls back to (`study`: one by one, so that each
+    failure is its own)."""
 
     study: Study
 
     def needed(self, arrays: dict) -> bool:
-        return bool(np.any(arrays["result"] != _SUCCESS))
-
-
-class MonteCarloResult(eqx.Module):
-    """What a Monte-Carlo study keeps: per-member records (numpy arrays, member `i` at row
-    `i`) and the per-time counts its convergence curve comes from.
-
-    A member is *failed* when its `result` is not `RESULTS.successful` (the solver
-    failed, or a state went non-finite); failed members are excluded from every
-    statistic (and listed in `failed_indices`). A member has *converged* when
-    `max_j |e_j(t1)| < tol`, with `e` its error to the goal (`final_error`: angles
-    wrapped). Fractions are over successful members, with 95 % Wilson intervals.
-    """
-
-    x0: np.ndarray  # (n, m)
-    final_state: np.ndarray  # (n, m)
-    result: np.ndarray  # (n,) `RESULTS` codes, 0 = success; `fatjax.result_name` names them
-    num_steps: np.ndarray  # (n,)
-    settling_time: np.ndarray  # (n,) first save time after which max_j |e_j| < tol to t1; inf if never
-    peak_input: np.ndarray  # (n,) max over the save grid of max_j |u_j|
-    peak_dhat: np.ndarray  # (n,) max over the save grid of the largest |dhat| entry
-    retried: np.ndarray  # (n,) re-run with the retry options
-    ts: np.ndarray  # (T,) the save grid
-    within_tol_count: np.ndarray  # (T,) successful members with max_j |e_j(t)| < tol
-    state_names: tuple[str, ...]
-    state_units: tuple[str, ...]
-    tol: float
-    t1: float
-    devices: int
-    chunk_size: int
-    seconds: float  # wall time of the call that produced this result
-    compile_seconds: float
-    computed: int  # members simulated by that call (the rest were loaded from `out`)
-    config: dict
-    config_hash: str
-    until_ci: float | None = None  # the stopping half-width of a sequential study
-    # `{column: (n,)}`: each member's drawn perturbation parameters (`bias_x`,
-    # `scale_radius`, ...; see `AbstractPerturbation.parameters`); empty without perturbations.
-    perturbation: dict[str, np.ndarray] = eqx.field(default_factory=dict)
-
-    @property
-    def n(self) -> int:
-        return int(self.result.shape[0])
-
-    @property
-    def successful(self) -> np.ndarray:
-        return self.result == _SUCCESS
-
-    @property
-    def failed_indices(self) -> np.ndarray:
-        return np.flatnonzero(~self.successful)
-
-    @property
-    def n_failed(self) -> int:
-        return int(np.sum(~self.successful))
-
-    @property
-    def final_error(self) -> np.ndarray:
-        """`|e_j(t1)|` per member and state, angles wrapped (`fatjax.statistics.final_error`)."""
-        return statistics.final_error(self.final_state, self.state_units)
-
-    @property
-    def converged(self) -> np.ndarray:
-        """Successful members with `max_j |e_j(t1)| < tol`."""
-        with np.errstate(invalid="ignore"):
-            return self.successful & (np.max(self.final_error, axis=1) < self.tol)
-
-    @property
-    def converged_fraction(self) -> float:
-        """Converged members over successful members."""
-        return statistics.fraction_of_successful(self.converged, self.successful)
-
-    @property
-    def converged_fraction_ci95(self) -> tuple[float, float]:
-        """The 95 % Wilson interval of `converged_fraction` (over successful members)."""
-        return statistics.wilson_interval(int(np.sum(self.converged)), int(np.sum(self.successful)))
-
-    @property
-    def failed_fraction(self) -> float:
-        return statistics.fraction_of_all(~self.successful)
-
-    @property
-    def failed_fraction_ci95(self) -> tuple[float, float]:
-        """The 95 % Wilson interval of the failed fraction (over all members)."""
-        return statistics.wilson_interval(self.n_failed, self.n)
-
-    @property
-    def convergence_fraction(self) -> np.ndarray:
-        """Fraction of successful members within `tol` at each time of `ts`."""
-        ok = int(np.sum(self.successful))
-        return self.within_tol_count / ok if ok else np.full(self.ts.shape, np.nan)
-
-    @property
-    def convergence_fraction_ci95(self) -> np.ndarray:
-        """`(T, 2)`: the 95 % Wilson interval of `convergence_fraction` at each time."""
-        ok = int(np.sum(self.successful))
-        return np.array([statistics.wilson_interval(int(count), ok) for count in self.within_tol_count])
-
-    def final_abs_quantiles(self, qs=(0.5, 0.9, 0.99)) -> dict[str, dict[str, float]]:
-        """`{state: {"p50": ..., ...}}`: quantiles of `|e_j(t1)|` over successful members."""
-        final = self.final_error[self.successful]
-        return {name: statistics.quantiles(final[:, j], qs) for j, name in enumerate(self.state_names)}
-
-    def settling_time_quantiles(self, qs=(0.5, 0.9, 0.99)) -> dict[str, float]:
-        """Quantiles of the settling time over successful members (`inf`: never settled)."""
-        return statistics.quantiles(self.settling_time[self.successful], qs)
-
-    @property
-    def throughput(self) -> float:
-        """Members simulated per second of this call's wall time (compile included)."""
-        return self.computed / self.seconds if self.seconds > 0 else float("nan")
+        return bool(not np.all(is_successful(arrays["result"])))
 
 
 def _checked(system, controller, sampler, n, perturbations, options, solving, stop, execution, noise):
@@ -328,10 +202,7 @@ def _checked(system, controller, sampler, n, perturbations, options, solving, st
             raise TypeError(f"{name} must be {example}, got {value!r}")
     noise_checked(noise, system)
     if noise is not None:
-        if solving is not None and solving.lockstep:
-            # Fixed steps leave lockstep nothing to share, and each member has its own path.
-            raise ValueError("noise needs solving=fatjax.Independent() (or None): noisy members are solved one by one")
-        solving = Independent(retry=None if solving is None else solving.retry)
+        solving = Independent() if solving is None else solving.with_noise()
     return (
         sampler,
         n,
@@ -426,10 +297,12 @@ def montecarlo(
         ts=jnp.asarray(np.linspace(0.0, float(t1), n_points), jnp.result_type(float)),
         tol=jnp.asarray(tol, jnp.result_type(float)),
         options=options,
-        lockstep=solving.lockstep,
+        solving=dataclasses.replace(solving, retry=None),
         noise=noise,
     )
-    retry = None if solving.retry is None else dataclasses.replace(problem, options=solving.retry, lockstep=False)
+    retry = None
+    if solving.retry is not None:  # the failed members are retried one by one, each failure its own
+        retry = dataclasses.replace(problem, options=solving.retry, solving=Independent())
     # As given, not as stored in the float type (the configuration hash must not move with it).
     given = {"t1": float(t1), "tol": float(tol), "n_points": n_points}
     config = _config(problem, retry, key, n, group, given)
@@ -440,7 +313,7 @@ def montecarlo(
         # A device's share of a chunk is one group (in lockstep, solved as one).
         per_device=group,
         label="montecarlo",
-        lanes=group if solving.lockstep else LANE_MULTIPLE,
+        lanes=solving.lanes(group),
     )
     members, retried, computed = _run(engine, problem, retry, key, stop, group, given["tol"])
     return _packed(problem, key, members, retried, engine, config, computed, time.perf_counter() - start, stop)
@@ -453,8 +326,7 @@ def _config(problem: _Problem, retry: _Problem | None, key, n: int, group: int, 
         "n": n,
         **given,
         **problem.options.describe(),
-        "lockstep": problem.lockstep,
-        "lockstep_group": group if problem.lockstep else None,
+        **problem.solving.describe(group),
         "dtype": str(np.dtype(problem.t1.dtype)),
         "retry": None if retry is None else retry.options.describe(),
         # Only when set: a noiseless study's configuration reads as it did.
@@ -479,11 +351,12 @@ def _run(engine: Engine, problem: _Problem, retry: _Problem | None, key, stop, g
 
     def enough(records, m):
         done = records.members
-        ok = done["result"][:m] == _SUCCESS
+        ok = is_successful(done["result"][:m])
         final = statistics.final_error(done["final_state"][:m][ok], system.state_units)
         return stop.stop(int(np.sum(np.max(final, axis=1) < float(problem.tol))), int(ok.sum()), m)
 
-    fallback = _SolveAlone(_study(dataclasses.replace(problem, lockstep=False), key)) if problem.lockstep else None
+    alone = problem.solving.fallback()
+    fallback = None if alone is None else _SolveAlone(_study(dataclasses.replace(problem, solving=alone), key))
     computed, stopped = engine.run(
         "chunk", study, records, fallback=fallback, stop=None if isinstance(stop, FixedSize) else enough, looks=group
     )
@@ -491,7 +364,7 @@ def _run(engine: Engine, problem: _Problem, retry: _Problem | None, key, stop, g
     members = {name: value[:used] for name, value in records.members.items()}
     retried = np.zeros(used, dtype=bool)
     if retry is not None:
-        retried = members["result"] != _SUCCESS
+        retried = ~is_successful(members["result"])
         # A fresh set of records for the retried members: their new values replace the old ones.
         again = dataclasses.replace(records.copy(), done=np.ones(engine.n, dtype=bool))
         again.done[:used] = ~retried
@@ -511,7 +384,7 @@ def _packed(problem, key, members, retried, engine, config, computed, seconds, s
         **members,
         retried=retried,
         ts=np.linspace(0.0, config["t1"], config["n_points"]),
-        within_tol_count=np.sum(within_tol & (members["result"] == _SUCCESS)[:, None], axis=0),
+        within_tol_count=np.sum(within_tol & is_successful(members["result"])[:, None], axis=0),
         state_names=tuple(system.state_names),
         state_units=tuple(system.state_units),
         tol=config["tol"],

@@ -27,11 +27,11 @@ class SolveOptions(eqx.Module):
     """Solver, step-size controller, adjoint, first step and step budget of one solve.
 
     - `solver`: default `fatjax.Tsit5Unrolled()` (diffrax's Tsit5, its stages unrolled;
-      the same steps, 2-3x faster on these small closed loops).
+      the same steps, faster on these small closed loops).
     - `stepsize_controller`: default `diffrax.PIDController(rtol=1e-6, atol=1e-8,
-      pcoeff=0.4, icoeff=0.3)`, a PI controller (about 11 % fewer steps than diffrax's
-      integral controller on the stiff rolling ball, and more accurate on both paper plants:
-      benchmarks/README.md section 7). `rtol=`, `atol=`, `pcoeff=`, `icoeff=` are a shortcut
+      pcoeff=0.4, icoeff=0.3)`, a PI controller (fewer steps than diffrax's integral
+      controller on the stiff rolling ball, and more accurate on both paper plants; the
+      benchmarks page has the measurement, docs/benchmarks.md). `rtol=`, `atol=`, `pcoeff=`, `icoeff=` are a shortcut
       for a PID controller with those fields (`pcoeff=0, icoeff=1`: diffrax's own default,
       the I controller).
     - `adjoint`: default `diffrax.RecursiveCheckpointAdjoint()` (memory bounded through

@@ -1,8 +1,8 @@
 """Chunk programs kept across processes, so that a command run again skips tracing.
 
 JAX's persistent compilation cache saves the compile, but it is keyed by the lowered
-program: every process still traces the study first, and tracing a diffrax solve takes
-one to two seconds, most of what a warm `fatjax montecarlo` spends before its first step.
+program: every process still traces the study first, and tracing a diffrax solve is most
+of what a warm `fatjax montecarlo` spends before its first step (docs/benchmarks.md).
 Here a traced chunk program is also exported (`jax.export`, StableHLO) next to JAX's
 cache, under a key computed without tracing, and a later process with the same key
 calls the stored program instead (its compile then comes from JAX's cache as before).
@@ -29,6 +29,8 @@ import sys
 import types
 
 import jax
+
+from ._atomic import write_atomically
 
 # Packages whose classes and functions may appear in a stored program's key: their
 # versions are in the key, so that a name stands for the same code.
@@ -153,8 +155,6 @@ def save(name: str | None, jitted, *args):
     marker; a folder that cannot be written stores nothing."""
     if name is None:
         return False
-    from ._engine import write_atomically
-
     try:
         exported = jax.export.export(jitted)(*args)
     except Exception:  # noqa: BLE001 - host callbacks ("not yet implemented"), or anything export refuses

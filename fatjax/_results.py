@@ -12,7 +12,7 @@ from __future__ import annotations
 import diffrax
 import numpy as np
 
-__all__ = ["RESULTS", "result_code", "result_name"]
+__all__ = ["RESULTS", "is_successful", "result_code", "result_name"]
 
 
 class RESULTS(diffrax.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
@@ -37,3 +37,12 @@ def result_name(result) -> str:
     ...), from a `RESULTS` item or its integer code."""
     code = int(result_code(result))
     return _NAMES.get(code, f"unknown({code})")
+
+
+def is_successful(result) -> np.ndarray:
+    """Whether each outcome is `RESULTS.successful`, from `RESULTS` items or the integer
+    codes a study keeps: on host, what `Rollout.successful` says on device."""
+    return result_code(result) == _SUCCESSFUL
+
+
+_SUCCESSFUL = int(result_code(RESULTS.successful))

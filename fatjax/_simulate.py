@@ -65,9 +65,9 @@ def _vector_field(t, state, args):
 def _flat(unravel):
     """The closed loop on one flat state vector (`unravel` gives its pytree). Why: the
     solver's own work per step (stage sums, error estimate, dense output) and its
-    transpose are then one array operation where they were one per leaf of `(x, z)` (and
-    of the tuning cost's extra state): under `vmap`, batch 32, the rolling ball's tuning
-    loss 31.6 -> 23.0 ms and its gradient 167 -> 102 ms; the unicycle's loss unchanged."""
+    transpose are then one array operation, not one per leaf of `(x, z)` (and of the
+    tuning cost's extra state), which under `vmap` makes the rolling ball's tuning loss
+    and its gradient cheaper (the benchmarks page has the measurement, docs/benchmarks.md)."""
     return lambda t, y, args: ravel_pytree(_vector_field(t, unravel(y), args))[0]
 
 
@@ -77,10 +77,9 @@ MEMBERS = "members"  # a batch's vmap over its members: they decide `for_fusion`
 def _lockstep_vector_field(batch_system: bool, unravel, t, y, args):
     """The closed loop of a lockstep batch, on its members' flat states as the rows of one
     `(B, D)` array, with the field rewritten for XLA's fusion (`for_fusion`): its small
-    products written out, which XLA fuses with the rest of the field (54 kernels in a
-    unicycle's compiled step against 86 with the batch as `(B, ...)` leaves and the
-    products as `dot`s), and each transcendental computed once, not once for every fused
-    entry that reads it (benchmarks/README.md, "What was done")."""
+    products written out, which XLA fuses with the rest of the field (far fewer kernels
+    a step than with the batch as `(B, ...)` leaves and the products as `dot`s), and each
+    transcendental computed once, not once for every fused entry that reads it."""
     system, controller = args
     field = for_fusion(_flat(unravel), axis_name=MEMBERS)
     return eqx.filter_vmap(
@@ -306,9 +305,9 @@ def simulate_member(
 ) -> Rollout:
     """`simulate`, as one member of the `vmap` named `members` when that is given, each
     of whose members is solved on its own (`fatjax.Independent()` studies). Its field is
-    then rewritten for XLA's fusion as a lockstep batch's is (`for_fusion`): an
-    independent study of 1,024 members on one core 1.7x (unicycle) and 3.0x (rolling
-    ball) faster (benchmarks/README.md, "What was done"). Why not always: tuning and
+    then rewritten for XLA's fusion as a lockstep batch's is (`for_fusion`), which makes
+    an independent study faster (the benchmarks page has the measurement,
+    docs/benchmarks.md). Why not always: tuning and
     worst-case search differentiate the one-member path, where the model's `dot`s are the
     cheaper. The members decide `for_fusion`'s branch together; it changes their time,
     never their values, so each member's numbers depend on it alone."""

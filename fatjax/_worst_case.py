@@ -19,34 +19,43 @@ whatever its unit):
    or the state left the floats): as many compass searches again, each started on the
    finite side of the boundary of the failed region. From each of the failed points
    nearest the worst finite one, the segment to its nearest finite explored point is
-   halved `_BISECTIONS` times, keeping the finite end; the compass then starts there with
+   halved `BISECTIONS` times (`fatjax._worst_case_search`), keeping the finite end; the compass then starts there with
    `h` twice the bracket. Why: on a loop that diverges from part of the box, the largest
    errors a solve still reaches at `t1` are its members that have only just begun to
    diverge, and they lie next to the failed region, in thin slivers that neither random
-   draws nor a compass search from the bulk find (the unicycle with a trailer: the two
-   largest errors of 1,024 draws each had failed starts within 0.04 along a coordinate,
-   and errors of half their size a little farther off). The compass steps pay for them;
-   a loop without failures is searched exactly as before.
+   draws nor a compass search from the bulk find (the unicycle with a trailer's largest
+   errors lie there: the worst-case guide's table of every plant). The
+   compass steps pay for them; a loop without failures has no boundary searches.
 
 Why derivative-free: the closed loops of the zoo differ in kind. Where the final error is a
 smooth function of the start (the paper's unicycle), a compass search climbs to the worst
-corner as precisely as gradient ascent did, with forward solves only. Where the loop
+corner as precisely as gradient ascent, with forward solves only. Where the loop
 diverges (the car and the chained form with `K = I`), the final error at `t1` depends on
 the start chaotically: changing `x0` by `1e-9`, or the solver's tolerance, moves it by a
 factor of several. A gradient there is the derivative of numerical noise, and ascent on it
-did worse than random sampling; local polling of the worst points found still finds larger
-values than random draws, because large errors cluster in regions of the box.
+climbs no better than random sampling; local polling of the worst points found still finds
+larger values than random draws, because large errors cluster in regions of the box.
 
 Budget: a *rollout* is one closed-loop solve of one member. With `S = starts`, `k`
 search variables and `n` steps, the refinement polls `S * 2k` points a step and the
 exploration takes the rest: `budget = exploration + n * S * 2k`, with at least `S`
 explored points. By default `n` is about 10 and the exploration about a quarter. With
-`F` boundary searches (at most `S`), `budget >= exploration + F * _BISECTIONS +
+`F` boundary searches (at most `S`), `budget >= exploration + F * BISECTIONS +
 n * (S + F) * 2k`: `n` shrinks to fit (or, when `steps` is given, `F` does).
 
 For comparison, `budget` uniform draws from the same stream are evaluated too (the
 exploration is their first part, reused, not solved again): the best of random sampling
 with the same number of rollouts. The result is the worst of both, and says which found it.
+
+Where it runs: every batch of rollouts (the exploration, each bisection, each compass step,
+the random comparison's draws) is one stage of a study on the study engine
+(`fatjax._engine`): fixed-shape chunks over every device, and with `Execution(out=DIR)`
+each finished chunk kept in the study folder under the search's configuration hash. The
+search is deterministic given that configuration, so a search run again on its folder
+meets the same batches in the same order, loads the ones it finished and computes only the
+rest: an interrupted search resumes and gives the answer it would have given. Each
+rollout's numbers do not depend on the chunking or the device count, and so neither does
+the answer.
 
 How good the answer is: the best so far after each step (`search.best_so_far`), the gain
 of the last quarter of the search (`late_gain`: above 0, more budget was still helping),
@@ -59,7 +68,6 @@ of a chaotic or diverging loop rather than a bound.
 from __future__ import annotations
 
 import dataclasses
-import time
 from typing import Any
 
 import equinox as eqx
@@ -67,23 +75,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _defaults
+from . import _defaults, _worst_case_search
 from ._checks import as_key, check_finite, check_int, check_nonnegative, check_positive
+from ._engine import Engine, Study, fingerprint
 from ._options import MONTECARLO_OPTIONS, SolveOptions
+from ._settings import Execution
 from ._simulate import Rollout, simulate
+from ._worst_case_search import Sample, SearchTrace, plan
 from .controller import AbstractController
 from .disturbances import with_bias
 from .samplers import Box, default_box
 from .systems import AbstractSystem
 
-__all__ = ["Sample", "SearchTrace", "WorstCaseResult", "worst_case"]
+__all__ = ["Sample", "SearchTrace", "WorstCaseResult", "plan", "worst_case"]
 
-_INITIAL_STEP = 0.1  # of the box's width, in every search variable
-_TARGET_STEPS = 10  # compass steps per start the default `starts` aims at
 _SENSITIVE = 1e-2  # relative change under a tighter tolerance that marks a sensitive answer
 _TIGHTER = 100.0  # how much tighter the confirming solve's tolerances are
-_BISECTIONS = 6  # halvings of a failed-to-finite segment: the boundary to 1/64 of it
-_MIN_STEP = 1e-3  # the smallest initial compass step of a boundary search
+_FORMAT = 1  # chunk-file version, part of the configuration hash
 
 
 def _rollout(system: AbstractSystem, controller: AbstractController, x0, bias, t1, n_points, options) -> Rollout:
@@ -117,73 +125,70 @@ class _Problem(eqx.Module):
         return x0, bias
 
     def final(self, p):
-        """`(e(t1), ok)` of the member at `p`: its final error vector and whether the solve
-        succeeded with finite values (a failed member's error is zeros)."""
+        """`(e(t1), ok)` of the member at `p`: its final error vector and whether its
+        rollout was successful (`Rollout.successful`: a non-finite state is a failure
+        too); a failed member's error is zeros."""
         x0, bias = self.decode(p)
         rollout = _rollout(self.system, self.controller, x0, bias, self.t1, 2, self.options)
+        ok = rollout.successful
         error = self.system.error(rollout.final_state)
-        ok = rollout.successful & jnp.all(jnp.isfinite(error))
         return jnp.where(ok, error, jnp.zeros_like(error)), ok
 
 
-@eqx.filter_jit
-def _exact(problem, params):
-    """Final errors `max_j |e_j(t1)|` (nan where the solve failed) and error vectors."""
+def _evaluated(problem: _Problem, params):
+    """Final errors `max_j |e_j(t1)|` (nan where the rollout failed) and error vectors of
+    the members at `params`."""
     errors, ok = jax.vmap(problem.final)(params)
     return jnp.where(ok, jnp.max(jnp.abs(errors), axis=1), jnp.nan), errors
 
 
-class _Evaluator:
-    """Exact rollouts in fixed-shape chunks (the last padded with copies of its first), so
-    that every call reuses one compiled program; counts what it solved and what failed."""
+_exact = eqx.filter_jit(_evaluated)  # one solve apart from the search (`tight_final_error`)
 
-    def __init__(self, problem: _Problem, chunk: int):
-        self.problem, self.chunk = problem, chunk
-        self.evaluations = self.failed = 0
+
+class _Batch(eqx.Module):
+    """One batch of the search as a study on the engine: member `i` is row `i` of `points`
+    (fixed in shape, so that every batch runs the one compiled chunk program)."""
+
+    problem: _Problem
+    points: Any
+
+
+def _members(batch: _Batch, key, indices):
+    """One device's share of a chunk: the exact rollouts of its members' points."""
+    values, errors = _evaluated(batch.problem, batch.points[indices])
+    return {"value": values, "error": errors}
+
+
+class _Evaluator:
+    """Exact rollouts of batches of points, each batch one stage of the search's study on
+    the engine (the module docstring, "Where it runs"). Counts what it evaluated, what
+    failed, and what it computed itself (the rest came from the study folder)."""
+
+    def __init__(self, engine: Engine, problem: _Problem, key):
+        self.engine, self.problem, self.key = engine, problem, key
+        self.batches = self.evaluations = self.failed = self.computed = 0
 
     def __call__(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        values, errors = [], []
-        dtype = self.problem.low.dtype
-        for begin in range(0, params.shape[0], self.chunk):
-            part = params[begin : begin + self.chunk]
-            count = part.shape[0]
-            if count < self.chunk:
-                part = np.concatenate([part, np.broadcast_to(part[:1], (self.chunk - count, part.shape[1]))])
-            value, error = _exact(self.problem, jnp.asarray(part, dtype))
-            values.append(np.asarray(value)[:count])
-            errors.append(np.asarray(error)[:count])
-        values = np.concatenate(values)
-        self.evaluations += values.size
+        count, size = params.shape
+        points = np.zeros((self.engine.n, size), np.dtype(self.problem.low.dtype))
+        points[:count] = params
+        study = Study(
+            _members,
+            _Batch(self.problem, jnp.asarray(points)),
+            self.key,
+            split_by_device=not self.problem.options.implicit,
+        )
+        records = self.engine.records(study)
+        records.done[count:] = True  # rows past the batch's points are not members of it
+        stage = f"batch{self.batches:04d}"  # the search meets its batches in one order
+        self.batches += 1
+        self.engine.load(stage, study, records)
+        computed, _ = self.engine.run(stage, study, records)
+        values, errors = records.members["value"][:count], records.members["error"][:count]
+        self.evaluations += count
         self.failed += int(np.sum(np.isnan(values)))
-        return values, np.concatenate(errors)
-
-
-@dataclasses.dataclass(frozen=True)
-class Sample:
-    """The worst point one method found. Arrays are numpy; `bias` is None without a
-    `disturbance_bound`; `final_error` is nan when every rollout failed."""
-
-    x0: np.ndarray
-    bias: np.ndarray | None
-    final_error: float  # max_j |e_j(t1)|, exact (real controller)
-    final_abs_error: np.ndarray  # |e_j(t1)| per state
-    evaluations: int  # rollouts used
-    failed: int  # of those, how many failed (solver or non-finite values)
-    best_so_far: np.ndarray  # worst final error found after each batch of rollouts
-    best_so_far_evaluations: np.ndarray  # rollouts used by then
-    seconds: float  # wall time, compiles included
-
-
-@dataclasses.dataclass(frozen=True)
-class SearchTrace(Sample):
-    """The search's own result, with what it explored and refined."""
-
-    starts: int  # local searches from the worst points explored
-    boundary_starts: int  # local searches from the boundary of the failed region (module docstring)
-    steps: int  # compass steps per start
-    exploration: int  # uniform draws explored first (the random comparison's first members)
-    candidates: np.ndarray  # (starts + boundary_starts, m): each local search's final point (initial states)
-    candidate_errors: np.ndarray  # (starts + boundary_starts,): their exact final errors (nan: failed)
+        self.computed += computed
+        return values, errors
 
 
 @dataclasses.dataclass(frozen=True)
@@ -207,6 +212,8 @@ class WorstCaseResult:
     system: AbstractSystem
     controller: AbstractController
     options: SolveOptions
+    computed: int  # rollouts of the search this call solved (the rest were loaded from `execution.out`)
+    devices: int  # the devices they were solved on
 
     @property
     def evaluations(self) -> int:
@@ -262,77 +269,6 @@ def _check_box(box, system: AbstractSystem) -> tuple[np.ndarray, np.ndarray]:
     return low, high
 
 
-def plan(budget: int, size: int, starts: int | None = None, steps: int | None = None) -> tuple[int, int, int]:
-    """`(starts, steps, exploration)` for a budget of rollouts and `size` search variables
-    (see the module docstring), or `ValueError` naming what does not fit."""
-    check_int("budget", budget, minimum=2)
-    polls = 2 * size
-    refine = budget - budget // 4
-    if starts is None:
-        starts = max(1, refine // (polls * _TARGET_STEPS))
-    check_int("starts", starts, minimum=1)
-    if budget < starts * (1 + polls):
-        raise ValueError(
-            f"budget must be at least starts * (1 + 2 * {size}) = {starts * (1 + polls)} (each start explored "
-            f"once and one compass step of {polls} polls), got budget {budget}; lower starts or raise budget"
-        )
-    if steps is None:
-        steps = max(1, min(refine, budget - starts) // (polls * starts))
-    check_int("steps", steps, minimum=1)
-    exploration = budget - steps * polls * starts
-    if exploration < starts:
-        raise ValueError(
-            f"steps must leave at least starts = {starts} rollouts to explore: steps <= "
-            f"{(budget - starts) // (polls * starts)} for starts {starts} and budget {budget}, got {steps}"
-        )
-    return starts, steps, exploration
-
-
-def _compass(evaluate: _Evaluator, points, values, errors, step, steps: int):
-    """Compass search from each row of `points` (their final errors `values`, -inf where
-    failed, error vectors `errors` and initial steps `step`): `steps` rounds of `+-h`
-    polls along every coordinate, all starts in one batch. Returns the final points,
-    values and error vectors, and the best value after each round."""
-    starts, size = points.shape
-    directions = np.concatenate([np.eye(size), -np.eye(size)])  # (2 size, size)
-    rows = np.arange(starts)
-    history = []
-    for _ in range(steps):
-        polls = np.clip(points[:, None, :] + step[:, None, None] * directions, 0.0, 1.0)
-        polled, polled_errors = evaluate(polls.reshape(-1, size))
-        polled = np.where(np.isnan(polled), -np.inf, polled).reshape(starts, 2 * size)
-        best = np.argmax(polled, axis=1)
-        better = polled[rows, best] > values
-        points = np.where(better[:, None], polls[rows, best], points)
-        values = np.where(better, polled[rows, best], values)
-        errors = np.where(better[:, None], polled_errors.reshape(starts, 2 * size, -1)[rows, best], errors)
-        step = np.where(better, step, step / 2)
-        history.append(float(np.max(values)))
-    return points, values, errors, np.asarray(history)
-
-
-def _ranked(values):
-    """Final errors with failed rollouts (nan) ranked below every finite one."""
-    return np.where(np.isnan(values), -np.inf, values)
-
-
-def _worst(problem: _Problem, params, values, errors) -> dict:
-    """The fields of a `Sample` for the worst of `params` (their `values` and `errors`)."""
-    best = int(np.argmax(values))
-    x0, bias = (None if v is None else np.asarray(v) for v in problem.decode(jnp.asarray(params[best])))
-    final = float(values[best]) if np.isfinite(values[best]) else float("nan")
-    return dict(x0=x0, bias=bias, final_error=final, final_abs_error=np.abs(errors[best]))
-
-
-def _late_gain(curve: np.ndarray, evaluations: np.ndarray) -> float:
-    """The relative gain of the best so far over the last quarter of the rollouts."""
-    earlier = curve[evaluations <= 0.75 * evaluations[-1]]
-    before = earlier[-1] if earlier.size else curve[0]
-    if not (np.isfinite(before) and before > 0 and np.isfinite(curve[-1])):
-        return float("nan")
-    return float(curve[-1] / before - 1)
-
-
 def _validated(system, controller, key, t1, box, disturbance_bound, tol, compare_random, options):
     """Every argument checked, before anything compiles: `(the search's problem, key)`."""
     if not isinstance(system, AbstractSystem):
@@ -380,94 +316,6 @@ def _tight_final_error(problem: _Problem, p) -> float:
     return float(value[0])
 
 
-def _boundary(evaluate: _Evaluator, explore, explored, errors, count: int):
-    """Up to `count` points on the finite side of the failed region's boundary, with their
-    values, error vectors and initial compass steps (module docstring, step 3)."""
-    failed, finite = np.flatnonzero(np.isnan(explored)), np.flatnonzero(~np.isnan(explored))
-    worst = explore[finite[np.argmax(explored[finite])]]
-    chosen = failed[np.argsort(np.sum((explore[failed] - worst) ** 2, axis=1), kind="stable")[:count]]
-    inside = explore[chosen]
-    distances = np.sum((explore[finite][None] - inside[:, None]) ** 2, axis=-1)
-    nearest = finite[np.argmin(distances, axis=1)]
-    outside, values, vectors = explore[nearest], explored[nearest], errors[nearest]
-    for _ in range(_BISECTIONS):
-        middle = (inside + outside) / 2
-        value, vector = evaluate(middle)
-        ok = ~np.isnan(value)
-        outside = np.where(ok[:, None], middle, outside)
-        values, vectors = np.where(ok, value, values), np.where(ok[:, None], vector, vectors)
-        inside = np.where(ok[:, None], inside, middle)
-    step = np.maximum(2 * np.max(np.abs(inside - outside), axis=1), _MIN_STEP)
-    return outside, values, vectors, step
-
-
-def _boundary_budget(explored, budget: int, starts: int, steps: int, fixed_steps: bool, size: int):
-    """`(boundary searches, compass steps)` the budget leaves after exploring `explored`."""
-    polls = 2 * size
-    count = min(int(np.sum(np.isnan(explored))), starts) if np.any(~np.isnan(explored)) else 0
-    while count:
-        left = budget - explored.size - count * _BISECTIONS
-        if fixed_steps and left >= steps * polls * (starts + count):
-            return count, steps
-        if not fixed_steps and left // (polls * (starts + count)) >= 1:
-            return count, left // (polls * (starts + count))
-        count -= 1
-    return 0, steps
-
-
-def _search(problem, evaluate, explore, budget: int, starts: int, steps: int, fixed_steps: bool):
-    """Evaluate the uniform points `explore`, then compass search from the `starts` worst:
-    the trace, the searched points and their final errors, and what exploring evaluated
-    (values and error vectors; the random comparison reuses them)."""
-    began = time.perf_counter()
-    explored, explored_errors = evaluate(explore)
-    ranked = _ranked(explored)
-    top = np.argsort(-ranked, kind="stable")[:starts]
-    points, values, errors = explore[top], ranked[top], explored_errors[top]
-    step = np.full(starts, _INITIAL_STEP)
-    boundary, steps = _boundary_budget(explored, budget, starts, steps, fixed_steps, problem.size)
-    best, counts = [np.max(ranked)], [len(explore)]
-    if boundary:
-        found = _boundary(evaluate, explore, explored, explored_errors, boundary)
-        points, values, errors, step = (np.concatenate([a, b]) for a, b in zip((points, values, errors, step), found))
-        best, counts = best + [max(best[0], np.max(found[1]))], counts + [evaluate.evaluations]
-    points, values, errors, history = _compass(evaluate, points, values, errors, step, steps)
-    polls = 2 * problem.size * (starts + boundary)
-    search = SearchTrace(
-        **_worst(problem, points, values, errors),
-        evaluations=evaluate.evaluations,
-        failed=evaluate.failed,
-        best_so_far=np.concatenate([best, history]),
-        best_so_far_evaluations=np.concatenate([counts, counts[-1] + polls * np.arange(1, steps + 1)]),
-        seconds=time.perf_counter() - began,
-        starts=starts,
-        boundary_starts=boundary,
-        steps=steps,
-        exploration=len(explore),
-        candidates=np.asarray(jax.vmap(lambda p: problem.decode(p)[0])(jnp.asarray(points))),
-        candidate_errors=np.where(np.isfinite(values), values, np.nan),
-    )
-    return search, points, values, (explored, explored_errors)
-
-
-def _random(problem, evaluate, stream, explored):
-    """The random comparison over the uniform `stream`, whose first part exploring has
-    evaluated (`explored`: values, error vectors): its trace and its worst point."""
-    began, failed = time.perf_counter(), evaluate.failed
-    explored_values, explored_errors = explored
-    drawn, drawn_errors = evaluate(stream[len(explored_values) :])
-    ranked = _ranked(np.concatenate([explored_values, drawn]))
-    sample = Sample(
-        **_worst(problem, stream, ranked, np.concatenate([explored_errors, drawn_errors])),
-        evaluations=len(stream),
-        failed=int(np.sum(np.isnan(explored_values))) + evaluate.failed - failed,
-        best_so_far=np.maximum.accumulate(ranked),
-        best_so_far_evaluations=np.arange(1, len(stream) + 1),
-        seconds=time.perf_counter() - began,
-    )
-    return sample, stream[int(np.argmax(ranked))]
-
-
 def worst_case(
     system: AbstractSystem,
     controller: AbstractController,
@@ -482,6 +330,7 @@ def worst_case(
     tol: float = _defaults.TOL,
     compare_random: bool = True,
     options: SolveOptions | None = None,
+    execution: Execution | None = None,
 ) -> WorstCaseResult:
     """The initial state in `box` (default `system.default_box()`; a `fatjax.Box` or
     `(low, high)`) with the largest final error `max_j |e_j(t1)|` under `controller`:
@@ -500,6 +349,11 @@ def worst_case(
       both.
     - `options`: how each rollout is integrated (`fatjax.SolveOptions`, default
       `MONTECARLO_OPTIONS`: a batch of starts waits for its slowest member).
+    - `execution`: `fatjax.Execution(chunk_size=None, devices=None, out=None,
+      progress=False)`: rollouts per device per compiled step (None: one compass step's
+      polls shared over the devices), the devices, a study folder each batch's chunks are
+      written to and an interrupted search resumed from, a progress bar per batch. None
+      of it changes the answer.
 
     Returns a `fatjax.WorstCaseResult` (`x0`, `final_error`, `found_by`, `search`,
     `random`, `sensitive`, ...). Raises `TypeError`/`ValueError` naming the argument,
@@ -512,24 +366,44 @@ def worst_case(
     ```
     """
     options = MONTECARLO_OPTIONS if options is None else options
+    execution = Execution(progress=False) if execution is None else execution
+    if not isinstance(execution, Execution):
+        raise TypeError(f"execution must be a fatjax.Execution, got {execution!r}")
     problem, key = _validated(system, controller, key, t1, box, disturbance_bound, tol, compare_random, options)
     fixed_steps = steps is not None
     starts, steps, exploration = plan(budget, problem.size, starts, steps)
-    polls = 2 * problem.size * starts
     draws = budget if compare_random else exploration
     dtype = problem.low.dtype
     stream = np.asarray(
         jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(key, i), (problem.size,), dtype))(jnp.arange(draws))
     )
-    evaluate = _Evaluator(problem, polls)
+    devices = len(jax.local_devices() if execution.devices is None else execution.devices)
+    # A chunk is about one compass step's polls (of the `starts` searches), over the devices.
+    per_device = execution.chunk_size or -(-2 * problem.size * starts // devices)
+    config = {
+        "format": _FORMAT,
+        "budget": budget,
+        "starts": starts,
+        "steps": steps,
+        "fixed_steps": fixed_steps,
+        "compare_random": compare_random,
+        "t1": float(t1),
+        **options.describe(),
+        "dtype": str(np.dtype(dtype)),
+        "state_names": list(system.state_names),
+        "problem": fingerprint(problem),
+        "key": fingerprint(key),
+    }
+    engine = Engine(budget, config=config, execution=execution, per_device=per_device, label="worst-case")
+    evaluate = _Evaluator(engine, problem, key)
 
-    search, points, values, explored = _search(
+    search, points, values, explored = _worst_case_search.search(
         problem, evaluate, stream[:exploration], budget, starts, steps, fixed_steps
     )
     random, worst, p = None, search, points[int(np.argmax(values))]
     if compare_random:
-        random, drawn = _random(problem, evaluate, stream, explored)
-        if _ranked(random.final_error) > _ranked(search.final_error):
+        random, drawn = _worst_case_search.random_sampling(problem, evaluate, stream, explored)
+        if _worst_case_search.ranked(random.final_error) > _worst_case_search.ranked(search.final_error):
             worst, p = random, drawn
     return WorstCaseResult(
         x0=worst.x0,
@@ -540,7 +414,7 @@ def worst_case(
         found_by="search" if worst is search else "random",
         search=search,
         random=random,
-        late_gain=_late_gain(search.best_so_far, search.best_so_far_evaluations),
+        late_gain=_worst_case_search.late_gain(search.best_so_far, search.best_so_far_evaluations),
         tight_final_error=_tight_final_error(problem, p),
         budget=budget,
         t1=float(t1),
@@ -548,4 +422,6 @@ def worst_case(
         system=system,
         controller=controller,
         options=options,
+        computed=evaluate.computed,
+        devices=len(engine.devices),
     )

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from . import _defaults
 from ._checks import check_int, check_positive
 from ._simulate import cast_floats
 from .systems import AbstractSystem
@@ -166,7 +167,13 @@ def _accessibility(system, x, depth, restructured, weight, rtol):
 
 
 def accessibility(
-    system: AbstractSystem, x, depth: int = 3, *, restructured: bool = False, weight=None, rtol=None
+    system: AbstractSystem,
+    x,
+    depth: int = _defaults.BRACKET_DEPTH,
+    *,
+    restructured: bool = False,
+    weight=None,
+    rtol=None,
 ) -> Accessibility:
     """The accessibility rank test for `system` at the state `x`, brackets up to `depth`.
 
@@ -186,7 +193,13 @@ def accessibility(
 
 
 def accessibility_rank(
-    system: AbstractSystem, x, depth: int = 3, *, restructured: bool = False, weight=None, rtol=None
+    system: AbstractSystem,
+    x,
+    depth: int = _defaults.BRACKET_DEPTH,
+    *,
+    restructured: bool = False,
+    weight=None,
+    rtol=None,
 ) -> Int[Array, ""]:
     """The rank of the fields and their brackets up to `depth` at `x` (see `accessibility`).
 

@@ -23,10 +23,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._checks import check_positive
+from ._plants import ChainedForm, Unicycle
 from .constraints import Positive, Tunable
 from .controller import AbstractController, Feedback
 from .gains import AbstractGain, ConstantGain, gain_tunables
-from .systems import AbstractSystem, ChainedForm, Unicycle, wrap_angle
+from .systems import AbstractSystem, wrap_angle
 
 __all__ = ["PolarUnicycle", "ProjectedFeedback", "SamsonChained"]
 
@@ -111,7 +112,7 @@ class PolarUnicycle(AbstractController):
     condition requires of any time-invariant stabiliser. The vehicle parks at `(0, 0)`
     facing `+x`, with the heading reached modulo `2 pi`. `gamma`, `k`, `h > 0`; the
     defaults (chosen here) park every one of 32 states drawn from the unicycle's default
-    box to within 1e-2 in 10 s.
+    box to within 1e-2 by `t1 = 10`.
     """
 
     gamma: Float[Array, ""]

@@ -12,7 +12,7 @@ is `x_j cos(w t), x_j sin(w t)` with a tunable frequency, `Radial` are Gaussian 
 the state with tunable centres, and `Custom` takes any function `psi(t, x)`. The update
 law `dhat_i' = Gamma x psi_i(x, t)` is unchanged; but the paper's Lyapunov argument bounds
 the estimates assuming a bounded `psi`, and `x_j psi_k` is bounded only while the state
-is: a loop that drives the state away can now drive the estimates away with it, which a
+is: a loop that drives the state away can then drive the estimates away with it, which a
 study reports as the failures (non-finite or out of steps) they are. `Radial` is bounded.
 
 A basis declares what `fatjax.tune` may move in it as a class-level `tunables` table

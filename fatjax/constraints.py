@@ -1,9 +1,9 @@
 """How a tunable parameter is constrained, and where it lives in its controller.
 
-A controller class (and a gain class) declares the parameters `fatjax.tune` may move as
-a class-level table `tunables`: name -> `Tunable(get, constraint, shape)`. The
+A controller class (and a gain or basis class) declares the parameters `fatjax.tune` may
+move as a class-level table `tunables`: name -> `Tunable(get, constraint, shape)`. The
 constraint maps the parameter to an unconstrained value that an optimiser can move
-freely, and back:
+freely, and back, so that no step can leave the set the parameter must stay in:
 
 - `Positive()`: `log` (`k`, `gamma`, `width`, the baselines' gains);
 - `NonNegative()`: `log` of the entries that start positive; entries that start at
@@ -12,7 +12,22 @@ freely, and back:
 - `SPD()`: a Cholesky factor with a log-diagonal, so it stays symmetric positive
   definite (`W`).
 
-This module knows nothing of the optimiser; `fatjax.tune` reads the tables.
+A controller of your own joins tuning by such a table (the extending guide, "a
+controller"), e.g. `tunables: ClassVar = {"k": Tunable(lambda c: c.k, Positive())}`.
+Whatever the unconstrained values, the constrained ones stay in their set:
+
+```python
+from fatjax.constraints import SPD, Positive
+gains = jnp.array([0.5, 2.0])
+theta = Positive().unconstrain(gains)  # log
+assert jnp.allclose(Positive().constrain(theta, gains), gains)
+weight = SPD().constrain(jnp.array([[-3.0, 0.0], [4.0, 2.0]]), None)  # any lower triangle
+assert jnp.allclose(weight, weight.T) and jnp.all(jnp.linalg.eigvalsh(weight) > 0)
+```
+
+The same constraint checks a parameter file's values before `fatjax.tune.load_params` puts
+them in (`problem`). This module knows nothing of the optimiser; `fatjax.tune` reads the
+tables.
 """
 
 from __future__ import annotations
@@ -28,9 +43,12 @@ __all__ = ["SPD", "AbstractConstraint", "NonNegative", "Positive", "Real", "Tuna
 
 
 class AbstractConstraint:
-    """A constrained set and a smooth bijection (onto it) from an unconstrained space."""
+    """A constrained set and a smooth bijection onto it from an unconstrained space:
+    `constrain(unconstrain(value), start) == value`. A subclass overrides the maps (the
+    identity here) and says what its set is: `bound`, the words after "must be finite" in
+    a loaded value's error (e.g. `" and > 0"`), and which values it admits."""
 
-    bound: str = ""  # what a loaded value must also be, after "finite"
+    bound: str = ""
 
     def unconstrain(self, value: jax.Array) -> jax.Array:
         """The unconstrained value that `constrain` maps back to `value`."""
@@ -67,11 +85,11 @@ class AbstractConstraint:
 
 
 class Real(AbstractConstraint):
-    """Any finite value: the identity."""
+    """Any finite value, tuned as it is (the identity)."""
 
 
 class Positive(AbstractConstraint):
-    """Entries `> 0`, through `log`."""
+    """Entries `> 0`, tuned through `log` (a step changes them by a factor, never past 0)."""
 
     bound = " and > 0"
 
@@ -109,7 +127,8 @@ class NonNegative(AbstractConstraint):
 
 
 class SPD(AbstractConstraint):
-    """A symmetric positive definite matrix, through a Cholesky factor with a log-diagonal."""
+    """A symmetric positive definite matrix, tuned through its Cholesky factor with the
+    diagonal's log (any unconstrained lower triangle gives one); `None` fields start at `I`."""
 
     def unconstrain(self, value):
         factor = jnp.linalg.cholesky(value)
@@ -131,13 +150,20 @@ class SPD(AbstractConstraint):
 
 
 class Tunable(NamedTuple):
-    """One entry of a `tunables` table."""
+    """One entry of a `tunables` table: where a parameter is and how it is tuned.
 
-    get: Callable  # owner -> the field (None where it defaults)
+    - `get`: owner -> the field (`None` where it defaults, e.g. `W`), the path
+      `eqx.tree_at` puts tuned values back along.
+    - `constraint`: its `AbstractConstraint`.
+    - `shape`: the shape it is tuned and saved in: `"state"` one per state `(m,)` (a scalar
+      field is broadcast), `"scalar"` `()`, `"matrix"` `(m, m)`, `"table"` `(N + 1, m)`
+      (`dhat0`), `"own"` the field's own shape (a basis's centres).
+    - `part`: for a controller's entry taken from one of its parts (its gain, its basis),
+      the part's attribute and the class it must be for the entry to apply, e.g.
+      `("gain", ExponentialGain)`; `None` for the controller's own fields.
+    """
+
+    get: Callable
     constraint: AbstractConstraint
-    # tuned as: "state" one per state (m,); "scalar" (); "matrix" (m, m); "table" (N + 1, m);
-    # "own" the field's own shape (a basis's centres)
     shape: str = "state"
-    # for a controller's entry taken from one of its parts (its gain, its basis): the part's
-    # attribute and the class it must be for the entry to apply, e.g. ("gain", ExponentialGain)
     part: tuple[str, type | tuple[type, ...]] | None = None

@@ -51,10 +51,11 @@ def use_cpu_cores(k: int | None = None) -> int:
     Why one thread: with one device, XLA splits every kernel it judges large (by the
     arrays it touches, e.g. one row read from a step store) over a pool of threads as
     wide as the machine, and for the small kernels of these closed loops the hand-off
-    costs more than the split gains: on 2 cores, a tuning gradient at batch 32 about 30 %
-    faster on one thread, a one-device Monte-Carlo study about 20 % (benchmarks/README.md,
-    "Gradients"). With several devices XLA splits kernels whatever the pool (it does not
-    take its thread count from the pool then), and the times did not change. The pool is
+    costs more than the split gains: a tuning gradient and a one-device Monte-Carlo study
+    are both faster on one thread (the benchmarks page has the measurement,
+    docs/benchmarks.md). With several devices XLA splits kernels whatever the pool (it
+    does not take its thread count from the pool then), so the pool's width does not
+    matter there. The pool is
     sized through the environment variable `NPROC`, which XLA reads when the backend
     starts; an `NPROC` already set is left as it is.
 

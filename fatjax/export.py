@@ -12,6 +12,8 @@ import os
 
 import numpy as np
 
+from ._atomic import write_atomically
+
 __all__ = ["table", "to_pandas", "write_table"]
 
 
@@ -51,28 +53,30 @@ def write_table(result, path: str) -> None:
     """`table(result)` to `path`: `.csv` with the standard library (booleans as 1/0, a
     missing number, such as a failed member's final error, as an empty field, `inf` as
     inf), `.npz` with numpy (one array a column, the exact values, `np.load(path)` reads
-    it back; written in milliseconds where a 20,000-member CSV takes about 0.3 s, nearly
-    all of it formatting each number), `.parquet` through pandas and pyarrow
-    (`pip install "fatjax[tables]"`)."""
+    it back; far faster to write than a CSV, whose time is nearly all formatting each
+    number), `.parquet` through pandas and pyarrow (`pip install "fatjax[tables]"`).
+    Written atomically (`fatjax._atomic`): a reader sees the old table or the new one."""
     columns = table(result)
     suffix = os.path.splitext(path)[1].lower()
     if suffix == ".parquet":
         import pandas as pd
 
-        pd.DataFrame(columns).to_parquet(path, index=False)
-        return
-    if suffix == ".npz":
-        # Result names as fixed-width text, so that reading needs no pickle.
+        frame = pd.DataFrame(columns)
+        write_atomically(path, lambda file: frame.to_parquet(file, index=False))
+    elif suffix == ".npz":
+        # Result names as fixed-width text, so that reading needs no pickle. Written to an
+        # open file: `np.savez` appends .npz to a name without it.
         arrays = {name: column.astype(str) if column.dtype == object else column for name, column in columns.items()}
-        with open(path, "wb") as file:  # np.savez appends .npz to a name without it
-            np.savez(file, **arrays)
-        return
+        write_atomically(path, lambda file: np.savez(file, **arrays))
+    else:
+        write_atomically(path, lambda file: _write_csv(file, columns), text=True)
 
-    with open(path, "w", newline="") as file:
-        writer = csv.writer(file)
-        writer.writerow(columns)
-        # A column at a time: a 20,000-member table about 8x faster than cell by cell.
-        writer.writerows(zip(*(_csv_cells(np.asarray(column)) for column in columns.values()), strict=True))
+
+def _write_csv(file, columns: dict[str, np.ndarray]) -> None:
+    writer = csv.writer(file)
+    writer.writerow(columns)
+    # A column at a time, not cell by cell: the formatting is most of a large table's time.
+    writer.writerows(zip(*(_csv_cells(np.asarray(column)) for column in columns.values()), strict=True))
 
 
 def _csv_cells(column: np.ndarray) -> list:

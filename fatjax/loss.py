@@ -304,8 +304,8 @@ class Objective(eqx.Module):
     every member runs as long as the slowest, and a member that needs more fails and is
     penalised rather than stalling the batch. The default adjoint,
     `fatjax.StoredStepsAdjoint`, keeps every accepted step of every member for the
-    backward pass: `max_steps` states a member (for the rolling ball's 21 states, 4,096
-    steps, 0.7 MB a member). For very large batches, `options.replace(adjoint=
+    backward pass: `max_steps` states a member (the rolling ball's 21 states times 4,096
+    steps). For very large batches, `options.replace(adjoint=
     diffrax.RecursiveCheckpointAdjoint())` gives the same gradient in bounded memory, slower.
     """
 
@@ -351,12 +351,9 @@ class Objective(eqx.Module):
             options=self.options,
         )
         dhat, running = rollout.dhat
-        ok = (
-            rollout.successful
-            & jnp.isfinite(running[-1])
-            & jnp.all(jnp.isfinite(rollout.xs))
-            & jnp.all(jnp.isfinite(dhat))
-        )
+        # Success is the rollout's own: a solve that succeeded with a non-finite state,
+        # input or controller state (the running cost is one) is `RESULTS.non_finite`.
+        ok = rollout.successful
         # Saved points a failed solve never reached hold inf; the inputs are recomputed
         # here from safe states (not taken from `rollout.us`) so that the zero cotangent
         # of a failed member never meets cos(inf) on the way back.

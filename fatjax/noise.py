@@ -14,8 +14,8 @@ How it is integrated, and why:
   the increment over a step is drawn from the key and the step's start time alone, so a
   member of a study sees the same path whatever chunk or device it is solved in. The path
   is only consistent on one fixed grid, which is exactly how it is used here. A
-  `diffrax.VirtualBrownianTree` (consistent at any time) gave the same statistics at
-  15-19x the cost on the paper's unicycle (512 members, `dt = 2e-3`), so it is not used.
+  `diffrax.VirtualBrownianTree` (consistent at any time) gives the same statistics at
+  many times the cost, so it is not used.
   The same path forbids reverse-mode differentiation: noisy rollouts are for studies.
 - **Stability**: an explicit fixed step needs `dt * k < ~2` for the largest gain `k` the
   loop reaches. The paper's unicycle has `K_theta(10) = e^10.5 / 50 ~ 730`, so `dt = 1e-3`

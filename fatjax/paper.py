@@ -15,10 +15,11 @@ from jaxtyping import Array, Float
 
 from . import _defaults
 from ._checks import check_positive
+from ._plants import RollingBall, Unicycle
 from .basis import AbstractBasis, Polynomial
 from .controller import AbstractController, FATController
 from .gains import ExponentialGain
-from .systems import AbstractSystem, RollingBall, Unicycle
+from .systems import AbstractSystem
 
 __all__ = ["Setup", "rolling_ball", "unicycle"]
 

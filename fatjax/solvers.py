@@ -5,7 +5,7 @@ step; `Tsit5Unrolled()` is `Unrolled(diffrax.Tsit5())`, the default solver.
 diffrax's Runge-Kutta solvers evaluate their stages in an inner loop over a `k` buffer
 (dynamic slices in and out), which keeps XLA from fusing the vector field with the stage
 sums. For a small closed loop under `vmap` that loop structure, not the arithmetic, is
-most of a step's cost (benchmarks/README.md, "Where the time goes"). This solver runs the
+most of a step's cost (the benchmarks page has the measurement, docs/benchmarks.md). This solver runs the
 method's own tableau, error estimate and first-same-as-last reuse, and hands diffrax the
 method's own dense output (`method.interpolation_cls`), so diffrax's integral controller
 takes the same steps and the solutions agree to rounding; the tests check both against the
@@ -15,10 +15,10 @@ sum in another order) travels along the step sequence, where the integral contro
 forgets it in a step.
 
 Use it like any diffrax solver: `fatjax.SolveOptions(fatjax.Unrolled(diffrax.Dopri8()))`.
-`Tsit5Unrolled()` is `SolveOptions`'s default solver: 2-3x faster under `vmap`
-(Monte-Carlo, tuning, batches). One unbatched rollout with a dense save grid is the
-exception (501 saved points: 7.1 against 3.6 ms on the unicycle; the site's solver
-section), where `diffrax.Tsit5()` is quicker. It takes every term its method takes
+`Tsit5Unrolled()` is `SolveOptions`'s default solver: faster under `vmap` (Monte-Carlo,
+tuning, batches). One unbatched rollout with a dense save grid is the exception, where
+`diffrax.Tsit5()` is quicker (the benchmarks page has the measurement,
+docs/benchmarks.md). It takes every term its method takes
 (`ODETerm`, `MultiTerm`, a CDE's or an SDE's `ControlTerm`) and, like it, reuses the last
 stage on each (the field does not depend on the control), unless the term flags its field
 as expensive (a backsolve adjoint of an SDE or CDE); tests/test_solver_contract.py holds it
@@ -80,7 +80,7 @@ class Unrolled(diffrax.AbstractAdaptiveSolver):
         # at any step's start is then the field there, a function of that step's start
         # alone, which lets `fatjax.StoredStepsAdjoint` rebuild it and carry its
         # cotangent from step to step. (diffrax's solvers defer it behind a flag and a
-        # `cond`, whose transpose was close to half of a ball step's backward pass with
+        # `cond`, whose transpose is a large part of a ball step's backward pass with
         # respect to its parameters.)
         return terms.vf(t0, y0, args)
 

@@ -36,7 +36,7 @@ Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile: two-sided 95 %
 def final_error(final_state, state_units) -> np.ndarray:
     """`|e_j(t1)|` per member and state (angles wrapped), shape `(n, m)`."""
     # In numpy, the same bits as `fatjax.wrap_angles`: on host arrays each eager JAX
-    # operation would compile a program of its own (30 to 60 ms each in a fresh process).
+    # operation would compile a program of its own.
     x = np.asarray(final_state)
     angular = np.array([unit == "rad" for unit in state_units], dtype=bool)
     with np.errstate(invalid="ignore"):  # a failed member's inf or nan stays a nan, as in JAX

@@ -23,11 +23,12 @@ import jax.numpy as jnp
 
 from . import _defaults
 from ._checks import check_positive
+from ._plants import BrockettIntegrator, ChainedForm, KinematicCar, UnicycleTrailer
 from .baselines import PolarUnicycle, ProjectedFeedback, SamsonChained
 from .basis import AbstractBasis
 from .controller import AbstractController
 from .paper import Setup, _controller, rolling_ball, unicycle
-from .systems import AbstractSystem, BrockettIntegrator, ChainedForm, KinematicCar, UnicycleTrailer
+from .systems import AbstractSystem
 
 __all__ = ["CONTROLLER_NAMES", "SETUPS", "SYSTEM_NAMES", "brockett", "car", "chained", "controller", "trailer"]
 

@@ -1,9 +1,9 @@
-"""The claims check (`benchmarks/claims.py`): the README's result tables are what the
+"""The claims check (`benchmarks/claims`): the README's result tables are what the
 published numbers render, the comparisons fail when a number moves, and a result broken
 on purpose (a gain changed in a copy of the paper's setup) fails `--check`, named."""
 
 import dataclasses
-import importlib.util
+import importlib
 import os
 import sys
 import threading
@@ -18,21 +18,24 @@ import fatjax
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+import _common  # noqa: E402
+
+
 @pytest.fixture(scope="module")
 def claims():
-    spec = importlib.util.spec_from_file_location("claims", os.path.join(ROOT, "benchmarks", "claims.py"))
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["claims"] = module
-    spec.loader.exec_module(module)
-    yield module
-    del sys.modules["claims"]
+    """The package (the claims, their tables) with its command line's functions beside it."""
+    package, command = importlib.import_module("claims"), importlib.import_module("claims.__main__")
+    for name in ("main", "check", "measured"):
+        setattr(package, name, getattr(command, name))
+    return package
 
 
 def test_the_readme_tables_are_the_published_numbers(claims):
     published = claims.load_published()
     assert claims.stale_documents(published) == []
     # Every claim is published, and every table has its block in the README or the site.
-    documents = "".join(open(path).read() for path in claims.DOCUMENTS)
+    documents = "".join(open(path).read() for path in _common.DOCUMENTS)
     for claim in claims.CLAIMS:
         assert claim.name in published, claim.name
         if claim.render is not None:
@@ -49,9 +52,9 @@ def test_a_hand_edited_table_is_stale(claims, tmp_path):
     assert "| unicycle | y | 5 |" in text
     readme.write_text(text.replace("| unicycle | y | 5 |", "| unicycle | y | 6 |"))
     problems = claims.stale_documents(published, documents=(str(readme),))
-    assert problems == ["README.md: the 'paper' table is not what claims.json renders"]
+    assert [p.rsplit(": ", 1)[1] for p in problems] == ["paper"]
     # --update's rewrite puts the rendering back.
-    readme.write_text(claims.rewrite(readme.read_text(), claims.renderings(published)))
+    readme.write_text(_common.rewrite(readme.read_text(), "claim", claims.renderings(published)))
     assert claims.stale_documents(published, documents=(str(readme),)) == []
 
 
@@ -82,7 +85,7 @@ def _paper_in_process(claims, scale_gain: float = 1.0) -> dict:
             "state_names": list(system.state_names),
             "x0": np.asarray(x0).tolist(),
             "final_state": final,
-            "within_tol": [abs(v) < claims.TOLERANCE for v in final],
+            "within_tol": [abs(v) < claims._core.TOLERANCE for v in final],
             "num_steps": int(rollout.num_steps),
         }
     return values
@@ -108,8 +111,9 @@ def test_a_result_broken_on_purpose_fails_the_check_by_name(claims, monkeypatch,
 
 
 def test_only_names_known_claims(claims, capsys):
-    assert claims.main(["--list", "--only", "no-such-claim"]) == 2
-    assert "--only names claims of paper" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit:
+        claims.main(["--list", "--only", "no-such-claim"])
+    assert exit.value.code == 2 and "--only names claims of paper" in capsys.readouterr().err
 
 
 def test_jobs_measure_claims_at_once_and_report_them_in_order(claims):

@@ -59,15 +59,67 @@ def _python_blocks(path: pathlib.Path) -> list[str]:
     return re.findall(r"```python\n(.*?)```", path.read_text(), flags=re.S)
 
 
-@pytest.mark.parametrize("page", ["getting-started.md"])
+DOCS = ROOT / "docs"
+# Every page with Python examples: the README, the guides, getting started, the home page, the FAQ.
+EXAMPLE_PAGES = [
+    "../README.md",
+    *sorted(path.relative_to(DOCS).as_posix() for path in DOCS.rglob("*.md") if _python_blocks(path)),
+]
+# How each page's examples are made small enough to run here in seconds: `(text, smaller)`
+# pairs replaced in its Python blocks before they run (a study's members, a tuning's steps,
+# a search's budget). Each text must be on its page, so that an edit of the page cannot
+# leave it running at full size unnoticed; a page not listed runs as written.
+AT_TEST_SIZE = {
+    "../README.md": (("4096", "16"), ("1_000", "16")),
+    "getting-started.md": (("10_000", "16"),),
+    "guides/own-plant.md": (("1_000", "16"),),
+    "guides/montecarlo.md": (("100_000", "16"), ("10_000", "16"), ("shape=(41, 41)", "shape=(4, 4)")),
+    "guides/noise.md": (("4_000", "16"),),
+    "guides/plants-and-baselines.md": (("key(0), 32)", "key(0), 4)"), ('"plain", "polar", "samson"', '"polar"')),
+    "guides/tuning.md": (
+        ("t1=5.0)", "t1=1.0, n_points=5)"),
+        ("key(1), 32)", "key(1), 4)"),
+        ("steps=100)", "steps=2, progress=False)"),
+        ("10_000", "16"),
+    ),
+    "guides/worst-case.md": (("budget=512", "budget=28, starts=2"),),
+}
+# What a page's examples write, where they say so.
+WRITES = {
+    "../README.md": ("unicycle.png",),
+    "getting-started.md": ("unicycle.png", "unicycle-study.png"),
+    "guides/python.md": ("unicycle.png",),
+    "guides/montecarlo.md": ("unicycle-study.png", "roa.png", "study-unicycle/config.json"),
+}
+
+
+def test_the_example_pages_are_found():
+    assert {"../README.md", "getting-started.md", "guides/own-plant.md", *AT_TEST_SIZE, *WRITES} <= set(EXAMPLE_PAGES)
+
+
+@pytest.mark.parametrize("page", EXAMPLE_PAGES)
 def test_the_examples_run(page, tmp_path, monkeypatch):
-    """Each page's Python examples, run in order in one namespace (at a smaller size where a
-    study's `10_000` members would take long)."""
+    """Each page's Python examples, run in order in one namespace, in a fresh folder, at the
+    sizes of `AT_TEST_SIZE`."""
     monkeypatch.chdir(tmp_path)
+    blocks = _python_blocks(DOCS / page)
+    for text, _ in AT_TEST_SIZE.get(page, ()):
+        assert any(text in block for block in blocks), f"{page}: {text!r} is in none of its examples"
     namespace: dict = {}
-    for block in _python_blocks(ROOT / "docs" / page):
-        exec(compile(block.replace("10_000", "16"), page, "exec"), namespace)  # noqa: S102
-    assert (tmp_path / "unicycle.png").exists() and (tmp_path / "unicycle-study.png").exists()
+    for block in blocks:
+        for text, smaller in AT_TEST_SIZE.get(page, ()):
+            block = block.replace(text, smaller)
+        exec(compile(block, page, "exec"), namespace)  # noqa: S102
+    for name in WRITES.get(page, ()):
+        assert (tmp_path / name).exists(), name
+
+
+def test_your_own_plant_is_twenty_lines():
+    """The page's promise: a new plant defined, simulated and studied in at most 20 lines."""
+    (block,) = _python_blocks(DOCS / "guides" / "own-plant.md")
+    lines = [line for line in block.splitlines() if line.strip()]
+    assert len(lines) <= 20, len(lines)
+    assert "ControlAffine(" in block and "fatjax.simulate(" in block and "fatjax.montecarlo(" in block
 
 
 def _docstring_examples() -> dict[str, str]:

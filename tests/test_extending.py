@@ -1,11 +1,13 @@
-"""What CONTRIBUTING.md shows: a new objective, a new stopping rule and a new study, each one
-class or one function in the user's own file, with no other module touched."""
+"""What CONTRIBUTING.md shows: a new objective, a new way of solving a study's members, a
+new stopping rule and a new study, each one class or one function in the user's own file,
+with no other module touched."""
 
 import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import fatjax
 from fatjax._engine import Engine, Study
@@ -46,6 +48,42 @@ def test_a_new_objective():
     np.testing.assert_allclose(members.total, members.terminal, rtol=1e-12)
     result = tune(new, setup.controller, ("a",), x0s, steps=3, progress=False)
     assert result.final_loss < result.initial_loss
+
+
+@dataclasses.dataclass(frozen=True)
+class OneAfterAnother(fatjax.AbstractSolving):
+    """Each member of a device's share solved in turn (`lax.map` of `fatjax.simulate`), not
+    side by side: one class is a new way of solving a study's members."""
+
+    def solve_share(self, draw, reduce, controller, indices, *, t1, ts, options, noise):
+        def member(index):
+            x0, system, _ = draw(index)
+            return reduce(x0, fatjax.simulate(system, controller, x0, t1, ts=ts, n_points=ts.shape[0], options=options))
+
+        return jax.lax.map(member, indices)
+
+    def lanes(self, group):
+        return 1  # no member's numbers depend on another's
+
+    def with_noise(self):
+        raise ValueError("noise needs solving=fatjax.Independent()")
+
+    def describe(self, group):
+        return {"lockstep": False, "lockstep_group": None, "one_after_another": True}
+
+
+def test_a_new_way_of_solving():
+    setup = fatjax.paper.unicycle(t1=T1)
+    common = dict(key=jax.random.key(0), t1=T1, execution=fatjax.Execution(chunk_size=8, progress=False))
+    result = fatjax.montecarlo(setup.system, setup.controller, None, 12, solving=OneAfterAnother(), **common)
+    assert result.config["one_after_another"] and result.n_failed == 0
+    # Each member is its own rollout, as `simulate` alone gives it.
+    for i in (0, 11):
+        alone = fatjax.simulate(setup.system, setup.controller, result.x0[i], T1, n_points=result.ts.size)
+        np.testing.assert_allclose(result.final_state[i], alone.final_state, rtol=1e-9, atol=1e-12)
+    with pytest.raises(ValueError, match="Independent"):  # it says noise does not fit it, before anything runs
+        noise = fatjax.ProcessNoise(0.01)
+        fatjax.montecarlo(setup.system, setup.controller, None, 12, solving=OneAfterAnother(), noise=noise, **common)
 
 
 def test_a_new_stopping_rule():

@@ -320,8 +320,7 @@ def test_restarts_run_side_by_side_in_one_program_and_the_validation_batch_picks
     assert len(set(starts)) == 3  # the others start from perturbations
     # The winner is the restart with the lowest loss on the validation batch, computed here alone.
     scores = [
-        float(objective(fatjax.with_values(several.controller, run.values), *tuning._split_batch(validation))[0])
-        for run in several.restarts
+        float(objective(fatjax.with_values(several.controller, run.values), validation)[0]) for run in several.restarts
     ]
     np.testing.assert_allclose([run.score for run in several.restarts], scores, rtol=1e-9)
     assert several.winner == int(np.argmin(scores))
@@ -372,7 +371,7 @@ def test_bad_restart_arguments_fail_eagerly(options, name):
 # Each baseline on the plant its law is for, with the parameters `tune` moves in it.
 BASELINES = {
     # Starts whose headings stay inside (-pi, pi): where one crosses, the wrapped heading
-    # error has a kink (see README, "Gain tuning").
+    # error has a kink (the tuning guide, "The gradient").
     "polar": (
         fatjax.Unicycle,
         lambda: fatjax.PolarUnicycle(),
@@ -565,12 +564,32 @@ def test_cli_tune_json(tmp_path, capsys):
     assert {"initial_loss", "final_loss", "loss_history", "params", "heldout"} <= set(info)
     assert len(info["loss_history"]) == 3 and set(info["params"]) == {"a", "b", "gamma"}
     assert info["final_loss"] <= info["initial_loss"]
-    for name in ("start", "tuned", "tuned_sign"):
-        assert {"loss", "converged_fraction"} <= set(info["heldout"][name])
     values, meta = tuning.read_params(out)
     np.testing.assert_allclose(values["gamma"], info["params"]["gamma"])
-    assert meta["system"] == "unicycle"
+    assert meta["system"] == "unicycle" and meta["controller"] == "FATController"
     assert info["objective"] == "running"
+    # The tuned values stay in their constraints: Fig. 2's structural zeros of K (a's heading
+    # entry, b's position entries) stay exactly 0, the rest and gamma stay positive.
+    a, b, gamma = (np.asarray(info["params"][name]) for name in ("a", "b", "gamma"))
+    assert a[2] == 0 and np.all(a[:2] > 0) and np.all(b[:2] == 0) and b[2] > 0 and np.all(gamma > 0)
+    assert not np.allclose(a, fatjax.paper.unicycle_gain().a)  # and they moved
+    # The file loads back into the controller tuned, and the held-out report is of the
+    # held-out starts: drawn here again from the key that --seed 0 gives them (the third of
+    # four: training, validation, held-out, restarts), uniform on the default box, and
+    # evaluated on the objective the command builds from its defaults.
+    setup = fatjax.paper.unicycle(order=1, t1=0.5)
+    tuned = tuning.load_params(out, fatjax.smooth(setup.controller), setup.system)
+    low, high = fatjax.default_box(setup.system)
+    heldout = fatjax.box_batches(low, high, 3)(jax.random.split(jax.random.key(0), 4)[2])
+    options = fatjax.OBJECTIVE_OPTIONS.replace(solver=fatjax.solvers.make_solver("tsit5"), max_steps=500)
+    objective = Objective(setup.system, Cost(1.0, 0.01, 10.0, tol=0.05), 0.5, options=options)
+    controllers = {"start": setup.controller, "tuned": tuned, "tuned_sign": fatjax.with_robust(tuned, "sign")}
+    assert set(info["heldout"]) == set(controllers)
+    for name, controller in controllers.items():
+        report, published = tuning.evaluate(objective, controller, heldout), info["heldout"][name]
+        assert published["members"] == 3 and published["tol"] == 0.05
+        assert report["loss"] == pytest.approx(published["loss"], rel=1e-12)
+        assert report["final_error_quantiles"] == pytest.approx(published["final_error_quantiles"], rel=1e-12)
 
 
 def test_cli_tune_restarts(tmp_path, capsys):
@@ -580,6 +599,9 @@ def test_cli_tune_restarts(tmp_path, capsys):
         assert {"params", "best_loss", "validation"} <= set(run)
         assert {"loss", "converged_fraction", "converged_fraction_ci95"} <= set(run["validation"])
     assert info["params"] == info["restarts"][info["winner"]]["params"]
+    # The winner is the restart with the lowest loss on the validation starts.
+    assert info["winner"] == int(np.argmin([run["validation"]["loss"] for run in info["restarts"]]))
+    assert info["restarts"][0]["params"] != info["restarts"][1]["params"]
     assert info["heldout_members"] == 3 and info["validation_members"] == 3 and info["seed"] == 0
 
 

@@ -1,8 +1,13 @@
 """Worst-case search (`fatjax.worst_case`): better than random sampling, never reporting
 less than it saw, confirmed by the independent reference, budget kept, a diverging plant,
-bad input refused before anything compiles; the CLI."""
+bad input refused before anything compiles; on the study engine, an interrupted search
+resumed to the same answer, and the same answer on any chunk size or device count; the
+CLI."""
 
 import json
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -91,7 +96,7 @@ def test_within_a_tenth_of_a_percent_of_the_corner_sweep(found, unicycle):
     spacing = headings[1] - headings[0]
     fine = np.column_stack([np.tile(worst[:2], (201, 1)), worst[2] + np.linspace(-spacing, spacing, 201)])
     sweep = max(float(errors.max()), float(jnp.max(_final_errors(system, controller, t1, jnp.asarray(fine)))))
-    assert sweep == pytest.approx(5.2335, abs=1e-4)  # the number the README states
+    assert sweep == pytest.approx(5.2335, abs=1e-4)  # the number the worst-case guide states
     assert sweep * (1 - 1e-3) <= found.final_error <= sweep * (1 + 1e-6)
 
 
@@ -243,3 +248,139 @@ def test_cli_bad_input_exits_2(capsys, argv, word):
     captured = capsys.readouterr()
     lines = captured.err.strip().splitlines()
     assert len(lines) == 1 and word in lines[0] and captured.out == ""
+
+
+# -- On the study engine: resume, the study folder, devices.
+
+SMALL = dict(budget=40, starts=1, t1=2.0)  # 10 explored, 5 compass steps of 6 polls, 30 more random draws
+
+
+def _small(unicycle, execution=None, seed=0):
+    system, controller, _, _ = unicycle
+    return fatjax.worst_case(system, controller, key=jax.random.key(seed), execution=execution, **SMALL)
+
+
+def _answer(result) -> dict[str, np.ndarray]:
+    """Every number of a search's answer (not the timings, nor what was computed where)."""
+    answer = {name: np.asarray(getattr(result, name)) for name in ("found_by", "final_error", "tight_final_error")}
+    answer |= {"x0": result.x0, "final_abs_error": result.final_abs_error}
+    for name in ("search", "random"):
+        method = getattr(result, name)
+        for field in ("x0", "final_error", "final_abs_error", "best_so_far", "best_so_far_evaluations"):
+            answer[f"{name}.{field}"] = np.asarray(getattr(method, field))
+        answer[f"{name}.counts"] = np.array([method.evaluations, method.failed])
+    answer |= {"candidates": result.search.candidates, "candidate_errors": result.search.candidate_errors}
+    return answer
+
+
+def _assert_same_answer(result, expected):
+    """The same answer, exactly; either may be a `WorstCaseResult` or its `_answer`."""
+    result, expected = (r if isinstance(r, dict) else _answer(r) for r in (result, expected))
+    assert set(result) == set(expected)
+    for name, value in expected.items():
+        np.testing.assert_array_equal(result[name], value, err_msg=name)
+
+
+class _Interrupted(KeyboardInterrupt):
+    pass
+
+
+def test_an_interrupted_search_resumes_where_it_stopped(unicycle, tmp_path, monkeypatch):
+    reference = _small(unicycle)
+    assert reference.computed == reference.evaluations == 70  # 40 searched, 30 more random draws
+    out = tmp_path / "search"
+    save, saved = fatjax._engine.Store.save, []
+
+    def save_then_stop(self, stage, first, arrays):
+        save(self, stage, first, arrays)
+        saved.append(arrays["indices"].size)
+        if len(saved) == 4:  # the exploration's two chunks and two compass steps are kept
+            raise _Interrupted()
+
+    monkeypatch.setattr(fatjax._engine.Store, "save", save_then_stop)
+    with pytest.raises(_Interrupted):
+        _small(unicycle, fatjax.Execution(out=out, progress=False))
+    monkeypatch.undo()
+    assert len(list(out.glob("batch*.npz"))) == 4 and not list(out.glob("*.tmp"))
+    resumed = _small(unicycle, fatjax.Execution(out=out, progress=False))
+    _assert_same_answer(resumed, reference)
+    assert resumed.computed == reference.computed - sum(saved) == 70 - 22
+    # Everything kept: run again, it computes nothing and says the same.
+    again = _small(unicycle, fatjax.Execution(out=out, progress=False))
+    assert again.computed == 0
+    _assert_same_answer(again, reference)
+    # Another search in that folder is refused, not mixed in.
+    with pytest.raises(ValueError, match="different configuration"):
+        _small(unicycle, fatjax.Execution(out=out, progress=False), seed=1)
+
+
+def test_the_answer_does_not_depend_on_the_chunk_size(unicycle):
+    _assert_same_answer(_small(unicycle, fatjax.Execution(chunk_size=24, progress=False)), _small(unicycle))
+
+
+_DEVICES = """
+import sys, jax
+jax.config.update("jax_enable_x64", True)
+import fatjax, numpy as np
+from tests.test_worst_case import _answer
+system, controller, _, _ = fatjax.paper.unicycle(t1={t1})
+result = fatjax.worst_case(system, controller, key=jax.random.key(0), **{small})
+np.savez(sys.argv[1], devices=result.devices, **_answer(result))
+"""
+
+
+def test_four_devices_give_the_one_device_answer(unicycle, tmp_path):
+    reference = _small(unicycle)
+    script = tmp_path / "devices.py"
+    script.write_text(_DEVICES.format(t1=T1, small=SMALL))
+    out = tmp_path / "four.npz"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    env["PYTHONPATH"] = os.pathsep.join([os.getcwd(), env.get("PYTHONPATH", "")])
+    run = subprocess.run([sys.executable, str(script), str(out)], env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    with np.load(out, allow_pickle=False) as data:
+        four = {name: data[name] for name in data.files}
+    assert reference.devices == len(jax.local_devices()) and four.pop("devices") == 4
+    _assert_same_answer(four, reference)
+
+
+def test_cli_out_resumes(tmp_path, capsys):
+    argv = ["worst-case", "unicycle", "--budget", "40", "--starts", "1", "--t1", "2", "--json"]
+    assert main([*argv, "--out", str(tmp_path / "search")]) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first["computed"] == 70 and first["devices"] == len(jax.local_devices())
+    assert main([*argv, "--out", str(tmp_path / "search")]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["computed"] == 0
+    timing = {"seconds", "computed", "search", "random"}
+    assert {k: v for k, v in again.items() if k not in timing} == {k: v for k, v in first.items() if k not in timing}
+    assert again["search"]["best_so_far"] == first["search"]["best_so_far"]
+
+
+def test_cli_interrupted_says_where_its_batches_are_and_resumes(tmp_path, capsys, monkeypatch):
+    argv = ["worst-case", "unicycle", "--budget", "40", "--starts", "1", "--t1", "2", "--json"]
+    out = str(tmp_path / "search")
+    save = fatjax._engine.Store.save
+    saves = []
+
+    def save_then_ctrl_c(self, *args):
+        save(self, *args)
+        saves.append(args)
+        if len(saves) == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(fatjax._engine.Store, "save", save_then_ctrl_c)
+    assert main([*argv, "--out", out]) == 130
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.strip().splitlines()[-1] == (
+        f"fatjax: interrupted; finished chunks are in {out}: run the same command again to resume"
+    )
+    monkeypatch.undo()
+    assert main([*argv, "--out", out]) == 0
+    resumed = json.loads(capsys.readouterr().out)
+    assert main(argv) == 0
+    uninterrupted = json.loads(capsys.readouterr().out)
+    assert resumed["computed"] < uninterrupted["computed"] == 70
+    for key in ("x0", "final_error", "found_by", "tight_final_error", "best_so_far"):
+        assert resumed[key] == uninterrupted[key], key

@@ -7,17 +7,12 @@ import importlib
 import os
 import signal
 import sys
+import traceback
 import warnings
 
-from ._common import (
-    ArgumentParser,
-    MachineError,
-    UsageError,
-    before_imports,
-    check_machine_arguments,
-    shares_processes,
-    start_jax,
-)
+from ._errors import ArgumentParser, MachineError, UsageError, internal_error_line, os_reason, raised_by_a_check
+from ._machine import check_machine_arguments, shares_processes
+from ._startup import before_imports, start_jax
 
 # name -> one-line summary for `fatjax --help` (each module's parser has its own help).
 COMMANDS = {
@@ -29,7 +24,7 @@ COMMANDS = {
     "tune": "tune a controller's gains by gradient descent on a closed-loop cost",
     "worst-case": "search the default box for the initial state with the largest final error",
 }
-STUDIES = ("montecarlo", "compare")  # commands whose --out DIR keeps finished chunks and resumes
+STUDIES = ("montecarlo", "compare", "worst-case")  # commands whose --out DIR keeps finished chunks and resumes
 
 
 class Terminated(KeyboardInterrupt):
@@ -61,12 +56,14 @@ def _parser(command: str | None) -> tuple[ArgumentParser, object]:
     return parser, module
 
 
-def _what_was_kept(args) -> str:
+def _what_was_kept(args, *, failed: bool = False) -> str:
+    """What a command stopped before its end leaves (`failed`: by an error, where a study
+    without --out has nothing to say)."""
     out, checkpoint = getattr(args, "out", None), getattr(args, "checkpoint", None)
     if args.command in STUDIES:
         if out:
             return f"finished chunks are in {out}: run the same command again to resume"
-        return "nothing was kept (with --out DIR a study keeps its finished chunks and resumes)"
+        return "" if failed else "nothing was kept (with --out DIR a study keeps its finished chunks and resumes)"
     if checkpoint:
         again = "again" if getattr(args, "resume", False) else "with --resume"
         return f"the best parameters so far are in {checkpoint}: run the same command {again} to go on from there"
@@ -81,9 +78,10 @@ def main(argv=None) -> int:
     owns_process = argv is None
     code, args = _run(sys.argv[1:] if owns_process else list(argv), owns_process)
     if owns_process and not shares_processes(args):
-        # The interpreter's teardown (JAX's client, its thread pools, every object) takes
-        # about 0.4 s of each run and nothing a finished command wrote depends on it; a
-        # study of several processes keeps it, as jax.distributed shuts down there.
+        # The interpreter's teardown (JAX's client, its thread pools, every object) is a
+        # noticeable part of a short command's wait, and nothing a finished command wrote
+        # depends on it; a study of several processes keeps it, as jax.distributed shuts
+        # down there.
         try:
             sys.stdout.flush()
             sys.stderr.flush()
@@ -93,7 +91,10 @@ def main(argv=None) -> int:
 
 
 def _run(argv: list[str], owns_process: bool):
-    """`(exit code, parsed arguments or None)` of `fatjax ARGV`."""
+    """`(exit code, parsed arguments or None)` of `fatjax ARGV`: 0 done; 2 the user's
+    arguments are wrong (one line); 1 the machine failed (one line) or fatjax has a bug (its
+    traceback); 130 and 143 interrupted and terminated (`_errors` says how the user's errors are told
+    apart from bugs)."""
     if owns_process:
         before_imports()
         # A warning (e.g. a damaged chunk file computed again) is one line, like an error.
@@ -107,27 +108,50 @@ def _run(argv: list[str], owns_process: bool):
     try:
         parser, module = _parser(_command(argv))
         args = parser.parse_args(argv)
-        try:
-            check_machine_arguments(args)
-        except UsageError as error:
-            raise UsageError(str(error), f"fatjax {args.command}") from None
+        check_machine_arguments(args)
         start_jax(args, defaults=owns_process)
         return module.run(args) or 0, args
-    except (UsageError, ValueError, TypeError) as error:
-        prog = getattr(error, "prog", "fatjax")
-        print(f"{prog}: error: {error}", file=sys.stderr)
+    except UsageError as error:
+        print(f"{error.prog or _prog(args)}: error: {error}", file=sys.stderr)
         return 2, args
-    except (MachineError, OSError) as error:  # the machine, not the input: disk full, no coordinator, ...
-        print(f"fatjax: error: {error}", file=sys.stderr)
+    except (ValueError, TypeError) as error:
+        if not raised_by_a_check(error):
+            return _internal_error(error, args), args
+        print(f"{_prog(args)}: error: {error}", file=sys.stderr)
+        return 2, args
+    except MachineError as error:
+        print(f"{_prog(args)}: error: {error}", file=sys.stderr)
+        return 1, args
+    except OSError as error:  # the machine, not the input: a full disk, a folder gone, ...
+        print(f"{_prog(args)}: error: {_os_error(error, args)}", file=sys.stderr)
         return 1, args
     except KeyboardInterrupt as stop:
         terminated = isinstance(stop, Terminated)
         kept = "" if args is None else _what_was_kept(args)
         print(f"fatjax: {'terminated' if terminated else 'interrupted'}{'; ' + kept if kept else ''}", file=sys.stderr)
         return (143 if terminated else 130), args
+    except Exception as error:  # noqa: BLE001 - every other error is a bug: its traceback, and a line
+        return _internal_error(error, args), args
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _prog(args) -> str:
+    return "fatjax" if args is None else f"fatjax {args.command}"
+
+
+def _os_error(error: OSError, args) -> str:
+    """What failed, and what of the work is kept (a study's folder resumes)."""
+    where = f" ({error.filename})" if error.filename else ""
+    kept = "" if args is None else _what_was_kept(args, failed=True)
+    return f"{os_reason(error)}{where}" + (f"; {kept}" if kept else "")
+
+
+def _internal_error(error: BaseException, args) -> int:
+    traceback.print_exception(error, file=sys.stderr)
+    print(f"{_prog(args)}: {internal_error_line(error)}", file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":

@@ -2,15 +2,11 @@
 
 from __future__ import annotations
 
-from ._common import (
-    SYSTEM_NAMES,
-    UsageError,
-    finite_float,
-    positive_float,
-    positive_int,
-    print_json,
-    system_setup,
-)
+from .._defaults import BRACKET_DEPTH, SYSTEM_NAMES
+from ._errors import UsageError
+from ._output import print_json
+from ._setup import system_setup
+from ._types import finite_float, positive_float, positive_int
 
 
 def add_parser(subparsers):
@@ -20,7 +16,10 @@ def add_parser(subparsers):
         "--at", type=finite_float, nargs="+", metavar="V", help="the state (default: the equilibrium, 0)"
     )
     parser.add_argument(
-        "--depth", type=positive_int, default=3, help="bracket depth; 1 = the fields alone (default %(default)s)"
+        "--depth",
+        type=positive_int,
+        default=BRACKET_DEPTH,
+        help="bracket depth; 1 = the fields alone (default %(default)s)",
     )
     parser.add_argument(
         "--restructured", action="store_true", help="test the columns of P = G G* (the paper's g_i*) instead of G's"

@@ -5,20 +5,13 @@ from __future__ import annotations
 import argparse
 
 from .. import _defaults
-from ._common import (
-    CONTROLLER_NAMES,
-    UsageError,
-    add_machine_arguments,
-    add_setup_arguments,
-    add_solve_arguments,
-    nonnegative_int,
-    output_dir,
-    positive_float,
-    positive_int,
-    print_json,
-    setup_from_args,
-    solve_options,
-)
+from .._defaults import COMPARE_MEMBERS, CONTROLLER_NAMES, SEED
+from ._errors import UsageError
+from ._machine import add_machine_arguments
+from ._output import print_json
+from ._paths import output_dir
+from ._setup import add_setup_arguments, add_solve_arguments, setup_from_args, solve_options
+from ._types import nonnegative_int, positive_float, positive_int
 
 
 def add_parser(subparsers):
@@ -35,11 +28,14 @@ def add_parser(subparsers):
     parser.add_argument(
         "--n",
         type=positive_int,
-        default=32,
+        default=COMPARE_MEMBERS,
         help="initial states, uniform on the plant's default box (default %(default)s)",
     )
     parser.add_argument(
-        "--seed", type=nonnegative_int, default=0, help="random seed for the initial states (default %(default)s)"
+        "--seed",
+        type=nonnegative_int,
+        default=SEED,
+        help="random seed for the initial states (default %(default)s)",
     )
     parser.add_argument(
         "--tol",

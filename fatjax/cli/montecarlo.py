@@ -7,25 +7,15 @@ import argparse
 import math
 
 from .. import _defaults
-from ._common import (
-    UsageError,
-    add_machine_arguments,
-    add_setup_arguments,
-    add_solve_arguments,
-    finite_float,
-    nonnegative_float,
-    nonnegative_int,
-    output_dir,
-    output_file,
-    positive_float,
-    positive_int,
-    print_json,
-    setup_from_args,
-    solve_options,
-)
+from .._defaults import GAUSS_SPREAD, GRID_STATES, SAMPLER, SEED
+from ._errors import UsageError
+from ._machine import add_machine_arguments
+from ._output import print_json
+from ._paths import output_dir, output_file
+from ._setup import add_setup_arguments, add_solve_arguments, setup_from_args, solve_options
+from ._types import finite_float, integer, nonnegative_float, nonnegative_int, positive_float, positive_int
 
 SAMPLERS = ("box", "gauss", "grid")
-GAUSS_SPREAD = 0.1  # default std of --sampler gauss, as a fraction of the default box's width
 TABLE_FORMATS = {"csv": (), "npz": (), "parquet": ("pandas", "pyarrow")}  # --table suffix -> packages it needs
 
 
@@ -62,7 +52,7 @@ def _add_size_arguments(parser):
         help="a sequential study: add members (a chunk at a time) until the converged fraction's 95 %% "
         "interval has half-width <= H, --n at most; the result is the fixed-size study of the size it stopped at",
     )
-    parser.add_argument("--seed", type=nonnegative_int, default=0, help="root random seed (default %(default)s)")
+    parser.add_argument("--seed", type=nonnegative_int, default=SEED, help="root random seed (default %(default)s)")
     parser.add_argument(
         "--chunk",
         type=positive_int,
@@ -84,7 +74,7 @@ def _add_solving_arguments(parser):
     add_solve_arguments(parser)
     parser.add_argument(
         "--n-points",
-        type=positive_int,
+        type=integer(2),
         default=_defaults.N_POINTS,
         help="save times over [0, t1] for settling time and peaks (default %(default)s)",
     )
@@ -112,7 +102,7 @@ def _add_sampling_arguments(parser):
     parser.add_argument(
         "--sampler",
         choices=SAMPLERS,
-        default="box",
+        default=SAMPLER,
         help="box: uniform on the default box; gauss: normal around the paper's x0 (--std); "
         "grid: a square grid over two states (--grid-states), the others at the paper's x0",
     )
@@ -127,9 +117,9 @@ def _add_sampling_arguments(parser):
         "--grid-states",
         type=nonnegative_int,
         nargs=2,
-        default=(0, 1),
+        default=GRID_STATES,
         metavar=("I", "J"),
-        help="--sampler grid: the two states spanned (default 0 1)",
+        help=f"--sampler grid: the two states spanned (default {GRID_STATES[0]} {GRID_STATES[1]})",
     )
     parser.add_argument(
         "--bias",

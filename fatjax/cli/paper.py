@@ -5,15 +5,16 @@ from __future__ import annotations
 import os
 
 from .. import _defaults
-from ._common import nonnegative_int, output_dir, positive_float, print_json
-
-TOLERANCE = 1e-2  # |x_j(t1)| below this counts as "converged"
+from .._defaults import PAPER_FOLDER, TOL
+from ._output import print_json
+from ._paths import output_dir
+from ._types import nonnegative_int, positive_float
 
 
 def add_parser(subparsers):
     parser = subparsers.add_parser("paper", help="reproduce the paper's Figs. 2 and 4 and check its claims")
     parser.add_argument(
-        "--out", type=output_dir, default="fatjax-paper", help="folder for the figures (default %(default)s)"
+        "--out", type=output_dir, default=PAPER_FOLDER, help="folder for the figures (default %(default)s)"
     )
     parser.add_argument(
         "--order", type=nonnegative_int, default=_defaults.ORDER, help="polynomial order N (default %(default)s)"
@@ -29,14 +30,14 @@ def _claims(info: dict) -> dict:
     import numpy as np
 
     final = np.abs(np.asarray(info["final_state"], dtype=float))
-    return {name: bool(value < TOLERANCE) for name, value in zip(info["state_names"], final)}
+    return {name: bool(value < TOL) for name, value in zip(info["state_names"], final)}
 
 
 def _table(info: dict, figure: str) -> str:
     lines = [
         f"{figure} -- {info['system']}: {info['result']}, {info['num_steps']} "
         f"steps, t1 = {info['t1']:g} s, N = {info['order']}",
-        f"  {'state':>8} {'x0':>10} {'x(t1)':>12}  |x(t1)| < {TOLERANCE:g}",
+        f"  {'state':>8} {'x0':>10} {'x(t1)':>12}  |x(t1)| < {TOL:g}",
     ]
     for name, start, end in zip(info["state_names"], info["x0"], info["final_state"]):
         lines.append(f"  {name:>8} {start:>10.4f} {end:>12.4e}  {'yes' if info['converged'][name] else 'NO'}")
@@ -44,9 +45,7 @@ def _table(info: dict, figure: str) -> str:
     peak_text = ", ".join(f"{v:.3g}" for v in peak) if peak is not None else "non-finite"
     lines.append(f"  peak |u|: {peak_text}")
     held = sum(info["converged"].values())
-    lines.append(
-        f"  paper's claim (every state -> 0): {held} of {len(info['converged'])} states within {TOLERANCE:g} at t1"
-    )
+    lines.append(f"  paper's claim (every state -> 0): {held} of {len(info['converged'])} states within {TOL:g} at t1")
     return "\n".join(lines)
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from ._common import add_setup_arguments, add_solve_arguments, output_file, print_json, setup_from_args, solve_options
+from ._output import print_json
+from ._paths import output_file
+from ._setup import add_setup_arguments, add_solve_arguments, setup_from_args, solve_options
 
 
 def add_parser(subparsers):

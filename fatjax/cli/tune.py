@@ -2,10 +2,12 @@
 descent on a closed-loop cost, then compare them with the starting ones on a held-out
 batch.
 
-Defaults, and why:
-- `--t1 5`: the paper's gains grow like `e^t`, so past ~5 s the closed loop is stiff,
+Defaults, and why (`fatjax._defaults` holds each value, and says why where the command
+differs from the library):
+- `--t1 5`: the paper's gains grow like `e^t`, so past that the closed loop is stiff,
   each rollout needs thousands of steps and the cost is dominated by a tail that no
-  gain choice changes much; 5 s keeps the solves short and the landscape smooth.
+  gain choice changes much; the shorter horizon keeps the solves short and the landscape
+  smooth. `--tol` follows it: converged at tuning's horizon is looser than at a study's.
 - `--tune`: the parameters that matter and stay well conditioned. FAT on the unicycle:
   the constant position gains `a`, the heading gain's scale `b` and the adaptation gains
   `gamma`; on the ball: the gain scales `b`, growth rates `rate` and `gamma`; on the
@@ -13,26 +15,28 @@ Defaults, and why:
   Adam walk into gains so stiff that every solve runs out of steps; that shows up as
   failed members.) `--controller plain`: the same gains without `gamma`; `polar` and
   `samson`: all of their (scalar) parameters.
-- The cost: `Q = I`, `R = 0.01 I`, `Q_f = 10 I`: a small input weight so that faster
-  convergence is not bought with unbounded inputs.
+- The cost: `Q = I` as `fatjax.loss.Cost()`'s, and, unlike it, a small input weight `R`
+  so that faster convergence is not bought with unbounded inputs, and a terminal weight
+  `Q_f` so that where the state ends counts beside the transient.
 - `--objective running`: that quadratic cost. It rewards getting close fast, not ending
-  exact: at `--t1 10 --tol 0.01` tuning it lowers the cost while the held-out fraction
-  within `1e-2` falls. `terminal` (the log of the final error, each decade alike) and
-  `converged` (a smooth count of the members within `--tol`, `--scale 1`: a sigmoid in
-  the log error one factor `e` wide, fixed rather than annealed so that members far from
-  `--tol` keep a gradient) aim at what a study measures. The held-out report gives the
-  fraction within `--tol` at `--t1` with its 95 % Wilson interval whatever the objective.
+  exact: at the studies' horizon and tolerance, tuning it lowers the cost while the
+  held-out fraction within the tolerance falls. `terminal` (the log of the final error,
+  each decade alike) and `converged` (a smooth count of the members within `--tol`,
+  `--scale 1`: a sigmoid in the log error one factor `e` wide, fixed rather than annealed
+  so that members far from `--tol` keep a gradient) aim at what a study measures. The
+  held-out report gives the fraction within `--tol` at `--t1` with its 95 % Wilson
+  interval whatever the objective.
 - With `terminal` or `converged`, FAT on the unicycle also tunes `dhat0`, the initial
   estimates `dhat(0)` (the paper's are 0). With `dhat(0) = 0` the heading loop is closed
   on itself, `theta(t) = theta0 f(t)` for every start, and starts heading along `x` can
   never move sideways: no gain removes that band (notebook 06). A tuned `dhat(0)` gives the
   heading one start-independent turn that does, and it is what takes the held-out
-  fraction within `1e-2` at `t1 = 10` to 100 % (the tuning guide).
+  fraction within the studies' tolerance at their horizon to all of it (the tuning guide).
 - `--restarts`: optimisations from the starting values and from random perturbations of
   them, side by side in one compiled program; the winner is the one with the lowest loss
   on a validation batch of other starts. One optimisation path can land in a poor basin by
-  accident (rounding-level changes to the code moved the unicycle's held-out fraction at
-  1e-2 from 100 % to 77 % with one start); the tuning guide has the measured default.
+  accident (a change of the code at rounding level can move one start's held-out fraction
+  far); the tuning guide has the measured default.
 - Keys: `--seed` is turned into one key here, split into the training batches', the
   validation batch's, the held-out batch's and the restarts' keys, so the three batches
   never share a start.
@@ -46,26 +50,34 @@ from __future__ import annotations
 import time
 
 import jax
-import numpy as np
 
 from .. import _defaults
 from .. import tune as tuning
+from .._defaults import (
+    BIAS,
+    OBJECTIVE,
+    PEAK_WEIGHT,
+    SCALE,
+    SEED,
+    STATE_WEIGHT,
+    TUNING_BATCH,
+    TUNING_HELDOUT,
+    TUNING_INPUT_WEIGHT,
+    TUNING_PATIENCE,
+    TUNING_TERMINAL_WEIGHT,
+    TUNING_TOL,
+    TUNING_VALIDATION,
+)
 from .._options import OBJECTIVE_OPTIONS
 from ..controller import FATController, with_robust, with_values
 from ..loss import OBJECTIVES, Cost, Objective
 from ..samplers import box_batches, default_box
-from ._common import (
-    UsageError,
-    add_setup_arguments,
-    add_solve_arguments,
-    nonnegative_float,
-    output_file,
-    positive_float,
-    positive_int,
-    print_json,
-    setup_from_args,
-    solve_options,
-)
+from . import _tune_report as report
+from ._errors import UsageError
+from ._output import print_json
+from ._paths import output_file
+from ._setup import add_setup_arguments, add_solve_arguments, setup_from_args, solve_options
+from ._types import nonnegative_float, positive_float, positive_int
 
 # What of the paper's exponential gains to tune; the other setups have a constant K.
 PAPER_GAINS = {"unicycle": "a,b", "rolling-ball": "b,rate"}
@@ -87,11 +99,22 @@ def default_names(system: str, controller_name: str, controller, objective: str 
 
 def add_parser(subparsers):
     parser = subparsers.add_parser("tune", help="tune a controller's gains by gradient descent on a closed-loop cost")
-    add_setup_arguments(parser, x0=False)
-    add_solve_arguments(parser, pcoeff=_defaults.TUNING_PCOEFF, icoeff=_defaults.TUNING_ICOEFF)
+    add_setup_arguments(
+        parser,
+        x0=False,
+        t1=_defaults.TUNING_T1,
+        t1_why="shorter than the studies': past it the e^t gains make the loop stiff and the solves long",
+    )
+    add_solve_arguments(
+        parser,
+        pcoeff=_defaults.TUNING_PCOEFF,
+        icoeff=_defaults.TUNING_ICOEFF,
+        step_control_why="tuning keeps diffrax's integral controller: PI makes a tuning step no cheaper, and "
+        "tuning's published results were measured with it",
+    )
     # One start is one device's program, so `start_jax` makes one device for it; restarts
     # are split over a device per core.
-    parser.set_defaults(t1=_defaults.TUNING_T1, devices=lambda args: 1 if args.restarts == 1 else None)
+    parser.set_defaults(devices=lambda args: 1 if args.restarts == 1 else None)
     parser.add_argument(
         "--tune",
         metavar="NAMES",
@@ -110,9 +133,11 @@ def _add_optimiser_arguments(parser):
     parser.add_argument(
         "--steps", type=positive_int, default=_defaults.TUNING_STEPS, help="optimiser steps (default %(default)s)"
     )
-    parser.add_argument("--batch", type=positive_int, default=32, help="initial states per step (default %(default)s)")
     parser.add_argument(
-        "--heldout", type=positive_int, default=256, help="held-out initial states (default %(default)s)"
+        "--batch", type=positive_int, default=TUNING_BATCH, help="initial states per step (default %(default)s)"
+    )
+    parser.add_argument(
+        "--heldout", type=positive_int, default=TUNING_HELDOUT, help="held-out initial states (default %(default)s)"
     )
     parser.add_argument(
         "--lr", type=positive_float, default=_defaults.LEARNING_RATE, help="Adam learning rate (default %(default)s)"
@@ -126,7 +151,7 @@ def _add_optimiser_arguments(parser):
     parser.add_argument(
         "--patience",
         type=positive_int,
-        default=25,
+        default=TUNING_PATIENCE,
         help="stop after this many steps without improvement (default %(default)s)",
     )
     parser.add_argument("--resample", action="store_true", help="a fresh batch each step (default: one fixed batch)")
@@ -135,7 +160,8 @@ def _add_optimiser_arguments(parser):
         type=positive_int,
         default=_defaults.TUNING_RESTARTS,
         help="optimisations side by side, from the starting values and perturbations of them; "
-        "the winner is chosen on a validation batch (default %(default)s)",
+        "the winner is chosen on a validation batch (default %(default)s, where fatjax.tune.tune runs one unless "
+        "asked: one optimisation path can land in a poor basin by accident)",
     )
     parser.add_argument(
         "--spread",
@@ -147,16 +173,19 @@ def _add_optimiser_arguments(parser):
     parser.add_argument(
         "--validation",
         type=positive_int,
-        default=256,
+        default=TUNING_VALIDATION,
         help="validation initial states, on which the winning restart is chosen (default %(default)s)",
     )
     parser.add_argument(
-        "--seed", type=int, default=0, help="random seed of the batches and the restarts (default %(default)s)"
+        "--seed",
+        type=int,
+        default=SEED,
+        help="random seed of the batches and the restarts (default %(default)s)",
     )
     parser.add_argument(
         "--bias",
         type=nonnegative_float,
-        default=0.0,
+        default=BIAS,
         help="constant disturbances uniform in [-BIAS, BIAS] per state (default 0: none)",
     )
 
@@ -164,16 +193,30 @@ def _add_optimiser_arguments(parser):
 def _add_objective_arguments(parser):
     """What is minimised: the objective, its weights and tolerance, the rollouts' step budget."""
     parser.add_argument(
-        "--state-weight", type=nonnegative_float, default=1.0, help="Q = this * I (default %(default)s)"
+        "--state-weight",
+        type=nonnegative_float,
+        default=STATE_WEIGHT,
+        help="Q = this * I (default %(default)s)",
     )
     parser.add_argument(
-        "--input-weight", type=nonnegative_float, default=0.01, help="R = this * I (default %(default)s)"
+        "--input-weight",
+        type=nonnegative_float,
+        default=TUNING_INPUT_WEIGHT,
+        help="R = this * I (default %(default)s, where fatjax.loss.Cost has none: without it the optimiser buys a "
+        "faster transient with ever larger inputs)",
     )
     parser.add_argument(
-        "--terminal-weight", type=nonnegative_float, default=10.0, help="Q_f = this * I (default %(default)s)"
+        "--terminal-weight",
+        type=nonnegative_float,
+        default=TUNING_TERMINAL_WEIGHT,
+        help="Q_f = this * I (default %(default)s, where fatjax.loss.Cost has none: the running cost weighs the "
+        "transient, this where the state ends at t1)",
     )
     parser.add_argument(
-        "--peak-weight", type=nonnegative_float, default=0.0, help="weight of the peak input (default %(default)s)"
+        "--peak-weight",
+        type=nonnegative_float,
+        default=PEAK_WEIGHT,
+        help="weight of the peak input (default %(default)s)",
     )
     parser.add_argument(
         "--max-steps",
@@ -182,19 +225,24 @@ def _add_objective_arguments(parser):
         help="solver steps per rollout before it counts as failed (default %(default)s)",
     )
     parser.add_argument(
-        "--tol", type=positive_float, default=0.05, help="converged: max_j |x_j(t1)| < TOL (default %(default)s)"
+        "--tol",
+        type=positive_float,
+        default=TUNING_TOL,
+        help="converged: max_j |x_j(t1)| < TOL (default %(default)s, looser than the studies' "
+        f"{_defaults.TOL}: tuning's horizon leaves the loop half their time to converge; the report and "
+        "--objective converged use it)",
     )
     parser.add_argument(
         "--objective",
         choices=OBJECTIVES,
-        default="running",
+        default=OBJECTIVE,
         help="what to minimise: running (the quadratic cost, default), terminal (log of the final error), "
         "converged (a smooth count of the members not within --tol)",
     )
     parser.add_argument(
         "--scale",
         type=positive_float,
-        default=1.0,
+        default=SCALE,
         help="converged objective: sigmoid width in log(error) (default %(default)s: a factor e)",
     )
 
@@ -247,7 +295,7 @@ def run(args):
     )
     tune_seconds = time.perf_counter() - start
     evaluations = _heldout(args, objective, setup.controller, result.controller, heldout)
-    info = _info(args, result, evaluations, _restarts(args, objective, result, validation), tune_seconds)
+    info = report.info(args, result, evaluations, _restarts(args, objective, result, validation), tune_seconds)
     if args.out:
         robust = getattr(getattr(result.controller, "robust", None), "name", None)  # its name, e.g. "tanh"
         tuning.save_params(
@@ -261,11 +309,11 @@ def run(args):
             heldout=info["heldout"],
         )
     if args.plot:
-        _plot(args.plot, result, evaluations)
+        report.figure(args.plot, result, evaluations)
     if args.json:
         print_json(info)
         return 0
-    print(_report(info))
+    print(report.text(info))
     return 0
 
 
@@ -316,100 +364,9 @@ def _restarts(args, objective, result, validation) -> list[dict]:
             "best_loss": run.best_loss,
             "best_step": run.best_step,
             "skipped_steps": run.skipped_steps,
-            "validation": _summary(
+            "validation": report.summary(
                 tuning.evaluate(objective, with_values(result.controller, run.values), validation, tol=args.tol)
             ),
         }
         for run in result.restarts
     ]
-
-
-def _info(args, result, evaluations, restarts, tune_seconds) -> dict:
-    """The JSON report (`--json`; the text report is drawn from it)."""
-    return {
-        "system": args.system,
-        "controller": args.controller,
-        "t1": args.t1,
-        "objective": args.objective,
-        "tol": args.tol,
-        "tuned": list(result.values),
-        "steps": result.steps,
-        "best_step": result.best_step,
-        "stopped_early": result.stopped_early,
-        "skipped_steps": result.skipped_steps,
-        "initial_loss": result.initial_loss,
-        "final_loss": result.final_loss,
-        "loss_history": result.loss_history,
-        "failed_history": result.failed_history,
-        "params": result.values,
-        "tune_seconds": tune_seconds,
-        "restarts": restarts,
-        "winner": result.winner,
-        "chosen_on": "validation" if result.validated else "training",
-        "validation_members": args.validation,
-        "heldout_members": args.heldout,
-        "seed": args.seed,
-        "heldout": {name: _summary(e) for name, e in evaluations.items()},
-    }
-
-
-def _summary(evaluation: dict) -> dict:
-    """An evaluation without its per-member errors (for the JSON and the parameter file)."""
-    return {key: value for key, value in evaluation.items() if key != "final_errors"}
-
-
-def _plot(path, result, evaluations):
-    import matplotlib.pyplot as plt
-
-    from .. import plot
-
-    figure, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
-    plot.loss_curve(result.loss_history, ax=left)
-    plot.final_errors(
-        {"start": evaluations["start"]["final_errors"], "tuned": evaluations["tuned"]["final_errors"]},
-        tol=evaluations["tuned"]["tol"],
-        ax=right,
-    )
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-
-
-def _report(info) -> str:
-    lines = [
-        f"{info['system']}, {info['controller']}: tuned {', '.join(info['tuned'])} "
-        f"over {info['steps']} steps in {info['tune_seconds']:.1f} s "
-        f"(best at step {info['best_step']}{', stopped early' if info['stopped_early'] else ''})",
-        f"  training loss ({info['objective']}): {info['initial_loss']:.4g} -> {info['final_loss']:.4g}",
-    ]
-    for name, value in info["params"].items():
-        lines.append(f"  {name:>6} = {np.array2string(np.asarray(value), precision=4, max_line_width=120)}")
-    if len(info["restarts"]) > 1:
-        lines.append(
-            f"  {len(info['restarts'])} restarts, chosen on {info['validation_members']} validation starts "
-            f"(restart {info['winner']} won):"
-        )
-        for index, run in enumerate(info["restarts"]):
-            v = run["validation"]
-            low, high = v["converged_fraction_ci95"]
-            lines.append(
-                f"    restart {index}: training loss {run['best_loss']:.4g}, validation loss {v['loss']:.4g}, "
-                f"< {v['tol']:g}: {v['converged_fraction']:.3f} [{low:.3f}, {high:.3f}]"
-            )
-    lines.append(
-        f"  held-out: {info['heldout_members']} initial states (t1 = {info['t1']:g} s) drawn from --seed "
-        f"{info['seed']}'s held-out key, apart from the training and validation starts; 95 % Wilson intervals:"
-    )
-    tol = info["heldout"]["start"]["tol"]
-    lines.append(
-        f"    {'':<11} {'loss':>10} {f'< {tol:g}':>10} {'95 % CI':>15} {'failed':>7} "
-        f"{'err q50':>10} {'err q90':>10} {'peak |u|':>10}"
-    )
-    for name, e in info["heldout"].items():
-        q = e["final_error_quantiles"]
-        peak = e["peak_input"]["max"] if e["peak_input"] else float("nan")
-        low, high = e["converged_fraction_ci95"]
-        lines.append(
-            f"    {name:<11} {e['loss']:>10.4g} {e['converged_fraction']:>10.3f} {f'[{low:.3f}, {high:.3f}]':>15} "
-            f"{e['failed']:>7d} {q['0.5']:>10.3g} {q['0.9']:>10.3g} {peak:>10.3g}"
-        )
-    return "\n".join(lines)

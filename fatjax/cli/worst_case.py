@@ -1,24 +1,18 @@
 """`fatjax worst-case SYSTEM --budget B ...`: the worst initial state in the plant's default
 box, found by exploring it and refining the worst points by compass search, against random
 sampling with the same number of rollouts; as a table or JSON, and a figure of the worst
-trajectory and of the search's progress."""
+trajectory and of the search's progress. With `--out DIR` every batch of rollouts is kept in
+DIR, and the same command run again resumes an interrupted search."""
 
 from __future__ import annotations
 
 from .. import _defaults
-from ._common import (
-    UsageError,
-    add_setup_arguments,
-    add_solve_arguments,
-    nonnegative_float,
-    nonnegative_int,
-    output_file,
-    positive_float,
-    positive_int,
-    print_json,
-    setup_from_args,
-    solve_options,
-)
+from ._errors import UsageError
+from ._machine import add_machine_arguments
+from ._output import print_json
+from ._paths import output_dir, output_file
+from ._setup import add_setup_arguments, add_solve_arguments, setup_from_args, solve_options
+from ._types import nonnegative_float, nonnegative_int, positive_float, positive_int
 
 NAME = "worst-case"
 
@@ -43,7 +37,9 @@ def add_parser(subparsers):
     parser.add_argument(
         "--steps", type=positive_int, help="compass steps per start (default: what a quarter of the budget leaves)"
     )
-    parser.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default %(default)s)")
+    parser.add_argument(
+        "--seed", type=nonnegative_int, default=_defaults.SEED, help="random seed (default %(default)s)"
+    )
     parser.add_argument(
         "--bias",
         type=nonnegative_float,
@@ -62,12 +58,19 @@ def add_parser(subparsers):
         metavar="FILE",
         help="write a figure (PNG, PDF, ...) of the worst trajectory found and of the search's progress",
     )
+    parser.add_argument(
+        "--out",
+        type=output_dir,
+        metavar="DIR",
+        help="write each finished batch of rollouts to DIR (made if missing); resume a search found there",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    add_machine_arguments(parser, processes=False)
 
 
 def _plan(args, system) -> tuple[int, int, int]:
     """`(starts, steps, exploration)`, or a usage error, before anything is compiled."""
-    from .._worst_case import plan
+    from .._worst_case_search import plan
 
     size = system.state_dim * (1 if args.bias is None else 2)
     try:
@@ -119,6 +122,8 @@ def _info(args, setup, result) -> dict:
         "tol": args.tol,
         "best_so_far": search.best_so_far,
         "seconds": search.seconds + (0.0 if result.random is None else result.random.seconds),
+        "computed": result.computed,
+        "devices": result.devices,
         "search": _method(search),
         "random": None if result.random is None else _method(result.random),
         "order": args.order,
@@ -150,7 +155,8 @@ def _table(info: dict) -> str:
     if random is not None:
         lines.append(f"  random sampling ({random['evaluations']} draws): {random['final_error']:.4g}")
     lines += [
-        f"  {info['evaluations']} rollouts ({info['failed']} failed) in {info['seconds']:.1f} s (compile included)",
+        f"  {info['evaluations']} rollouts ({info['failed']} failed) in {info['seconds']:.1f} s (compile included), "
+        f"{info['computed']} of the search's solved here on {info['devices']} device(s)",
         f"  solved again at 100x tighter tolerances: {info['tight_final_error']:.4g}"
         + (
             " (sensitive: read the worst case as a sample of a chaotic or diverging loop, not a bound)"
@@ -170,6 +176,7 @@ def run(args):
     import numpy as np
 
     from .._options import MONTECARLO_OPTIONS
+    from .._settings import Execution
     from .._worst_case import worst_case
 
     result = worst_case(
@@ -183,6 +190,7 @@ def run(args):
         disturbance_bound=args.bias,
         tol=args.tol,
         options=solve_options(args, MONTECARLO_OPTIONS),
+        execution=Execution(out=args.out, progress=False),
     )
     info = _info(args, setup, result)
     if args.plot:

@@ -11,7 +11,7 @@ import numpy as np
 from matplotlib.animation import FuncAnimation, PillowWriter
 from matplotlib.patches import Circle, Polygon
 
-from ..systems import RollingBall
+from .._plants import RollingBall
 from .rollout import _heading, _label
 
 __all__ = ["animate"]

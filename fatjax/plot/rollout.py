@@ -5,7 +5,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ..systems import RollingBall
+from .._plants import RollingBall
 
 __all__ = ["dhat", "inputs", "overview", "states", "trace"]
 
