@@ -55,7 +55,8 @@ def main(argv=None) -> int:
         _common.write_documents("timing", _timings.renderings(_timings.load()))
         return 0
     _common.check_publishable(args.out)
-    out = args.out or tempfile.mkdtemp(prefix="fatjax-benchmarks-")
+    # Absolute: each script runs in benchmarks/, not where this command was given.
+    out = os.path.abspath(args.out) if args.out else tempfile.mkdtemp(prefix="fatjax-benchmarks-")
     failed = run(args.only or SCRIPTS, ["--quick"] if args.quick else ["--smoke"] if args.smoke else [], out)
     tables = _timings.renderings(_timings.load(out))
     if "speed" in tables:

@@ -34,16 +34,20 @@ import diffrax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import fatjax  # noqa: E402
+from fatjax import _defaults  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402
 
 METHODS = {"Tsit5": diffrax.Tsit5, "Dopri5": diffrax.Dopri5, "Dopri8": diffrax.Dopri8, "Bosh3": diffrax.Bosh3}
-CONTROLS = {"I": {}, "PI": {"pcoeff": 0.4, "icoeff": 0.3}}
+CONTROLS = {"I": {}, "PI": {"pcoeff": _defaults.PCOEFF, "icoeff": _defaults.ICOEFF}}
 TOL = 1e-2
 # The bar every row is held to: Tsit5 with diffrax's integral controller at rtol 1e-6 / atol
 # 1e-8, diffrax's own default step control at fatjax's tolerances.
 DEFAULT = ("Tsit5", "I", 1e-6)
+# fatjax's default, timed in the paired rounds wherever it is as accurate as the bar: the
+# diagram either confirms it or names what should replace it.
+IN_USE = (next(m for m in METHODS if m.lower() == _defaults.SOLVER), "PI", _defaults.RTOL)
 
 
 def _study(setup, n, method, control, rtol):
@@ -127,19 +131,18 @@ def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dic
 
 def confirm(results: dict, rounds: int = 5, candidates: int = 3) -> dict:
     """The candidates timed again against the bar in rounds (each round every configuration
-    once, the order rotated): the median over rounds of each one's time over the bar's in
-    the same round: single timings minutes apart move more on a shared machine than a
-    paired ratio does.
-    The candidates, by the single timings: on each plant its `candidates` cheapest at least
-    as accurate as the bar there, and on both plants the `candidates` best for both
-    (`choose`'s order)."""
+    once, the order rotated): the median of each one's time over the bar's in the same round,
+    since single timings minutes apart move more than a paired ratio. The candidates, by the
+    single timings: on each plant its `candidates` cheapest at least as accurate as the bar,
+    the `candidates` best for both plants (`choose`'s order), and fatjax's default."""
     single = _key_ratios(results["rows"])
     slower = _slower_plant(single)
     for_both = sorted((k for k in slower if k != DEFAULT), key=slower.get)
     out = {}
     for name, make in (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball)):
         here = sorted((k for k in single if name in single[k] and k != DEFAULT), key=lambda k: single[k][name])
-        keys = [DEFAULT, *dict.fromkeys(here[:candidates] + for_both[:candidates])]
+        in_use = [IN_USE] if name in single.get(IN_USE, {}) else []
+        keys = [DEFAULT, *dict.fromkeys(in_use + here[:candidates] + for_both[:candidates])]
         setup = make()
         studies = {key: _study(setup, results["n"], *key) for key in keys}
         for study in studies.values():
