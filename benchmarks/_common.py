@@ -97,11 +97,12 @@ RECORD_KEYS = ("schema", "benchmark", "command", "date", "commit", "machine", "s
 
 
 def commit() -> str:
-    """The checkout's commit, with `+` when tracked files have uncommitted changes."""
-    git = dict(capture_output=True, text=True, cwd=ROOT)
+    """The checkout's commit, with `+` when tracked files outside benchmarks/results/ (the
+    suite's own records and plots) have uncommitted changes."""
+    git, status = dict(capture_output=True, text=True, cwd=ROOT), ["git", "status", "--porcelain", "-uno"]
     try:
         sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], **git)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], **git)
+        dirty = subprocess.run([*status, "--", ".", ":!benchmarks/results"], **git)
     except OSError:
         return "unknown"
     return sha.stdout.strip() + ("+" if dirty.stdout.strip() else "") if sha.returncode == 0 else "unknown"
