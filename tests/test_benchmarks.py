@@ -142,3 +142,44 @@ def test_the_benchmarks_and_their_pages_stay_short():
     assert sum(n for path, n in lines.items() if path.endswith(".py")) <= 3500
     assert lines[os.path.join(folder, "README.md")] <= 100
     assert sum(1 for _ in open(os.path.join(ROOT, "README.md"))) <= 150
+
+
+def test_the_published_records_are_one_per_benchmark_each_from_a_clean_commit():
+    assert [name.removesuffix(".json") for name in RECORDS] == sorted(suite.SCRIPTS)
+    for name in RECORDS:
+        record = _common.load(os.path.join(_common.RESULTS, name))
+        assert record["benchmark"] == name.removesuffix(".json")
+        assert re.fullmatch(r"[0-9a-f]{7,40}", record["commit"]), (name, record["commit"])  # no "+": clean
+        assert re.fullmatch(r"\d{4}-\d\d-\d\dT.*", record["date"]), (name, record["date"])
+
+
+def test_every_timing_table_is_shown_and_is_its_rendering():
+    tables = _timings.renderings(_timings.load())
+    assert set(tables) == set(_timings.TABLES)
+    assert _common.stale("timing", tables) == []
+    shown = set()
+    for path in _common.DOCUMENTS:
+        with open(path) as file:
+            shown |= set(re.findall(r"<!-- timing: ([\w-]+) -->", file.read()))
+    assert shown == set(_timings.TABLES)
+
+
+def test_a_hand_edited_timing_table_is_stale(tmp_path):
+    tables = _timings.renderings(_timings.load())
+    page = tmp_path / "page.md"
+    page.write_text(_common.rewrite("# A page\n\n<!-- timing: speed -->\n<!-- /timing -->\n", "timing", tables))
+    assert tables["speed"] in page.read_text() and _common.stale("timing", tables, [str(page)]) == []
+    edited = re.sub(r"\d\.\d\d", "0.50", page.read_text(), count=1)
+    assert edited != page.read_text()
+    page.write_text(edited)
+    assert _common.stale("timing", tables, [str(page)]) == [f"{os.path.relpath(page, ROOT)}: speed"]
+
+
+def test_every_timing_table_names_the_date_commit_and_machine_of_its_records():
+    records = _timings.load()
+    for name, (needs, render) in _timings.TABLES.items():
+        footer = render(records).rsplit("\n\n", 1)[-1]
+        for need in needs:
+            record = records[need]
+            assert f"`python benchmarks/{need}.py` on {record['date'][:10]} at commit {record['commit']}" in footer
+            assert record["machine"]["cpu_model"] in footer, name
