@@ -51,6 +51,7 @@ nav:
       - Process noise: guides/noise.md
       - Many machines: guides/many-machines.md
       - Where does it do worst?: guides/worst-case.md
+      - How rare is a failure?: guides/rare-events.md
       - Tuning: guides/tuning.md
       - Why FAT stalls: guides/stall.md
       - Other plants and controllers: guides/plants-and-baselines.md

@@ -17,7 +17,7 @@ API_PAGES = {
     "Plants": ("systems", "_plants"),
     "Controllers": ("controller", "baselines", "gains", "robust", "basis"),
     "Disturbances and samplers": ("disturbances", "noise", "samplers"),
-    "Studies": ("_montecarlo", "_settings", "_compare", "_worst_case"),
+    "Studies": ("_montecarlo", "_settings", "_compare", "_worst_case", "_rare_event"),
     "Analysis": ("analysis",),
     "Devices": ("devices",),
 }

@@ -71,6 +71,7 @@ _NAMES = {
     "systems": ("AbstractSystem", "ControlAffine", "weighted_pseudoinverse", "wrap_angle", "wrap_angles"),
     "_plants": ("BrockettIntegrator", "ChainedForm", "KinematicCar", "RollingBall", "Unicycle", "UnicycleTrailer"),
     "_worst_case": ("WorstCaseResult", "worst_case"),
+    "_rare_event": ("RareEventResult", "rare_event"),
 }
 # Public as modules: fatjax.paper.unicycle(), ...
 _MODULES = ("constraints", "export", "loss", "paper", "statistics", "tune", "zoo")
@@ -100,6 +101,7 @@ if TYPE_CHECKING:  # what static tools see: the eager imports the table above st
     from ._montecarlo import MonteCarloResult, montecarlo
     from ._options import COMPARE_OPTIONS, MONTECARLO_OPTIONS, OBJECTIVE_OPTIONS, SolveOptions
     from ._plants import BrockettIntegrator, ChainedForm, KinematicCar, RollingBall, Unicycle, UnicycleTrailer
+    from ._rare_event import RareEventResult, rare_event
     from ._results import RESULTS, result_name
     from ._settings import (
         AbstractSolving,

@@ -60,6 +60,14 @@ CPU_CHUNK_SIZE = 256
 ACCELERATOR_CHUNK_SIZE = 1024
 WORST_CASE_BUDGET = 512
 
+# Rare events (subset simulation): a tenth of each level seeds the next, the share Au and
+# Beck found to balance the levels' count against each level's spread; the samples a level
+# are what keeps the interval narrow at the depth of the tail the issue's users ask about
+# (one in a million: six levels); past `max_levels` a probability is below 1e-10 anyway.
+RARE_EVENT_N = 3000
+RARE_EVENT_P0 = 0.1
+RARE_EVENT_MAX_LEVELS = 10
+
 # Tuning: the horizon (past it the e^t gains make the loop stiff) and the restarts: enough
 # that all of them rarely land in a poor basin at once on the tuning guide's command (the
 # site's defaults guide has the measurement).

@@ -83,6 +83,7 @@ AT_TEST_SIZE = {
         ("10_000", "16"),
     ),
     "guides/worst-case.md": (("budget=512", "budget=28, starts=2"),),
+    "guides/rare-events.md": (("n=3000)", "n=20, max_levels=1, t1=1.0)"),),
 }
 # What a page's examples write, where they say so.
 WRITES = {

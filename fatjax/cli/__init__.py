@@ -23,8 +23,9 @@ COMMANDS = {
     "montecarlo": "a Monte-Carlo stability study over many initial conditions",
     "tune": "tune a controller's gains by gradient descent on a closed-loop cost",
     "worst-case": "search the default box for the initial state with the largest final error",
+    "rare": "the probability of a rare failure, far below what a study can see",
 }
-STUDIES = ("montecarlo", "compare", "worst-case")  # commands whose --out DIR keeps finished chunks and resumes
+STUDIES = ("montecarlo", "compare", "worst-case", "rare")  # commands whose --out DIR keeps finished chunks and resumes
 
 
 class Terminated(KeyboardInterrupt):

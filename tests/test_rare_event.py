@@ -1,0 +1,173 @@
+"""Rare events (`fatjax.rare_event`, `fatjax rare`): subset simulation against probabilities
+known in closed form, the coverage of its 95 % interval over many repetitions, a closed loop
+whose failure probability is known exactly, resuming from a study folder, bad input refused
+before anything compiles, and the command line."""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fatjax
+from fatjax._rare_event import _interval, subset_simulation
+from fatjax.cli import main
+
+
+def _normal_tail(beta: float) -> float:
+    return 0.5 * math.erfc(beta / math.sqrt(2))
+
+
+def _linear(size: int):
+    """`u . a` with `|a| = 1`: above `beta` with probability exactly `Phi(-beta)`."""
+    a = np.ones(size) / math.sqrt(size)
+    return lambda u: u @ a
+
+
+@pytest.mark.parametrize("beta", [3.0, 4.75])
+def test_the_interval_covers_a_known_probability_at_its_nominal_rate(beta):
+    """Over 200 repetitions, the 95 % interval holds `Phi(-beta)` (1.3e-3 and 1.0e-6) between
+    90 % and 98 % of the time, and the estimates average to it."""
+    truth, rng = _normal_tail(beta), np.random.default_rng(0)
+    estimates, covered = [], 0
+    for _ in range(200):
+        probability, cov, levels, *_ = subset_simulation(_linear(3), 3, beta, rng=rng, n=1000, p0=0.1, max_levels=10)
+        low, high = _interval(probability, cov, levels, 1000)
+        covered += low <= truth <= high
+        estimates.append(probability)
+    assert 0.90 <= covered / 200 <= 0.98, covered / 200
+    standard_error = np.std(estimates) / math.sqrt(len(estimates))
+    assert abs(np.mean(estimates) - truth) < 3 * standard_error
+
+
+def test_its_cost_grows_with_the_logarithm_of_the_probability():
+    rng = np.random.default_rng(1)
+    *_, levels_shallow, _, _, reached = subset_simulation(_linear(2), 2, 2.0, rng=rng, n=500, p0=0.1, max_levels=10)
+    assert reached
+    _, _, levels_deep, _, values, reached = subset_simulation(_linear(2), 2, 5.0, rng=rng, n=500, p0=0.1, max_levels=10)
+    assert reached and np.all(np.isfinite(values))
+    # 2.3e-2 and 2.9e-7: a level a factor 10, the last one's share anywhere in (0.1, 1]
+    assert len(levels_shallow) == 2 and len(levels_deep) in (7, 8)
+    assert sum(level.solves for level in levels_deep) == 500 + (len(levels_deep) - 1) * 450
+
+
+def test_a_threshold_no_start_reaches_stops_the_levels_with_an_upper_bound():
+    """`u` bounded by the tanh: no level can climb past 1, so the levels stop, the estimate is
+    0, and the interval's upper end is what the last level can exclude."""
+    rng = np.random.default_rng(2)
+    probability, cov, levels, _, _, reached = subset_simulation(
+        lambda u: np.tanh(u[:, 0]), 1, 1.5, rng=rng, n=200, p0=0.1, max_levels=20
+    )
+    assert not reached and probability == 0 and math.isinf(cov)
+    low, high = _interval(probability, cov, levels, 200)
+    assert low == 0 and 0 < high < 0.1 ** (len(levels) - 1)
+
+
+def test_a_failed_rollout_counts_above_every_threshold():
+    rng = np.random.default_rng(3)
+    failing = lambda u: np.where(u[:, 0] > 2.5, np.nan, u[:, 0])  # noqa: E731
+    probability, *_ = subset_simulation(failing, 1, 1e9, rng=rng, n=1000, p0=0.1, max_levels=6)
+    assert probability == pytest.approx(_normal_tail(2.5), rel=0.5)
+
+
+# -- On a closed loop whose failure probability is known exactly.
+
+T1 = 1.0
+GAIN = 1.0
+
+
+def _plant():
+    """`x1' = u`, `x2` fixed: under FAT with a constant basis and gain 1, `x1'' = -x1' - x1`
+    from `x1'(0) = -x1(0)`, so `x1(t1) = phi x1(0)` with `phi` in closed form."""
+    return fatjax.ControlAffine(lambda x: jnp.array([[1.0], [0.0]]), state_dim=2, input_dim=1)
+
+
+def _phi(t1: float) -> float:
+    omega = math.sqrt(3) / 2
+    return math.exp(-t1 / 2) * (math.cos(omega * t1) - 0.5 / omega * math.sin(omega * t1))
+
+
+@pytest.fixture(scope="module")
+def loop():
+    controller = fatjax.FATController(fatjax.Polynomial(order=0), fatjax.ConstantGain([GAIN, GAIN]))
+    box = fatjax.Box([-1.0, -1e-3], [1.0, 1e-3])  # x2 never the largest error
+    return _plant(), controller, box
+
+
+def test_the_closed_loop_is_the_closed_form(loop):
+    system, controller, _ = loop
+    rollout = fatjax.simulate(system, controller, jnp.array([0.7, 0.0]), T1)
+    assert float(rollout.final_state[0]) == pytest.approx(_phi(T1) * 0.7, rel=1e-6)
+
+
+def test_a_closed_loops_failure_probability_is_within_its_interval(loop, tmp_path):
+    """Uniform `x1(0)` in [-1, 1] ends above `E = |phi| (1 - p)` with probability exactly
+    `p = 1e-4`; the estimate's interval holds it, for far fewer rollouts than plain sampling
+    would need, and a run started again on its folder computes nothing and agrees."""
+    system, controller, box = loop
+    p = 1e-4
+    threshold = abs(_phi(T1)) * (1 - p)
+    execution = fatjax.Execution(out=tmp_path / "rare")
+    arguments = dict(key=jax.random.key(0), n=500, t1=T1, box=box, execution=execution)
+    rare = fatjax.rare_event(system, controller, threshold, **arguments)
+    low, high = rare.probability_ci95
+    assert rare.reached and low <= p <= high
+    assert rare.solves == 500 + (len(rare.levels) - 1) * 450
+    assert rare.solves < 0.1 * rare.plain_solves
+    assert len(rare.failing_x0) > 0 and np.all(np.abs(rare.failing_x0[:, 0]) > 1 - 2 * p)
+    assert np.all(rare.failing_final_error > threshold)
+    again = fatjax.rare_event(system, controller, threshold, **arguments)
+    assert again.computed == 0 and again.probability == rare.probability
+
+
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        (dict(threshold=0.0), "threshold"),
+        (dict(threshold=[1.0, 2.0]), "threshold"),
+        (dict(n=1), "n"),
+        (dict(n=1000, p0=0.3), "p0"),
+        (dict(p0=1.5), "p0"),
+        (dict(max_levels=-1), "max_levels"),
+        (dict(box=([0.0], [1.0])), "box"),
+        (dict(t1=-1.0), "t1"),
+    ],
+)
+def test_bad_input_names_the_argument(loop, kwargs, word):
+    system, controller, _ = loop
+    kwargs = {"threshold": 0.1, **kwargs}
+    with pytest.raises((TypeError, ValueError), match=word):
+        fatjax.rare_event(system, controller, kwargs.pop("threshold"), key=jax.random.key(0), **kwargs)
+
+
+# -- The command line.
+
+
+def test_cli_json(capsys):
+    argv = ["rare", "unicycle", "--above", "3", "--n", "20", "--max-levels", "1", "--t1", "1", "--json"]
+    assert main(argv) == 0
+    info = json.loads(capsys.readouterr().out)
+    low, high = info["probability_ci95"]
+    assert low <= info["probability"] <= high
+    assert info["solves"] == 20 * len(info["levels"]) - 2 * (len(info["levels"]) - 1)
+    assert {"probability", "probability_ci95", "solves", "levels", "failing_x0"} <= set(info)
+
+
+@pytest.mark.parametrize(
+    "argv, word",
+    [
+        (["--above", "0"], "--above"),
+        (["--above", "nan"], "--above"),
+        (["--n", "1000", "--p0", "0.3"], "--p0"),
+        (["--p0", "0"], "--p0"),
+        (["--max-levels", "-1"], "--max-levels"),
+        (["--t1", "-1"], "--t1"),
+    ],
+)
+def test_cli_bad_input_exits_2(capsys, argv, word):
+    assert main(["rare", "unicycle", *argv]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and word in lines[0] and captured.out == ""
