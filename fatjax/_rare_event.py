@@ -68,7 +68,6 @@ class Level:
 
     threshold: float  # the level's final error (the last level's: the threshold asked about)
     fraction: float  # the share of the level's samples above it
-    cov: float  # that share's coefficient of variation (the chains' correlation counted)
     acceptance: float  # the acceptance rate of the chains that drew the level (nan: level 0)
     solves: int  # rollouts spent drawing the level
 
@@ -107,24 +106,6 @@ def _ranked(values: np.ndarray) -> np.ndarray:
     return np.where(np.isnan(values), np.inf, values)
 
 
-def _correlation(indicator: np.ndarray, fraction: float) -> float:
-    """Au and Beck's `gamma`: how much the correlation along the chains (rows of
-    `indicator`, whether each sample ends above the level) widens the share's variance."""
-    chains, length = indicator.shape
-    variance = fraction * (1 - fraction)
-    if length < 2 or variance == 0:
-        return 0.0
-    gamma = 0.0
-    for lag in range(1, length):
-        covariance = np.mean(indicator[:, :-lag] * indicator[:, lag:]) - fraction**2
-        gamma += 2 * (1 - lag / length) * covariance / variance
-    return max(gamma, 0.0)
-
-
-def _cov(fraction: float, n: int, gamma: float) -> float:
-    return math.sqrt((1 - fraction) / (fraction * n) * (1 + gamma)) if fraction > 0 else math.inf
-
-
 class _Chains:
     """Markov chains of conditional samples, each step one batch of rollouts: every chain
     proposes `rho u + sqrt(1 - rho^2) xi` and keeps it when it ends above `level`. The
@@ -152,12 +133,8 @@ class _Chains:
         return np.stack(chain, axis=1), np.stack(chain_values, axis=1), accepted
 
 
-def _level(values: np.ndarray, level: float, chains: int, acceptance: float, solves: int) -> Level:
-    """The share of `values` (chain-major, `chains` chains; 0: independent) above `level`."""
-    above = values > level
-    fraction = float(np.mean(above))
-    gamma = 0.0 if chains == 0 else _correlation(above.reshape(chains, -1), fraction)
-    return Level(float(level), fraction, _cov(fraction, len(values), gamma), acceptance, solves)
+def _level(values: np.ndarray, level: float, acceptance: float, solves: int) -> Level:
+    return Level(float(level), float(np.mean(values > level)), acceptance, solves)
 
 
 def _influence(total: np.ndarray, roots: np.ndarray, above: np.ndarray) -> None:
@@ -182,14 +159,14 @@ def subset_simulation(evaluate, size: int, threshold: float, *, rng, n: int, p0:
     values = _ranked(evaluate(u))
     # Each sample's root: the first level's sample its chains descend from.
     roots, influence = np.arange(n), np.zeros(n)
-    levels, conditioned, acceptance, solves, grown = [], -math.inf, math.nan, n, 0
+    levels, conditioned, acceptance, solves = [], -math.inf, math.nan, n
     for k in range(max_levels + 1):
         order = np.argsort(-values, kind="stable")
         level = 0.5 * (values[order[seeds - 1]] + values[order[seeds]])
         reached = not level < threshold
         if reached or k == max_levels or (levels and not level > conditioned):
             break
-        levels.append(_level(values, level, grown, acceptance, solves))
+        levels.append(_level(values, level, acceptance, solves))
         _influence(influence, roots, values > level)
         # The next level: a chain from each of the `seeds` samples above `level`.
         start, start_values = u[order[:seeds]], values[order[:seeds]]
@@ -200,8 +177,8 @@ def subset_simulation(evaluate, size: int, threshold: float, *, rng, n: int, p0:
         # Chain-major: row `c * length + t` is chain `c`'s sample `t`, its start first.
         u = np.concatenate([start[:, None], samples], axis=1).reshape(n, size)
         values = np.concatenate([start_values[:, None], sample_values], axis=1).reshape(n)
-        conditioned, grown = level, seeds
-    levels.append(_level(values, threshold, grown, acceptance, solves))
+        conditioned = level
+    levels.append(_level(values, threshold, acceptance, solves))
     _influence(influence, roots, values > threshold)
     probability = math.prod(level.fraction for level in levels)
     # The spread of log(probability): the first level's samples are independent, and every
