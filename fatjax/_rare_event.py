@@ -85,6 +85,7 @@ class RareEventResult:
     levels: tuple[Level, ...]
     failing_x0: np.ndarray  # the last level's starts that end above the threshold, distinct
     failing_final_error: np.ndarray  # their final errors (inf: the rollout failed)
+    largest: float  # the largest final error of any rollout (where unreached levels pile up: the box's worst)
     reached: bool  # False when the levels stopped climbing before the threshold (see `rare_event`)
     n: int
     p0: float
@@ -297,6 +298,7 @@ def rare_event(
         levels=levels,
         failing_x0=x0s,
         failing_final_error=values[failing][first],
+        largest=float(np.max(values)),
         reached=reached,
         n=n,
         p0=float(p0),

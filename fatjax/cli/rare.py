@@ -8,10 +8,9 @@ from __future__ import annotations
 
 from .. import _defaults
 from ._errors import UsageError
-from ._machine import add_machine_arguments
 from ._output import print_json
-from ._paths import output_dir
-from ._setup import add_setup_arguments, add_solve_arguments, setup_from_args, solve_options
+from ._searches import add_search_arguments, search_arguments
+from ._setup import add_setup_arguments, add_solve_arguments, setup_from_args
 from ._types import nonnegative_int, positive_float, positive_int
 
 NAME = "rare"
@@ -43,17 +42,7 @@ def add_parser(subparsers):
         default=_defaults.RARE_EVENT_MAX_LEVELS,
         help="at most this many levels: probabilities down to about p0^levels (default %(default)s)",
     )
-    parser.add_argument(
-        "--seed", type=nonnegative_int, default=_defaults.SEED, help="random seed (default %(default)s)"
-    )
-    parser.add_argument(
-        "--out",
-        type=output_dir,
-        metavar="DIR",
-        help="write each finished batch of rollouts to DIR (made if missing); resume a run found there",
-    )
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    add_machine_arguments(parser, processes=False)
+    add_search_arguments(parser, "a run")
 
 
 def _check(args) -> None:
@@ -77,6 +66,7 @@ def _info(args, setup, result) -> dict:
         "solves": result.solves,
         "plain_solves": result.plain_solves,
         "reached": result.reached,
+        "largest": result.largest,
         "levels": [
             {"threshold": lv.threshold, "fraction": lv.fraction, "acceptance": lv.acceptance, "solves": lv.solves}
             for lv in result.levels
@@ -109,7 +99,8 @@ def _table(info: dict) -> str:
     ]
     if not info["reached"]:
         lines.append(
-            "  the levels stopped climbing before the threshold (or ran out): no start that reaches it was found"
+            "  the levels stopped climbing before the threshold (or ran out): no start that reaches it was found;"
+            f" the largest final error found is {info['largest']:.4g}"
         )
     return "\n".join(lines)
 
@@ -118,23 +109,16 @@ def run(args):
     _check(args)
     setup = setup_from_args(args)
 
-    import jax
-
-    from .._options import MONTECARLO_OPTIONS
     from .._rare_event import rare_event
-    from .._settings import Execution
 
     result = rare_event(
         setup.system,
         setup.controller,
         args.above,
-        key=jax.random.key(args.seed),
         n=args.n,
         p0=args.p0,
         max_levels=args.max_levels,
-        t1=setup.t1,
-        options=solve_options(args, MONTECARLO_OPTIONS),
-        execution=Execution(out=args.out, progress=False),
+        **search_arguments(args, setup),
     )
     info = _info(args, setup, result)
     if args.json:

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 from .. import _defaults
 from ._errors import UsageError
-from ._machine import add_machine_arguments
 from ._output import print_json
-from ._paths import output_dir, output_file
-from ._setup import add_setup_arguments, add_solve_arguments, setup_from_args, solve_options
-from ._types import nonnegative_float, nonnegative_int, positive_float, positive_int
+from ._paths import output_file
+from ._searches import add_search_arguments, search_arguments
+from ._setup import add_setup_arguments, add_solve_arguments, setup_from_args
+from ._types import nonnegative_float, positive_float, positive_int
 
 NAME = "worst-case"
 
@@ -38,9 +38,6 @@ def add_parser(subparsers):
         "--steps", type=positive_int, help="compass steps per start (default: what a quarter of the budget leaves)"
     )
     parser.add_argument(
-        "--seed", type=nonnegative_int, default=_defaults.SEED, help="random seed (default %(default)s)"
-    )
-    parser.add_argument(
         "--bias",
         type=nonnegative_float,
         metavar="B",
@@ -58,14 +55,7 @@ def add_parser(subparsers):
         metavar="FILE",
         help="write a figure (PNG, PDF, ...) of the worst trajectory found and of the search's progress",
     )
-    parser.add_argument(
-        "--out",
-        type=output_dir,
-        metavar="DIR",
-        help="write each finished batch of rollouts to DIR (made if missing); resume a search found there",
-    )
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    add_machine_arguments(parser, processes=False)
+    add_search_arguments(parser, "a search")
 
 
 def _plan(args, system) -> tuple[int, int, int]:
@@ -172,25 +162,19 @@ def run(args):
     setup = setup_from_args(args)
     _plan(args, setup.system)  # before anything is compiled
 
-    import jax
     import numpy as np
 
-    from .._options import MONTECARLO_OPTIONS
-    from .._settings import Execution
     from .._worst_case import worst_case
 
     result = worst_case(
         setup.system,
         setup.controller,
-        key=jax.random.key(args.seed),
         budget=args.budget,
         starts=args.starts,
         steps=args.steps,
-        t1=setup.t1,
         disturbance_bound=args.bias,
         tol=args.tol,
-        options=solve_options(args, MONTECARLO_OPTIONS),
-        execution=Execution(out=args.out, progress=False),
+        **search_arguments(args, setup),
     )
     info = _info(args, setup, result)
     if args.plot:
