@@ -5,6 +5,7 @@ that are rendered from records. Not part of the fatjax package."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import importlib.util
 import json
@@ -24,14 +25,11 @@ TOL = 1e-2  # what a study calls converged: max_j |e_j(t1)| < TOL
 
 
 def use_cpu_cores(k: int | None = None) -> None:
-    """`k` JAX CPU devices (one per core by default), as the CLI starts JAX; a no-op where JAX
-    has started."""
+    """`k` JAX CPU devices (one per core by default), as the CLI starts JAX; a no-op where JAX has started."""
     import fatjax
 
-    try:
+    with contextlib.suppress(RuntimeError):
         fatjax.use_cpu_cores(k)
-    except RuntimeError:
-        pass
 
 
 def timed(function):
@@ -55,6 +53,16 @@ def spread(values) -> dict:
     """The median and range of a ratio over alternating rounds."""
     values = [float(v) for v in values]
     return {"median": statistics.median(values), "min": min(values), "max": max(values), "rounds": values}
+
+
+def pyplot():
+    """matplotlib's pyplot, drawing into files only (the Agg backend: no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def have(module: str) -> bool:
@@ -82,10 +90,8 @@ def machine() -> dict:
         except (ImportError, AttributeError):
             info[name] = None
     if "jax" in sys.modules:
-        import jax
-
-        info["device_kind"] = jax.devices()[0].device_kind
-        info["devices"] = jax.device_count()
+        devices = sys.modules["jax"].devices()
+        info["device_kind"], info["devices"] = devices[0].device_kind, len(devices)
     info["load_average"] = os.getloadavg()[0]
     return info
 
@@ -246,8 +252,7 @@ def _pattern(kind: str) -> re.Pattern:
 def rewrite(text: str, kind: str, tables: dict[str, str]) -> str:
     """`text` with each `<!-- KIND: NAME -->` block's body replaced by `tables[NAME]`."""
     return _pattern(kind).sub(
-        lambda m: m.group(1) + tables[m["name"]].rstrip("\n") + "\n" + m.group(4) if m["name"] in tables else m[0],
-        text,
+        lambda m: m.group(1) + tables[m["name"]].rstrip("\n") + "\n" + m.group(4) if m["name"] in tables else m[0], text
     )
 
 

@@ -38,12 +38,8 @@ def from_diffrax(name: str) -> dict:
         a[i + 1, : len(row)] = row
     # First same as last: the last stage is the field at the solution, which the next step reuses.
     assert tableau.fsal and np.array_equal(a[-1, :-1], np.asarray(tableau.b_sol)[:-1]), name
-    return {
-        "a": a.tolist(),
-        "c": [0.0, *map(float, tableau.c)],
-        "b_error": [float(b) for b in tableau.b_error],
-        "error_order": float(method.error_order(None)),
-    }
+    b_error, order = [float(b) for b in tableau.b_error], float(method.error_order(None))
+    return {"a": a.tolist(), "c": [0.0, *map(float, tableau.c)], "b_error": b_error, "error_order": order}
 
 
 def load() -> dict:
@@ -52,8 +48,7 @@ def load() -> dict:
 
 
 def _step(name: str, tableau: dict, system: str) -> str:
-    """One step on a closed loop: the stages (each `f dt`) into `k`, the candidate into
-    `stage`, its field into `f_new`."""
+    """One step on a closed loop: stages (each `f dt`) into `k`, the candidate into `stage`, its field into `f_new`."""
     a, c, field = tableau["a"], tableau["c"], FIELDS[system]
     stages = len(a)
     lines = [

@@ -47,36 +47,25 @@ def _table(header: list[str], rows: list[list[str]], align: str = "---:") -> str
     return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows])
 
 
-def _sizes(records: dict, system: str) -> list[str]:
-    return list(records["whole_process"]["results"]["plants"].get(system, {}))
-
-
 def speed(records: dict) -> str:
     """The README's table: the time to an answer against each peer, both paper plants."""
-    whole, base = records["whole_process"]["results"], records["baselines"]["results"]
-    gradients = records["gradients"]["results"]
-    peer = "numba Tsit5, PI"
+    whole, base, gradients = (records[name]["results"] for name in ("whole_process", "baselines", "gradients"))
+    sizes = {system: list(whole["plants"].get(system, {})) for system in PLANTS}
 
     def whole_row(i: int, label: str) -> list[str]:
         cells = []
-        for system in PLANTS:
-            sizes = _sizes(records, system)
-            cells.append(
-                f"{_spread(whole['plants'][system][sizes[i]]['time_vs_numba'][label][peer])} at {int(sizes[i]):,}"
-                if i < len(sizes) and label in whole["plants"][system][sizes[i]]["time_vs_numba"]
-                else "-"
-            )
+        for system, n in sizes.items():
+            ratios = whole["plants"][system][n[i]]["time_vs_numba"] if i < len(n) else {}
+            cells.append(f"{_spread(ratios[label]['numba Tsit5, PI'])} at {int(n[i]):,}" if label in ratios else "-")
         return cells
 
-    sizes = {system: _sizes(records, system) for system in PLANTS}
     rows = [["whole process, defaults, against hand-written numba (same method and step control)"]]
     rows[0] += whole_row(0, "fatjax (defaults)")
     if all(len(s) > 1 for s in sizes.values()):
         rows.append(["the same, larger studies", *whole_row(1, "fatjax (defaults)")])
     choices = {label for s in whole["plants"].values() for size in s.values() for label in size["time_vs_numba"]}
     for label in sorted(choices - {"fatjax (defaults)"}):
-        flags = label.removeprefix("fatjax ")
-        rows.append([f"the same with `{flags}`", *whole_row(0, label)])
+        rows.append([f"the same with `{label.removeprefix('fatjax ')}`", *whole_row(0, label)])
     plain = whole["plain"]
     label = f"whole process against a plain `vmap(diffeqsolve)` script ({plain['members']:,} members)"
     rows.append([label, _spread(plain["time_vs_plain_diffrax"]), "-"])
@@ -114,14 +103,9 @@ def whole_process(records: dict) -> str:
 def baselines(records: dict) -> str:
     """Members solved a second at the largest size, and fatjax's time against each peer."""
     base = records["baselines"]["results"]
-    labels = list(next(iter(base.values()))["sizes"].values())[-1]["rows"]
-    rows = []
-    for label in labels:
-        cells = []
-        for system in PLANTS:
-            row = list(base[system]["sizes"].values())[-1]["rows"].get(label, {})
-            cells.append(row.get("skipped", "-") if "traj_per_s" not in row else f"{row['traj_per_s']:.4g}")
-        rows.append([label, *cells])
+    largest = {system: list(plant["sizes"].values())[-1]["rows"] for system, plant in base.items()}
+    cell = lambda row: row.get("skipped", "-") if "traj_per_s" not in row else f"{row['traj_per_s']:.4g}"
+    rows = [[label, *(cell(largest[s].get(label, {})) for s in PLANTS)] for label in next(iter(largest.values()))]
     header = ["members solved a second", *(f"{PLANTS[s]} ({base[s]['members']:,})" for s in PLANTS)]
     return _table(header, rows) + _footer(records, "baselines")
 
@@ -135,8 +119,7 @@ def work_precision(records: dict) -> str:
             by.setdefault((row["method"], row["control"], row["rtol"]), {})[plant] = row["time_vs_bar"]
     rows = [[f"{m}, {c}, rtol {r:g}", *(_ratio(ratios.get(p)) for p in PLANTS)] for (m, c, r), ratios in by.items()]
     bar = ", ".join(str(v) for v in results["default"])
-    choice = results.get("choice") or {}
-    chosen = choice.get("both", {})
+    chosen = (results.get("choice") or {}).get("both", {})
     note = f"\n\nChosen for both plants: {chosen.get('method')}, {chosen.get('control')}, rtol {chosen.get('rtol')}."
     table = _table([f"time against the bar ({bar}), paired rounds", *PLANTS.values()], rows)
     return table + (note if chosen else "") + _footer(records, "work_precision")
@@ -144,25 +127,19 @@ def work_precision(records: dict) -> str:
 
 def gradients(records: dict) -> str:
     results = records["gradients"]["results"]
-    rows = []
-    for name in next(iter(results.values()))["adjoints"]:
-        by = [results[s]["adjoints"][name] for s in PLANTS]
-        rows.append([f"`{name}`", *(f"{_ratio(a['time_vs_forward'])} ({a['temp_mib'] or 0:.0f} MiB)" for a in by)])
+    cell = lambda adjoint: f"{_ratio(adjoint['time_vs_forward'])} ({adjoint['temp_mib'] or 0:.0f} MiB)"
+    adjoints = next(iter(results.values()))["adjoints"]
+    rows = [[f"`{name}`", *(cell(results[s]["adjoints"][name]) for s in PLANTS)] for name in adjoints]
     header = ["adjoint: time against the forward solve (peak memory)", *PLANTS.values()]
     return _table(header, rows) + _footer(records, "gradients")
 
 
 def groups(records: dict) -> str:
-    rows = [
-        [
-            PLANTS[r["system"]],
-            f"{r['group']}{'' if r['lockstep'] else ' (independent)'}",
-            _ratio(r["cpu_time_vs_default"]),
-            f"{r['steps_mean']:.0f}",
-            f"{r['max_final_error_difference']:.1e}",
-        ]
-        for r in records["groups"]["results"]["rows"]
-    ]
+    rows = []
+    for r in records["groups"]["results"]["rows"]:
+        group = f"{r['group']}{'' if r['lockstep'] else ' (independent)'}"
+        error = f"{r['max_final_error_difference']:.1e}"
+        rows.append([PLANTS[r["system"]], group, _ratio(r["cpu_time_vs_default"]), f"{r['steps_mean']:.0f}", error])
     header = "plant|members a device solves together|CPU time against the default (256)|steps, mean".split("|")
     header.append("largest final-error difference")
     return _table(header, rows) + _footer(records, "groups")
@@ -191,16 +168,10 @@ def noise(records: dict) -> str:
     return _table(header, rows) + _footer(records, "noise")
 
 
-# Block name -> (the records it reads, its rendering).
-TABLES = {
-    "speed": (("whole_process", "baselines", "gradients"), speed),
-    "whole-process": (("whole_process",), whole_process),
-    "baselines": (("baselines",), baselines),
-    "work-precision": (("work_precision",), work_precision),
-    "gradients": (("gradients",), gradients),
-    "groups": (("groups",), groups),
-    "mpc": (("mpc",), mpc),
-    "noise": (("noise",), noise),
+# Block name -> (the records it reads, its rendering); a table of one record is named after it.
+TABLES = {"speed": (("whole_process", "baselines", "gradients"), speed)} | {
+    render.__name__.replace("_", "-"): ((render.__name__,), render)
+    for render in (whole_process, baselines, work_precision, gradients, groups, mpc, noise)
 }
 
 

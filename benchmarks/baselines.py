@@ -105,46 +105,25 @@ def numpy_field(system: str):
 def plain_diffrax(system: str):
     """`jax.vmap(diffrax.diffeqsolve)` over every member in one call: final states and steps."""
     m = len(GAINS[system][0])
-    ts = jnp.linspace(0.0, T1, N_POINTS)
+    term, saveat = diffrax.ODETerm(jax_field(system)), diffrax.SaveAt(ts=jnp.linspace(0.0, T1, N_POINTS))
     controller = diffrax.PIDController(rtol=RTOL, atol=ATOL, pcoeff=_defaults.PCOEFF, icoeff=_defaults.ICOEFF)
+    options = dict(saveat=saveat, stepsize_controller=controller, max_steps=_defaults.STUDY_MAX_STEPS, throw=False)
 
     def one(x0):
-        solution = diffrax.diffeqsolve(
-            diffrax.ODETerm(jax_field(system)),
-            diffrax.Tsit5(),
-            0.0,
-            T1,
-            None,
-            (x0, jnp.zeros((3, m))),
-            saveat=diffrax.SaveAt(ts=ts),
-            stepsize_controller=controller,
-            max_steps=_defaults.STUDY_MAX_STEPS,
-            throw=False,
-        )
+        solution = diffrax.diffeqsolve(term, diffrax.Tsit5(), 0.0, T1, None, (x0, jnp.zeros((3, m))), **options)
         return solution.ys[0][-1], solution.stats["num_steps"]
 
     return jax.jit(jax.vmap(one))
 
 
-def _study(setup, n: int, solving) -> fatjax.MonteCarloResult:
-    return fatjax.montecarlo(
-        setup.system,
-        setup.controller,
-        None,
-        n,
-        key=jax.random.key(0),
-        t1=T1,
-        n_points=N_POINTS,
-        solving=solving,
-        execution=fatjax.Execution(progress=False),
-    )
-
-
 def _fatjax_row(setup, n, repeats, solving=None) -> tuple[dict, fatjax.MonteCarloResult]:
-    first = _study(setup, n, solving)
-    times = [_study(setup, n, solving).seconds for _ in range(repeats)]
-    median = float(np.median(times))
-    return {"traj_per_s": n / median, "compile_s": first.compile_seconds, "run_s": times}, first
+    quiet = fatjax.Execution(progress=False)
+    study = lambda: fatjax.montecarlo(
+        *setup[:2], None, n, key=jax.random.key(0), t1=T1, n_points=N_POINTS, solving=solving, execution=quiet
+    )
+    first = study()
+    times = [study().seconds for _ in range(repeats)]
+    return {"traj_per_s": n / float(np.median(times)), "compile_s": first.compile_seconds, "run_s": times}, first
 
 
 def _peer_row(solve, n, repeats, reference) -> dict:
@@ -156,26 +135,17 @@ def _peer_row(solve, n, repeats, reference) -> dict:
 def _loop(solve, x0s, reference) -> dict:
     """`solve(x0) -> final x` over the rows of `x0s` in a Python loop."""
     finals, seconds = _common.timed(lambda: [solve(x0)[: reference.shape[1]] for x0 in x0s])
-    return {
-        "traj_per_s": len(x0s) / seconds,
-        "members": len(x0s),
-        "max_final_diff": float(np.max(np.abs(np.asarray(finals) - reference[: len(x0s)]))),
-    }
+    diff = float(np.max(np.abs(np.asarray(finals) - reference[: len(x0s)])))
+    return {"traj_per_s": len(x0s) / seconds, "members": len(x0s), "max_final_diff": diff}
 
 
-def _loops(system, x0s, reference, subset) -> dict:
+def _loops(system, x0s, reference) -> dict:
     from scipy.integrate import solve_ivp
 
     field, ts = numpy_field(system), np.linspace(0.0, T1, N_POINTS)
     y0 = lambda x0: np.concatenate([x0, np.zeros(3 * len(x0))])  # noqa: E731
-    rows = {
-        f"scipy solve_ivp {method} loop": _loop(
-            lambda x0: solve_ivp(field, (0, T1), y0(x0), method=method, t_eval=ts, rtol=RTOL, atol=ATOL).y[:, -1],
-            x0s[:subset],
-            reference,
-        )
-        for method in ("RK45", "LSODA")
-    }
+    ivp = lambda x0, method: solve_ivp(field, (0, T1), y0(x0), method=method, t_eval=ts, rtol=RTOL, atol=ATOL).y[:, -1]
+    rows = {f"scipy solve_ivp {m} loop": _loop(lambda x0: ivp(x0, m), x0s, reference) for m in ("RK45", "LSODA")}
     if not _common.have("control"):
         rows["python-control loop"] = _common.skipped("control")
         return rows
@@ -185,7 +155,7 @@ def _loops(system, x0s, reference, subset) -> dict:
     response = lambda x0: control.input_output_response(  # noqa: E731
         closed, ts, 0.0, y0(x0), solve_ivp_kwargs=dict(rtol=RTOL, atol=ATOL)
     ).states[:, -1]
-    rows["python-control loop"] = _loop(response, x0s[:subset], reference)
+    rows["python-control loop"] = _loop(response, x0s, reference)
     return rows
 
 
@@ -205,10 +175,9 @@ def run_plant(system: str, sizes, repeats: int, subset: int) -> dict:
             rows["numba"] = _peer_row(solve, n, repeats, reference)
         out["sizes"][str(n)] = {"steps_median": float(np.median(study.num_steps)), "rows": rows}
     rows["fatjax, Independent()"] = _fatjax_row(setup, n, repeats, fatjax.Independent())[0]
-    rows |= _loops(system, np.asarray(x0s), np.asarray(reference), subset)
+    rows |= _loops(system, np.asarray(x0s)[:subset], np.asarray(reference))
     mine = rows["fatjax"]["traj_per_s"]
-    loops = [k for k in rows if k.startswith("scipy")]
-    fastest = max(loops, key=lambda k: rows[k]["traj_per_s"])
+    fastest = max((k for k in rows if k.startswith("scipy")), key=lambda k: rows[k]["traj_per_s"])
     peers = {"plain_diffrax": "plain vmap(diffeqsolve)", "numba": "numba", "python_control": "python-control loop"}
     out["time_vs"] = {key: rows[k]["traj_per_s"] / mine for key, k in peers.items() if "traj_per_s" in rows.get(k, {})}
     out["time_vs"]["scipy"] = rows[fastest]["traj_per_s"] / mine
@@ -228,17 +197,12 @@ def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dic
 
 
 def plot(results: dict, path: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _common.pyplot()
     figure, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4), squeeze=False)
     for axis, (system, plant) in zip(axes[0], results.items()):
         sizes = [int(n) for n in plant["sizes"]]
         for label in plant["sizes"][str(sizes[0])]["rows"]:
-            ys = [plant["sizes"][str(n)]["rows"][label]["traj_per_s"] for n in sizes]
-            axis.loglog(sizes, ys, "o-", label=label)
+            axis.loglog(sizes, [plant["sizes"][str(n)]["rows"][label]["traj_per_s"] for n in sizes], "o-", label=label)
         for label, row in plant["sizes"][str(sizes[-1])]["rows"].items():
             if "loop" in label and "traj_per_s" in row:
                 axis.axhline(row["traj_per_s"], linestyle=":", color="gray")

@@ -3,22 +3,21 @@ rollout of the same batch, and diffrax's adjoints against each other.
 
     python benchmarks/gradients.py [--quick | --smoke] [--out DIR]
 
-For each of the paper's plants, at `fatjax tune`'s defaults (t1 = 5 s, batch 32, its
-default parameters and cost; JAX started as `fatjax tune` starts it, one CPU device on
-one thread, `fatjax.use_cpu_cores(1)`): the forward loss and `value_and_grad` (as `tune` steps
-with it: per-member gradients, failed ones masked), each jit-compiled, compile time
-apart from the median of repeats (each gradient timed in turn with the forward, round
-after round, its ratio to the forward runs of its own rounds), and
-their ratio `time_vs_forward` (under the objective's default adjoint,
-`fatjax.StoredStepsAdjoint`). Then the same gradient under
-each adjoint (`StoredStepsAdjoint`; diffrax's `RecursiveCheckpointAdjoint`, the default
-of a plain `SolveOptions`, whose memory is bounded through `max_steps`, also with 16 and
-1,024 checkpoints; `BacksolveAdjoint`, which solves a second ODE backwards;
-`DirectAdjoint`; `ForwardMode`, `jacfwd`), with the XLA peak temporary memory of each
-compiled program (`memory_analysis()`) and its gradient's largest relative difference
-from the default's. Last, the objective's step control (diffrax's integral controller)
-against the studies' default, the PI controller: the default gradient under each, timed
-in turn, with their step counts and how far their loss and gradient differ.
+For each of the paper's plants, at `fatjax tune`'s defaults (t1 = 5 s, batch 32, its default
+parameters and cost; JAX started as `fatjax tune` starts it, one CPU device on one thread,
+`fatjax.use_cpu_cores(1)`): the forward loss and `value_and_grad` (as `tune` steps with it:
+per-member gradients, failed ones masked), each jit-compiled, compile time apart from the
+median of repeats (each gradient timed in turn with the forward, round after round, its ratio
+to the forward runs of its own rounds), and their ratio `time_vs_forward` (under the
+objective's default adjoint, `fatjax.StoredStepsAdjoint`). Then the same gradient under each
+adjoint (`StoredStepsAdjoint`; diffrax's `RecursiveCheckpointAdjoint`, the default of a plain
+`SolveOptions`, whose memory is bounded through `max_steps`, also with 16 and 1,024
+checkpoints; `BacksolveAdjoint`, which solves a second ODE backwards; `DirectAdjoint`;
+`ForwardMode`, `jacfwd`), with the XLA peak temporary memory of each compiled program
+(`memory_analysis()`) and its gradient's largest relative difference from the default's.
+Last, the objective's step control (diffrax's integral controller) against the studies'
+default, the PI controller: the default gradient under each, timed in turn, with their step
+counts and how far their loss and gradient differ.
 """
 
 from __future__ import annotations
@@ -65,16 +64,8 @@ def _compile(jitted, args) -> dict:
     compiled, compile_s = _common.timed(lambda: jitted.lower(*args).compile())
     value, _ = _common.timed(lambda: compiled(*args))
     memory = compiled.memory_analysis()
-    return {
-        "program": lambda: compiled(*args),
-        "value": value,
-        "compile_s": compile_s,
-        "temp_mib": None if memory is None else memory.temp_size_in_bytes / 2**20,
-    }
-
-
-def _median_spread(seconds: list) -> dict:
-    return {"run_ms_median": 1e3 * statistics.median(seconds), "run_ms_spread": 1e3 * (max(seconds) - min(seconds))}
+    temp_mib = None if memory is None else memory.temp_size_in_bytes / 2**20
+    return {"program": lambda: compiled(*args), "value": value, "compile_s": compile_s, "temp_mib": temp_mib}
 
 
 def _time_pair(forward: dict, gradient: dict, repeats: int) -> dict:
@@ -82,13 +73,14 @@ def _time_pair(forward: dict, gradient: dict, repeats: int) -> dict:
     spell of the machine falls on both alike; the gradient's ratio is to the forward runs of
     its own pair, whose figures are returned. Pairs, not rounds of every program: a forward
     run right after a large program starts with cold caches, which flatters every ratio."""
+    spread = lambda s: {"run_ms_median": 1e3 * statistics.median(s), "run_ms_spread": 1e3 * (max(s) - min(s))}
     forward_s, gradient_s = [], []
     for _ in range(repeats):
         forward_s.append(_common.timed(forward["program"])[1])
         gradient_s.append(_common.timed(gradient["program"])[1])
     del gradient["program"]
-    gradient.update(_median_spread(gradient_s))
-    paired = _median_spread(forward_s)
+    gradient.update(spread(gradient_s))
+    paired = spread(forward_s)
     gradient["time_vs_forward"] = gradient["run_ms_median"] / paired["run_ms_median"]
     return paired
 
@@ -101,24 +93,15 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
     theta = tuning.unconstrain(start, controller)
     x0s = fatjax.box_batches(*default_box(setup.system), batch)(jax.random.PRNGKey(0))
     cost = Cost(1.0, 0.01, 10.0)
-
-    def objective(**changes):
-        return Objective(setup.system, cost, TUNING_T1, options=OBJECTIVE_OPTIONS.replace(**changes))
-
-    def parameterise(theta):
-        return fatjax.with_values(controller, tuning.constrain(theta, start, controller))
-
+    objective = lambda **changes: Objective(setup.system, cost, TUNING_T1, options=OBJECTIVE_OPTIONS.replace(**changes))
+    parameterise = lambda theta: fatjax.with_values(controller, tuning.constrain(theta, start, controller))
     args = (theta, x0s)
     forward = _compile(jax.jit(lambda theta, x0s: objective()(parameterise(theta), x0s)), args)
-    gradients = {}
-    for adjoint_name in adjoints:
-        adjoint = ADJOINTS[adjoint_name]()
-        step = jax.jit(lambda theta, x0s: objective(adjoint=adjoint).value_and_grad(parameterise, theta, x0s))
-        gradients[adjoint_name] = _compile(step, args)
+    step = lambda **changes: jax.jit(lambda theta, x0s: objective(**changes).value_and_grad(parameterise, theta, x0s))
+    gradients = {adjoint: _compile(step(adjoint=ADJOINTS[adjoint]()), args) for adjoint in adjoints}
     # The objective's step control (the integral controller) against the studies' default
     # (the PI controller): the default gradient under each, timed in turn.
-    pi = jax.jit(lambda theta, x0s: objective(pcoeff=PCOEFF, icoeff=ICOEFF).value_and_grad(parameterise, theta, x0s))
-    pi = _compile(pi, args)
+    pi = _compile(step(pcoeff=PCOEFF, icoeff=ICOEFF), args)
     _time_pair(gradients["stored_steps"], pi, repeats)
     # The forward's figures are those of the headline (the first) adjoint's pair.
     paired = [_time_pair(forward, measured, repeats) for measured in gradients.values()]
@@ -136,13 +119,11 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
         "forward": forward,
         "adjoints": {},
     }
-    reference = None
+    flat = lambda grads: np.asarray(ravel_pytree(grads)[0])
+    reference = flat(gradients["stored_steps"]["value"][1])  # the default adjoint's
     for adjoint_name, measured in gradients.items():
         (_, grad_members), grads = measured.pop("value")
-        flat = np.asarray(ravel_pytree(grads)[0])
-        if reference is None:
-            reference = flat
-        measured["grad_rel_diff"] = float(np.max(np.abs(flat - reference)) / np.max(np.abs(reference)))
+        measured["grad_rel_diff"] = float(np.max(np.abs(flat(grads) - reference)) / np.max(np.abs(reference)))
         measured["failed"] = int(np.sum(grad_members.failed))
         row["adjoints"][adjoint_name] = measured
     row["time_vs_forward"] = row["adjoints"]["stored_steps"]["time_vs_forward"]
@@ -154,8 +135,7 @@ def _case(name: str, make, batch: int, repeats: int, adjoints) -> dict:
         "time_vs_integral": pi["time_vs_forward"],  # its time over the objective's (integral) gradient's
         "solver_steps_mean": float(np.mean(pi_members.num_steps)),
         "loss_rel_diff": abs(float(pi_loss) - row["loss"]) / abs(row["loss"]),
-        "grad_rel_diff": float(np.max(np.abs(np.asarray(ravel_pytree(pi_grads)[0]) - reference)))
-        / float(np.max(np.abs(reference))),
+        "grad_rel_diff": float(np.max(np.abs(flat(pi_grads) - reference)) / np.max(np.abs(reference))),
     }
     return row
 

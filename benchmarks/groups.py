@@ -15,10 +15,8 @@ without lockstep, in alternating rounds:
 - the accuracy: the largest final-error difference to every member solved alone by
   Dopri8 at 1e-12, and the members a `1e-2` decision puts on the other side.
 
-`cpu_time_vs_default` is each configuration's CPU time over the default group's (256).
-
-montecarlo's default group on a CPU (256, `fatjax.Execution.chunk_size=None`) is chosen
-from it.
+`cpu_time_vs_default` is each configuration's CPU time over the default group's: montecarlo's
+default on a CPU (256, `fatjax.Execution.chunk_size=None`) is chosen from it.
 """
 
 from __future__ import annotations
@@ -46,8 +44,7 @@ SETUPS = {"unicycle": fatjax.paper.unicycle, "rolling-ball": fatjax.paper.rollin
 
 
 def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dict:
-    """`{"rows": [...]}`, a row per plant and configuration (the module docstring says what
-    each holds)."""
+    """`{"rows": [...]}`, a row per plant and configuration (the module docstring says what each holds)."""
     if smoke:
         plants, groups, rounds = {"unicycle": 64}, (8, 32), 1
     elif quick:
@@ -63,15 +60,9 @@ def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dic
         configurations = [(g, True) for g in groups] + [(groups[-1], False)]
 
         def study(group, lockstep, members=n):
-            return fatjax.montecarlo(
-                setup.system,
-                setup.controller,
-                n=members,
-                key=key,
-                t1=setup.t1,
-                solving=fatjax.Lockstep() if lockstep else fatjax.Independent(),
-                execution=fatjax.Execution(chunk_size=group, progress=False),
-            )
+            solving = fatjax.Lockstep() if lockstep else fatjax.Independent()
+            execution = fatjax.Execution(chunk_size=group, progress=False)
+            return fatjax.montecarlo(*setup[:2], n=members, key=key, t1=setup.t1, solving=solving, execution=execution)
 
         for group, lockstep in configurations:
             study(group, lockstep, min(n, 2 * group * len(devices)))  # compiles the chunk
@@ -85,23 +76,22 @@ def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dic
         for (group, lockstep), result in results.items():
             run_s = statistics.median(wall[group, lockstep])
             errors = _common.final_errors(setup.system, result.final_state)
-            rows.append(
-                {
-                    "system": name,
-                    "group": group,
-                    "lockstep": lockstep,
-                    "n": n,
-                    "devices": len(devices),
-                    "rounds": rounds,
-                    "run_s": run_s,
-                    "cpu_s": statistics.median(cpu[group, lockstep]),
-                    "traj_per_s": n / run_s,
-                    "steps_mean": float(result.num_steps.mean()),
-                    "us_per_member_step_per_core": 1e6 * run_s * len(devices) / float(result.num_steps.sum()),
-                    "max_final_error_difference": float(np.max(np.abs(errors - reference))),
-                    "misclassified": int(np.sum((errors < _common.TOL) != (reference < _common.TOL))),
-                }
-            )
+            row = {
+                "system": name,
+                "group": group,
+                "lockstep": lockstep,
+                "n": n,
+                "devices": len(devices),
+                "rounds": rounds,
+                "run_s": run_s,
+                "cpu_s": statistics.median(cpu[group, lockstep]),
+                "traj_per_s": n / run_s,
+                "steps_mean": float(result.num_steps.mean()),
+                "us_per_member_step_per_core": 1e6 * run_s * len(devices) / float(result.num_steps.sum()),
+                "max_final_error_difference": float(np.max(np.abs(errors - reference))),
+                "misclassified": int(np.sum((errors < _common.TOL) != (reference < _common.TOL))),
+            }
+            rows.append(row)
     for row in rows:  # CPU time against montecarlo's default group on a CPU, where it was measured
         default = [r for r in rows if (r["system"], r["group"], r["lockstep"]) == (row["system"], CPU_CHUNK_SIZE, True)]
         row["cpu_time_vs_default"] = row["cpu_s"] / default[0]["cpu_s"] if default else None

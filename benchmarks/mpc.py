@@ -77,7 +77,6 @@ def fat(repeats: int) -> dict:
 
     jax.block_until_ready(many(x0))
     inner = [_common.timed(lambda: many(x0))[1] / 10_000 for _ in range(repeats)]
-
     call = lambda: fatjax.simulate(system, controller, x0, t1, n_points=int(T1 / DT) + 1)  # noqa: E731
     rollout, timing = _common.steady(call, repeats)
     ts, xs, us = np.asarray(rollout.ts), np.asarray(rollout.xs), np.asarray(rollout.us)
@@ -108,9 +107,7 @@ def _rk4(f, x, u, h, substeps):
 def mpc(horizon: int, bounds, steps: int) -> dict:
     import casadi as ca
 
-    def f(x, u):
-        return ca.vertcat(u[0] * ca.cos(x[2]), u[0] * ca.sin(x[2]), u[1])
-
+    f = lambda x, u: ca.vertcat(u[0] * ca.cos(x[2]), u[0] * ca.sin(x[2]), u[1])
     X, U, P = ca.SX.sym("X", 3, horizon + 1), ca.SX.sym("U", 2, horizon), ca.SX.sym("P", 3)
     cost, constraints = 0, [X[:, 0] - P]
     for k in range(horizon):
@@ -118,34 +115,22 @@ def mpc(horizon: int, bounds, steps: int) -> dict:
         constraints.append(X[:, k + 1] - _rk4(f, X[:, k], U[:, k], DT, 1))
     cost += 10 * ca.sumsqr(X[:, horizon])
     variables = ca.vertcat(ca.reshape(X, -1, 1), ca.reshape(U, -1, 1))
-    solver = ca.nlpsol(
-        "mpc",
-        "ipopt",
-        {"x": variables, "f": cost, "g": ca.vertcat(*constraints), "p": P},
-        {
-            "ipopt.print_level": 0,
-            "print_time": False,
-            "ipopt.sb": "yes",
-            "ipopt.tol": 1e-8,
-            "ipopt.warm_start_init_point": "yes",
-        },
-    )
+    problem = {"x": variables, "f": cost, "g": ca.vertcat(*constraints), "p": P}
+    quiet = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8}
+    solver = ca.nlpsol("mpc", "ipopt", problem, quiet | {"ipopt.warm_start_init_point": "yes"})
     nx = 3 * (horizon + 1)
     lbx, ubx = -np.inf * np.ones(variables.shape[0]), np.inf * np.ones(variables.shape[0])
-    for k in range(horizon):
-        for j in range(2):
-            lbx[nx + 2 * k + j], ubx[nx + 2 * k + j] = -bounds[j], bounds[j]
-    zeros = np.zeros(3 * (horizon + 1))
+    lbx[nx:], ubx[nx:] = -np.tile(bounds, horizon), np.tile(bounds, horizon)  # U, column by column: (v, omega) a step
+    limits = dict(lbx=lbx, ubx=ubx, lbg=np.zeros(3 * (horizon + 1)), ubg=np.zeros(3 * (horizon + 1)))
     plant = lambda x, u: np.array([u[0] * np.cos(x[2]), u[0] * np.sin(x[2]), u[1]])  # noqa: E731
-
+    # Warm start: the solution shifted one interval, its last interval repeated.
+    shift = lambda a: np.vstack([a[1:], a[-1:]]).ravel()
     x = np.array([5.0, 5.0, np.pi])
     guess = np.concatenate([np.tile(x, horizon + 1), np.zeros(2 * horizon)])
     lam_x, lam_g = np.zeros(variables.shape[0]), np.zeros(3 * (horizon + 1))
     ts, xs, us, solve_s, iterations, statuses = [0.0], [x.copy()], [], [], [], []
     for k in range(steps):
-        sol, seconds = _common.timed(
-            lambda: solver(x0=guess, p=x, lbx=lbx, ubx=ubx, lbg=zeros, ubg=zeros, lam_x0=lam_x, lam_g0=lam_g)
-        )
+        sol, seconds = _common.timed(lambda: solver(x0=guess, p=x, lam_x0=lam_x, lam_g0=lam_g, **limits))
         solve_s.append(seconds)
         stats = solver.stats()
         iterations.append(int(stats.get("iter_count", -1)))
@@ -155,15 +140,11 @@ def mpc(horizon: int, bounds, steps: int) -> dict:
         states, inputs = z[:nx].reshape(horizon + 1, 3), z[nx:].reshape(horizon, 2)
         u = inputs[0]
         x = _rk4(plant, x, u, DT, 10)
-        # Warm start: the solution shifted one interval, its last interval repeated.
-        guess = np.concatenate(
-            [np.vstack([states[1:], states[-1:]]).ravel(), np.vstack([inputs[1:], inputs[-1:]]).ravel()]
-        )
+        guess = np.concatenate([shift(states), shift(inputs)])
         ts.append((k + 1) * DT)
         xs.append(x.copy())
         us.append(u)
-    ts, xs, us = np.asarray(ts), np.asarray(xs), np.asarray(us)
-    solve_s = np.asarray(solve_s)
+    ts, xs, us, solve_s = np.asarray(ts), np.asarray(xs), np.asarray(us), np.asarray(solve_s)
     return {
         "horizon": horizon,
         "dt": DT,

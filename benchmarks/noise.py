@@ -26,16 +26,9 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))  # tests/reference.py, the independent loop
 sys.path.insert(0, HERE)
-
 import _common  # noqa: E402
 
 THRESHOLDS = (0.01, 0.03, 0.1, 0.3, 1.0)
-
-
-def _wilson(k: int, n: int) -> list[float]:
-    from fatjax.statistics import wilson_interval
-
-    return list(wilson_interval(k, n))
 
 
 def agreement(n: int, sigma: float = 0.05, t1: float = 10.0) -> dict:
@@ -44,6 +37,7 @@ def agreement(n: int, sigma: float = 0.05, t1: float = 10.0) -> dict:
 
     import fatjax
     from fatjax.noise import ProcessNoise
+    from fatjax.statistics import wilson_interval
     from tests import reference
 
     jax.config.update("jax_enable_x64", True)
@@ -54,11 +48,10 @@ def agreement(n: int, sigma: float = 0.05, t1: float = 10.0) -> dict:
     )
     ours = np.max(study.final_error, axis=1)[study.successful]
     x0s = np.random.default_rng(1).uniform([-5, -5, -np.pi], [5, 5, np.pi], size=(n, 3))
-    final, reference_s = _common.timed(
-        lambda: reference.unicycle_fat_euler_maruyama(
-            x0s, setup.controller.basis.order, t1, sigma, 1.25e-4, np.random.default_rng(2)
-        )
+    euler_maruyama = lambda: reference.unicycle_fat_euler_maruyama(
+        x0s, setup.controller.basis.order, t1, sigma, 1.25e-4, np.random.default_rng(2)
     )
+    final, reference_s = _common.timed(euler_maruyama)
     theirs = reference.unicycle_final_error(final)
     rows = []
     for threshold in THRESHOLDS:
@@ -67,19 +60,15 @@ def agreement(n: int, sigma: float = 0.05, t1: float = 10.0) -> dict:
         pooled = (k + j) / (ours.size + theirs.size)
         z = (p - q) / np.sqrt(pooled * (1 - pooled) * (1 / ours.size + 1 / theirs.size)) if 0 < pooled < 1 else 0.0
         rows.append(
-            {"threshold": threshold, "fatjax": p, "fatjax_ci95": _wilson(k, ours.size), "reference": q,
-             "reference_ci95": _wilson(j, theirs.size), "z": float(z)}
+            {"threshold": threshold, "fatjax": p, "fatjax_ci95": list(wilson_interval(k, ours.size)), "reference": q,
+             "reference_ci95": list(wilson_interval(j, theirs.size)), "z": float(z)}
         )  # fmt: skip
     return {"n": n, "sigma": sigma, "t1": t1, "failed": study.n_failed, "fatjax_s": ours_s, "reference_s": reference_s,
             "rows": rows}  # fmt: skip
 
 
 def plot(published: dict, path: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _common.pyplot()
     figure, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
     for name, points in published["values"].items():
         sigma, rows = [float(s) for s in points], list(points.values())

@@ -49,8 +49,6 @@ PCOEFF, ICOEFF = 0.4, 0.3
 SHAPES = {"unicycle": (3, 12), "rolling-ball": (5, 20)}
 # Which states are angles (wrapped into [-pi, pi) in the error), by plant.
 ANGLES = {"unicycle": (False, False, True), "rolling-ball": (False, False, True, True, True)}
-
-
 # diffrax's PIDController defaults.
 SAFETY, FACTOR_MIN, FACTOR_MAX = 0.9, 0.2, 10.0
 DT0 = 0.01  # the first step diffrax takes with dt0=None (see the module docstring)
@@ -69,9 +67,7 @@ def _unicycle_field(t, y, out):
     u2 = -k2 * x2 - (y[5] + t * y[8] + p2 * y[11])
     c, s = math.cos(x2), math.sin(x2)
     v = c * u0 + s * u1  # u = G^T u* = (v, omega = u2)
-    out[0] = c * v
-    out[1] = s * v
-    out[2] = u2
+    out[0], out[1], out[2] = c * v, s * v, u2
     for i in range(3):
         out[3 + i] = y[i]
         out[6 + i] = t * y[i]
@@ -89,10 +85,8 @@ def _ball_field(t, y, out):
     u3 = -e / 2 * y[3] - (y[8] + t * y[13] + p2 * y[18])
     u4 = -e / 25 * y[4] - (y[9] + t * y[14] + p2 * y[19])
     R = 1.0
-    sp, cp = math.sin(y[4]), math.cos(y[4])
-    s, c = math.sin(y[3]), math.cos(y[3])
-    inv_e = 1 / (1 + R**2 * c**2)
-    inv_g = 1 / (1 + R**2)
+    sp, cp, s, c = math.sin(y[4]), math.cos(y[4]), math.sin(y[3]), math.cos(y[3])
+    inv_e, inv_g = 1 / (1 + R**2 * c**2), 1 / (1 + R**2)
     inv_d = inv_g * inv_e
     p11 = R**2 * (R**2 * c**2 + sp**2 + cp**2 * c**2) * inv_d
     p22 = R**2 * (1 + R**2 - R**2 * s**2 - sp**2 * s**2) * inv_d
@@ -114,14 +108,12 @@ def _ball_field(t, y, out):
 def _solve_member(field, step, step_error, stages, control, x0, t1, t1_floor, rtol, atol, max_steps, y):
     """One member from `(x0, dhat = 0)` at t = 0 to `t1` by a method's generated `step` and
     `step_error` on the closed loop `field`, the method of `stages` stages, under the step
-    control's exponents `control` (`_control`): the final augmented state into `y`;
+    control's exponents `control` (see `solve`): the final augmented state into `y`;
     returns `(num_steps, num_accepted, reached_t1)`."""
     beta1, beta2 = control
     dim = y.shape[0]
     k = np.empty((stages, dim))
-    f = np.empty(dim)
-    f_new = np.empty(dim)
-    stage = np.empty(dim)
+    f, f_new, stage = np.empty(dim), np.empty(dim), np.empty(dim)
     y[:] = 0.0
     y[: x0.shape[0]] = x0
     tprev = 0.0
@@ -146,11 +138,7 @@ def _solve_member(field, step, step_error, stages, control, x0, t1, t1_floor, rt
         keep = scaled_error < 1.0
         inverse = 1.0 / scaled_error
         factor = SAFETY * inverse**beta1 * previous**beta2
-        if keep:
-            factor = min(max(factor, 1.0), FACTOR_MAX)
-        else:
-            factor = min(max(factor, FACTOR_MIN), SAFETY)
-        new_dt = dt * factor
+        new_dt = dt * (min(max(factor, 1.0), FACTOR_MAX) if keep else min(max(factor, FACTOR_MIN), SAFETY))
         steps += 1
         if keep:
             accepted += 1
@@ -170,9 +158,7 @@ def _solve_member(field, step, step_error, stages, control, x0, t1, t1_floor, rt
 @numba.njit(inline="always", **_JIT)
 def _wrap_angle(angle):
     """`fatjax.wrap_angle`: into [-pi, pi), angles already there returned exactly."""
-    if -math.pi <= angle < math.pi:
-        return angle
-    return (angle + math.pi) % (2 * math.pi) - math.pi
+    return angle if -math.pi <= angle < math.pi else (angle + math.pi) % (2 * math.pi) - math.pi
 
 
 @numba.njit(**_JIT)
@@ -185,8 +171,7 @@ def _record(member, y, n, taken, reached, angles, finals, errors, steps, accepte
     for i in range(finals.shape[1]):
         finals[member, i] = y[i]
         error = max(error, abs(_wrap_angle(y[i]) if angles[i] else y[i]))
-    steps[member] = n
-    accepted[member] = taken
+    steps[member], accepted[member] = n, taken
     success[member] = reached and finite
     errors[member] = error if reached and finite else math.nan
 
@@ -223,20 +208,6 @@ def _generated():
 _STEPS = _generated()
 
 
-def _floor(t1: float, ulps: int = 100) -> float:
-    """`t1` less 100 ULPs: where diffrax rounds the next step's end to `t1`."""
-    for _ in range(ulps):
-        t1 = float(np.nextafter(t1, -np.inf))
-    return t1
-
-
-def _control(method: str, pcoeff: float, icoeff: float) -> tuple[float, float]:
-    """The exponents of this step's and the last accepted step's inverse scaled errors in
-    the step factor, as diffrax's `PIDController` computes them (no derivative term)."""
-    order = ERROR_ORDERS[method]
-    return (icoeff + pcoeff) / order, -pcoeff / order
-
-
 def solve(
     x0s,
     *,
@@ -255,18 +226,18 @@ def solve(
     n, states = x0s.shape
     if (states, states * 4) != SHAPES[system]:
         raise ValueError(f"x0s must have {SHAPES[system][0]} columns for {system}, got {states}")
-    out = dict(
-        final_state=np.empty((n, states)),
-        final_error=np.empty(n),
-        num_steps=np.empty(n, np.int64),
-        num_accepted_steps=np.empty(n, np.int64),
-        successful=np.empty(n, np.bool_),
-    )
-    arrays = (out["final_state"], out["final_error"], out["num_steps"], out["num_accepted_steps"], out["successful"])
+    arrays = (np.empty((n, states)), np.empty(n), np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.bool_))
+    out = dict(zip(("final_state", "final_error", "num_steps", "num_accepted_steps", "successful"), arrays))
     angles = np.array(ANGLES[system])
-    control = _control(method, float(pcoeff), float(icoeff))
+    # The exponents of this step's and the last accepted step's inverse scaled errors in the step
+    # factor, as diffrax's `PIDController` computes them (no derivative term).
+    order, pcoeff, icoeff = ERROR_ORDERS[method], float(pcoeff), float(icoeff)
+    control = ((icoeff + pcoeff) / order, -pcoeff / order)
     t1, rtol, atol = float(t1), float(rtol), float(atol)
-    _entry(method, system)(STAGES[method], control, angles, x0s, t1, _floor(t1), rtol, atol, int(max_steps), *arrays)
+    t1_floor = t1
+    for _ in range(100):  # `t1` less 100 ULPs: where diffrax rounds the next step's end to `t1`
+        t1_floor = float(np.nextafter(t1_floor, -np.inf))
+    _entry(method, system)(STAGES[method], control, angles, x0s, t1, t1_floor, rtol, atol, int(max_steps), *arrays)
     with np.errstate(invalid="ignore"):
         out["converged"] = out["successful"] & (out["final_error"] < tol)
     return out
@@ -276,24 +247,12 @@ def _entry(method: str, system: str):
     return getattr(_STEPS, f"_solve_{_tableaus.kind_name(method, system)}")
 
 
-def cache_state(method: str, system: str) -> dict:
-    """Whether the calls so far of `method` on `system` compiled or loaded from numba's cache."""
-    stats = _entry(method, system).stats
-    return {"cache_hits": sum(stats.cache_hits.values()), "cache_misses": sum(stats.cache_misses.values())}
-
-
 def statistics(out: dict) -> dict:
     """The counts `fatjax montecarlo SYSTEM --json` gives for these members."""
     n, ok, converged = len(out["successful"]), int(np.sum(out["successful"])), int(np.sum(out["converged"]))
     fraction = converged / ok if ok else float("nan")
     steps = int(np.sum(out["num_steps"]))
-    return {
-        "n": n,
-        "n_failed": n - ok,
-        "n_converged": converged,
-        "converged_fraction": fraction,
-        "num_steps_total": steps,
-    }
+    return dict(n=n, n_failed=n - ok, n_converged=converged, converged_fraction=fraction, num_steps_total=steps)
 
 
 def main(argv=None) -> int:
@@ -334,6 +293,7 @@ def main(argv=None) -> int:
     if args.errors:
         np.save(args.errors, out["final_error"])
     threads = numba.get_num_threads()
+    cache = _entry(args.method, args.system).stats  # whether the calls compiled or loaded from numba's cache
     info = {
         **options,
         "solver": f"numba {args.method} (diffrax's tableau and PIDController, dt0 = 0.01 as diffrax takes)",
@@ -341,7 +301,8 @@ def main(argv=None) -> int:
         "threads": threads,
         "threading_layer": numba.threading_layer(),
         **statistics(out),
-        **cache_state(args.method, args.system),
+        "cache_hits": sum(cache.cache_hits.values()),
+        "cache_misses": sum(cache.cache_misses.values()),
         "seconds": {
             "import_numba": _NUMBA_IMPORTED - _START,
             "import_jax_fatjax": imported - _NUMBA_IMPORTED,

@@ -31,17 +31,6 @@ import _timings  # noqa: E402
 SCRIPTS = ("baselines", "whole_process", "work_precision", "gradients", "groups", "noise", "mpc")
 
 
-def run(scripts, size: list[str], out: str) -> list[str]:
-    """Run each script with `size` flags into `out`; the names of those that failed."""
-    failed = []
-    for name in scripts:
-        print(f"[run] {name} {' '.join(size)}", file=sys.stderr, flush=True)
-        done = subprocess.run([sys.executable, os.path.join(HERE, f"{name}.py"), *size, "--out", out], cwd=HERE)
-        if done.returncode != 0:
-            failed.append(name)
-    return failed
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     size = parser.add_mutually_exclusive_group()
@@ -57,7 +46,12 @@ def main(argv=None) -> int:
     _common.check_publishable(args.out)
     # Absolute: each script runs in benchmarks/, not where this command was given.
     out = os.path.abspath(args.out) if args.out else tempfile.mkdtemp(prefix="fatjax-benchmarks-")
-    failed = run(args.only or SCRIPTS, ["--quick"] if args.quick else ["--smoke"] if args.smoke else [], out)
+    flags, failed = ["--quick"] if args.quick else ["--smoke"] if args.smoke else [], []
+    for name in args.only or SCRIPTS:
+        print(f"[run] {name} {' '.join(flags)}", file=sys.stderr, flush=True)
+        done = subprocess.run([sys.executable, os.path.join(HERE, f"{name}.py"), *flags, "--out", out], cwd=HERE)
+        if done.returncode != 0:
+            failed.append(name)
     tables = _timings.renderings(_timings.load(out))
     if "speed" in tables:
         print(tables["speed"])

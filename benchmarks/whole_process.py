@@ -121,21 +121,14 @@ def _size(system: str, n: int, rounds: int, cold: bool, scratch: str) -> dict:
                 errors_now, steps = np.load(errors), child["num_steps_total"]
                 row |= {"in_study_s": child["seconds"]["compile_or_cache_load"] + child["seconds"]["run"]}
             row |= {"steps_total": steps, "accuracy": _common.accuracy(errors_now, reference)}
-    mine = [label for label in rows if label.startswith("fatjax")]
-    return {
-        "reference_check": check,
-        "rows": rows,
-        "time_vs_numba": {
-            label: {peer: _common.spread(np.divide(rows[label]["wall_s"], rows[peer]["wall_s"])) for peer in NUMBA}
-            for label in mine
-        },
-    }
+    spread = lambda label, peer: _common.spread(np.divide(rows[label]["wall_s"], rows[peer]["wall_s"]))
+    ratios = {label: {peer: spread(label, peer) for peer in NUMBA} for label in rows if label.startswith("fatjax")}
+    return {"reference_check": check, "rows": rows, "time_vs_numba": ratios}
 
 
 def _plain(n: int, rounds: int, scratch: str) -> dict:
     """The plain-diffrax script against fatjax's defaults on the same unicycle members, in turn."""
-    table = os.path.join(scratch, "table.npz")
-    fatjax_command = _fatjax("unicycle", n, (), table)
+    fatjax_command = _fatjax("unicycle", n, (), os.path.join(scratch, "table.npz"))
     plain_command = [sys.executable, os.path.abspath(__file__), "--child-plain", str(n)]
     walls = {"fatjax": [], "plain": []}
     with tempfile.TemporaryDirectory() as cache:
@@ -144,12 +137,8 @@ def _plain(n: int, rounds: int, scratch: str) -> dict:
             walls["fatjax"].append(_process(fatjax_command, {"FATJAX_CACHE_DIR": cache})[0])
             wall, child = _process(plain_command, {})
             walls["plain"].append(wall)
-    return {
-        "members": n,
-        "wall_s": walls,
-        "plain_seconds": child["seconds"],
-        "time_vs_plain_diffrax": _common.spread(np.divide(walls["fatjax"], walls["plain"])),
-    }
+    ratio = _common.spread(np.divide(walls["fatjax"], walls["plain"]))
+    return {"members": n, "wall_s": walls, "plain_seconds": child["seconds"], "time_vs_plain_diffrax": ratio}
 
 
 def child_plain(n: int) -> dict:
@@ -176,13 +165,11 @@ def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dic
 
     jax.config.update("jax_enable_x64", True)  # the members are drawn here, in float64
     mode = "smoke" if smoke else "quick" if quick else "full"
-    results = {"plants": {}}
+    rounds, results = ROUNDS[mode], {"plants": {}}
     with tempfile.TemporaryDirectory() as scratch:
         for system, sizes in SIZES[mode].items():
-            results["plants"][system] = {
-                str(n): _size(system, n, ROUNDS[mode], i == 0, scratch) for i, n in enumerate(sizes)
-            }
-        results["plain"] = _plain(PLAIN_SIZE[mode], ROUNDS[mode], scratch)
+            results["plants"][system] = {str(n): _size(system, n, rounds, i == 0, scratch) for i, n in enumerate(sizes)}
+        results["plain"] = _plain(PLAIN_SIZE[mode], rounds, scratch)
     return results
 
 

@@ -3,9 +3,6 @@ at the least cost.
 
     python benchmarks/work_precision.py [--quick | --smoke] [--out DIR]
 
-Rows are written to `DIR/work_precision.json` as they are measured; a run started again
-measures only the configurations missing there.
-
 For each paper plant (t1 = 10), `n` members of the default box (key 0) are solved by
 `fatjax.montecarlo` in lockstep with each unrolled explicit method (Tsit5, Dopri5, Dopri8,
 Bosh3), each `rtol` (`atol = rtol / 100`) and two step controls: diffrax's integral controller
@@ -16,12 +13,14 @@ member, compile apart. The candidates (per plant the cheapest at least as accura
 Tsit5, I, rtol 1e-6, and the best for both) are then timed against the bar in five paired
 rounds, and `choose` picks the configuration whose slower plant is fastest.
 
-Writes `work_precision.json` and `work_precision.png` (time per member against accuracy, a
+Writes `DIR/work_precision.json` as rows are measured (a run started again measures only the
+configurations missing there) and `work_precision.png` (time per member against accuracy, a
 panel a plant; the bar starred, the choice ringed).
 """
 
 from __future__ import annotations
 
+import itertools
 import os
 import statistics
 import sys
@@ -41,7 +40,10 @@ import _common  # noqa: E402
 
 METHODS = {"Tsit5": diffrax.Tsit5, "Dopri5": diffrax.Dopri5, "Dopri8": diffrax.Dopri8, "Bosh3": diffrax.Bosh3}
 CONTROLS = {"I": {}, "PI": {"pcoeff": _defaults.PCOEFF, "icoeff": _defaults.ICOEFF}}
-TOL = 1e-2
+PLANTS = {"unicycle": fatjax.paper.unicycle, "rolling-ball": fatjax.paper.rolling_ball}
+_run_s = lambda result: result.seconds - result.compile_seconds  # a study's time, compile apart
+_key = lambda row: (row["method"], row["control"], row["rtol"])  # a configuration
+TOL = _common.TOL  # the decision `_common.accuracy` counts misclassified members by
 # The bar every row is held to: Tsit5 with diffrax's integral controller at rtol 1e-6 / atol
 # 1e-8, diffrax's own default step control at fatjax's tolerances.
 DEFAULT = ("Tsit5", "I", 1e-6)
@@ -52,11 +54,8 @@ IN_USE = (next(m for m in METHODS if m.lower() == _defaults.SOLVER), "PI", _defa
 
 def _study(setup, n, method, control, rtol):
     """The study of one configuration, as a function of nothing (each call solves it again)."""
-    options = fatjax.SolveOptions(
-        fatjax.Unrolled(METHODS[method]()),
-        diffrax.PIDController(rtol=rtol, atol=rtol / 100, **CONTROLS[control]),
-        max_steps=200_000,
-    )
+    step_control = diffrax.PIDController(rtol=rtol, atol=rtol / 100, **CONTROLS[control])
+    options = fatjax.SolveOptions(fatjax.Unrolled(METHODS[method]()), step_control, max_steps=200_000)
     # One group of 1,024 on one device, the same for every configuration: the diagram
     # compares methods, not group sizes (benchmarks/groups.py does).
     execution = fatjax.Execution(chunk_size=1024, progress=False)
@@ -70,19 +69,16 @@ def _configuration(setup, n, method, control, rtol, reference, repeats) -> dict:
     study = _study(setup, n, method, control, rtol)
     first = study()  # compiles
     times = [study() for _ in range(repeats)]
-    seconds = statistics.median(r.seconds - r.compile_seconds for r in times)
+    seconds = statistics.median(_run_s(r) for r in times)
     result = times[-1]
     ok = result.successful
     errors = np.where(ok, _common.final_errors(setup.system, result.final_state), np.nan)
-    difference = np.abs(errors - reference)
     return {
         "method": method,
         "control": control,
         "rtol": rtol,
         "atol": rtol / 100,
-        "failed": int(np.sum(~ok)),
-        "max_final_error_difference": float(np.nanmax(difference)) if ok.any() else None,
-        "misclassified": int(np.sum((errors < TOL) != (reference < TOL))),
+        **_common.accuracy(errors, reference),  # a failed member's error is nan
         "us_per_member": 1e6 * seconds / n,
         "compile_s": first.compile_seconds,
         "steps_p50": float(np.median(result.num_steps[ok])) if ok.any() else None,
@@ -90,8 +86,7 @@ def _configuration(setup, n, method, control, rtol, reference, repeats) -> dict:
 
 
 def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dict:
-    """Every configuration on both plants. With `out`, the rows are written as they are
-    measured and a run started again with the same size measures only those missing."""
+    """Every configuration on both plants; started again into the same `out` at the same size, it resumes."""
     n = 16 if smoke else 128 if quick else 1024
     repeats = 1 if smoke else 3
     rtols = (1e-6,) if smoke else (1e-4, 1e-5, 1e-6, 1e-7, 1e-8)
@@ -101,26 +96,22 @@ def run(quick: bool = False, smoke: bool = False, out: str | None = None) -> dic
     if path is not None and os.path.exists(path):
         earlier = _common.load(path)["results"]
         if earlier.get("n") == n:
-            results["rows"] = earlier["rows"]
-            if "confirm" in earlier:
-                results["confirm"] = earlier["confirm"]
+            results |= {key: earlier[key] for key in ("rows", "confirm") if key in earlier}
     done = {(r["system"], r["method"], r["control"], r["rtol"]) for r in results["rows"]}
-    for name, make in (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball)):
+    for name, make in PLANTS.items():
         setup = make()
         x0s = fatjax.initial_states(fatjax.Box.default(setup.system), jax.random.key(0), n)
         reference = None
-        for method in methods:
-            for control in CONTROLS:
-                for rtol in rtols:
-                    if (name, method, control, rtol) in done:
-                        continue
-                    if reference is None:
-                        reference = _common.tight_reference(setup, x0s)
-                    results.pop("confirm", None)  # a new row: the confirmation is done again
-                    row = _configuration(setup, n, method, control, rtol, reference, repeats)
-                    results["rows"].append({"system": name, **row})
-                    print(_line(results["rows"][-1]), file=sys.stderr, flush=True)
-                    _common.save(out, "work_precision", results)
+        for method, control, rtol in itertools.product(methods, CONTROLS, rtols):
+            if (name, method, control, rtol) in done:
+                continue
+            if reference is None:
+                reference = _common.tight_reference(setup, x0s)
+            results.pop("confirm", None)  # a new row: the confirmation is done again
+            row = _configuration(setup, n, method, control, rtol, reference, repeats)
+            results["rows"].append({"system": name, **row})
+            print(_line(results["rows"][-1]), file=sys.stderr, flush=True)
+            _common.save(out, "work_precision", results)
     if "confirm" not in results:
         results["confirm"] = confirm(results, rounds=1 if smoke else 5)
     results["choice"] = choose(results["confirm"])
@@ -139,7 +130,7 @@ def confirm(results: dict, rounds: int = 5, candidates: int = 3) -> dict:
     slower = _slower_plant(single)
     for_both = sorted((k for k in slower if k != DEFAULT), key=slower.get)
     out = {}
-    for name, make in (("unicycle", fatjax.paper.unicycle), ("rolling-ball", fatjax.paper.rolling_ball)):
+    for name, make in PLANTS.items():
         here = sorted((k for k in single if name in single[k] and k != DEFAULT), key=lambda k: single[k][name])
         in_use = [IN_USE] if name in single.get(IN_USE, {}) else []
         keys = [DEFAULT, *dict.fromkeys(in_use + here[:candidates] + for_both[:candidates])]
@@ -150,10 +141,7 @@ def confirm(results: dict, rounds: int = 5, candidates: int = 3) -> dict:
         ratios = {key: [] for key in keys[1:]}
         for r in range(rounds):
             order = keys[r % len(keys) :] + keys[: r % len(keys)]
-            seconds = {}
-            for key in order:
-                result = studies[key]()
-                seconds[key] = result.seconds - result.compile_seconds
+            seconds = {key: _run_s(studies[key]()) for key in order}
             for key in keys[1:]:
                 ratios[key].append(seconds[key] / seconds[DEFAULT])
         out[name] = [
@@ -179,12 +167,11 @@ def _as_good(row, bar) -> bool:
 def _key_ratios(rows) -> dict:
     """`{(method, control, rtol): {plant: time over the bar's}}` from the single timings, for
     each configuration on each plant where it is at least as accurate as the bar."""
-    bar = {row["system"]: row for row in rows if (row["method"], row["control"], row["rtol"]) == DEFAULT}
+    bar = {row["system"]: row for row in rows if _key(row) == DEFAULT}
     ratios = {}
     for row in rows:
         if _as_good(row, bar[row["system"]]):
-            key = (row["method"], row["control"], row["rtol"])
-            ratios.setdefault(key, {})[row["system"]] = row["us_per_member"] / bar[row["system"]]["us_per_member"]
+            ratios.setdefault(_key(row), {})[row["system"]] = row["us_per_member"] / bar[row["system"]]["us_per_member"]
     return ratios
 
 
@@ -202,7 +189,7 @@ def choose(confirmed: dict) -> dict:
     ratios = {DEFAULT: {plant: 1.0 for plant in confirmed}}
     for plant, rows in confirmed.items():
         for row in rows:
-            ratios.setdefault((row["method"], row["control"], row["rtol"]), {})[plant] = row["time_vs_bar"]
+            ratios.setdefault(_key(row), {})[plant] = row["time_vs_bar"]
     slower = _slower_plant(ratios)
     best = min(slower, key=slower.get)
     return {"both": {"method": best[0], "control": best[1], "rtol": best[2]}, "slower_plant_ratio": slower[best]}
@@ -218,11 +205,7 @@ def _line(row) -> str:
 
 
 def plot(results: dict, path: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _common.pyplot()
     systems = sorted({row["system"] for row in results["rows"]})
     figure, axes = plt.subplots(1, len(systems), figsize=(6 * len(systems), 6), squeeze=False)
     for axis, system in zip(axes[0], systems):
@@ -232,26 +215,19 @@ def plot(results: dict, path: str) -> None:
             if rows:
                 xy = [r["max_final_error_difference"] for r in rows], [r["us_per_member"] for r in rows]
                 axis.loglog(*xy, style, marker="o", label=f"{method}, {control}")
-        by_key = {(r["method"], r["control"], r["rtol"]): r for r in results["rows"] if r["system"] == system}
+        by_key = {_key(r): r for r in results["rows"] if r["system"] == system}
         bar = by_key[DEFAULT]
         axis.axvline(bar["max_final_error_difference"], color="grey", linestyle=":", linewidth=1)
         bar_label = "the bar: {}, {}, rtol {:.0e}".format(*DEFAULT)
         axis.plot(bar["max_final_error_difference"], bar["us_per_member"], "k*", markersize=14, label=bar_label)
         if results["choice"]:
-            key = tuple(results["choice"]["both"][k] for k in ("method", "control", "rtol"))
-            chosen = by_key[key]
-            paired = next(
-                (r["time_vs_bar"] for r in results["confirm"][system] if (r["method"], r["control"], r["rtol"]) == key),
-                1.0,
-            )
-            xy = chosen["max_final_error_difference"], chosen["us_per_member"]
+            key = _key(results["choice"]["both"])
+            paired = next((r["time_vs_bar"] for r in results["confirm"][system] if _key(r) == key), 1.0)
+            xy = by_key[key]["max_final_error_difference"], by_key[key]["us_per_member"]
             label = f"chosen for both plants: {paired:.2f}x the bar, paired"
             axis.plot(*xy, "kD", markersize=9, fillstyle="none", label=label)
-        axis.set(
-            xlabel="largest final-error difference to the reference",
-            ylabel="time per member [us]",
-            title=f"{system}: work against precision",
-        )
+        title = f"{system}: work against precision"
+        axis.set(xlabel="largest final-error difference to the reference", ylabel="time per member [us]", title=title)
         axis.legend(fontsize="small", ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.14))
     figure.tight_layout()
     figure.savefig(path, dpi=120)

@@ -127,7 +127,9 @@ def test_a_threshold_past_the_worst_start_reports_the_worst_final_error(loop):
     largest final error found is it, to the share of the box the last level holds."""
     system, controller, box = loop
     worst = abs(_phi(T1))
-    rare = fatjax.rare_event(system, controller, 1.01 * worst, key=jax.random.key(1), n=200, max_levels=4, t1=T1, box=box)
+    rare = fatjax.rare_event(
+        system, controller, 1.01 * worst, key=jax.random.key(1), n=200, max_levels=4, t1=T1, box=box
+    )
     assert not rare.reached and rare.probability == 0 and len(rare.failing_x0) == 0
     assert worst * (1 - 1e-3) < rare.largest <= worst * (1 + 1e-9)
 

@@ -19,7 +19,7 @@ fresh process), in process where it names a function. The checks are tolerances 
 the code computes deterministically (rounding-level changes pass, a different answer does
 not) and, for a fraction, its published 95 % interval.
 
-One module a family: `paper`, `studies`, `worst_case`, `tuning`, `stall`.
+One module a family: `paper`, `studies`, `worst_case`, `tuning`, `stall`, `rare`.
 """
 
 from __future__ import annotations
@@ -28,15 +28,22 @@ import json
 import os
 import sys
 
-from . import paper, stall, studies, tuning, worst_case
-from ._core import PUBLISHED, Claim, close, within
+from . import paper, rare, stall, studies, tuning, worst_case
+from ._core import HERE, PUBLISHED, Claim, close, within
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import _common  # noqa: E402
 
-CLAIMS: tuple[Claim, ...] = (*paper.CLAIMS, *studies.CLAIMS, *worst_case.CLAIMS, *tuning.CLAIMS, *stall.CLAIMS)
+CLAIMS: tuple[Claim, ...] = (
+    *paper.CLAIMS,
+    *studies.CLAIMS,
+    *worst_case.CLAIMS,
+    *tuning.CLAIMS,
+    *stall.CLAIMS,
+    *rare.CLAIMS,
+)
 RENDERINGS = tuning.RENDERINGS
-__all__ = ["CLAIMS", "RENDERINGS", "close", "within", "load_published", "renderings", "stale_documents"]
+__all__ = ["CLAIMS", "RENDERINGS", "close", "within", "load_published", "renderings", "stale_documents", "write"]
 
 
 def load_published(path: str = PUBLISHED) -> dict:
@@ -58,3 +65,11 @@ def renderings(published: dict) -> dict[str, str]:
 def stale_documents(published: dict, documents=_common.DOCUMENTS) -> list[str]:
     """Claim blocks that differ from their rendering, or name no claim."""
     return _common.stale("claim", renderings(published), documents)
+
+
+def write(published: dict) -> None:
+    """Rewrite every claim table of the documents, and draw the figures of the claims that have one."""
+    _common.write_documents("claim", renderings(published))
+    for claim in CLAIMS:
+        if claim.draw and claim.name in published:
+            claim.draw(published[claim.name]["values"], os.path.join(HERE, "results", f"{claim.name}.png"))

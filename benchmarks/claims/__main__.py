@@ -83,7 +83,7 @@ def _publish(claim, values, stamp: dict) -> dict:
         json.dump(published, file, indent=1)
         file.write("\n")
     os.replace(f"{PUBLISHED}.tmp", PUBLISHED)
-    _common.write_documents("claim", claims.renderings(published))
+    claims.write(published)
     return published
 
 
@@ -109,7 +109,7 @@ def main(argv=None) -> int:
         return 0
     published = claims.load_published()
     if args.render:
-        _common.write_documents("claim", claims.renderings(published))
+        claims.write(published)
         return 0
     if not args.update:
         tuning.params_folder = tempfile.mkdtemp(prefix="fatjax-claims-")

@@ -24,7 +24,8 @@ class Claim:
     """One published result: `measure()` gives its numbers (JSON-able), `check(published,
     measured)` lists what no longer holds, `render(published)` is its table (or None: a
     claim stated in prose, checked all the same). `after`: the claims whose published
-    output (e.g. parameter files) this one reads, measured first in the same run."""
+    output (e.g. parameter files) this one reads, measured first in the same run. `draw(published,
+    path)`: its figure, drawn where its tables are written, into benchmarks/results/NAME.png."""
 
     name: str
     command: str
@@ -33,6 +34,7 @@ class Claim:
     render: Callable[[dict], str] | None = None
     quick: bool = False
     after: tuple[str, ...] = ()
+    draw: Callable[[dict, str], None] | None = None
 
 
 def close(published, measured, *, rel: float = 1e-3, atol: float = 1e-9, where: str = "") -> list[str]:

@@ -13,13 +13,8 @@ from ._core import TOLERANCE, Claim, cli, close, fmt, in_process
 def _paper() -> dict:
     report = cli("paper", "--out", tempfile.mkdtemp(prefix="claims-paper-"))
     return {
-        name: {
-            "state_names": info["state_names"],
-            "x0": info["x0"],
-            "final_state": info["final_state"],
-            "within_tol": [abs(value) < TOLERANCE for value in info["final_state"]],
-            "num_steps": info["num_steps"],
-        }
+        name: {key: info[key] for key in ("state_names", "x0", "final_state")}
+        | {"within_tol": [abs(value) < TOLERANCE for value in info["final_state"]], "num_steps": info["num_steps"]}
         for name, info in report.items()
     }
 

@@ -28,8 +28,6 @@ BASELINES = {
     },
     "rolling-ball": {"projected feedback": ("--controller", "plain")},
 }
-
-
 # The tuning rows studied: the best of each kind (a time basis with and without dhat0 and
 # the gain's rate; each state basis), not every objective.
 TUNED = (
@@ -59,18 +57,12 @@ def _study(system: str, t1: str, n: str, options: tuple) -> dict:
 
     study, errors = study_errors(system, "--n", n, "--seed", SEED, "--t1", t1, *options)
     counts = {tol: int(np.sum(np.nan_to_num(errors, nan=np.inf) < float(tol))) for tol in TOLERANCES}
-    return {
-        "failed": study["n_failed"],
-        "fraction": {tol: count / errors.size for tol, count in counts.items()},
-        "ci95": {tol: list(wilson_interval(count, errors.size)) for tol, count in counts.items()},
-    }
-
-
-def _worst_variant(variants: list[dict], t1: str, tol: str) -> int:
-    return int(np.argmin([v[t1]["fraction"][tol] for v in variants]))
+    ci95 = {tol: list(wilson_interval(count, errors.size)) for tol, count in counts.items()}
+    return {"failed": study["n_failed"], "fraction": {tol: k / errors.size for tol, k in counts.items()}, "ci95": ci95}
 
 
 def _stall() -> dict:
+    worst_variant = lambda variants, t1, tol: int(np.argmin([v[t1]["fraction"][tol] for v in variants]))
     plants = {}
     for system in PAPER:
         configurations = _configurations(system)
@@ -84,19 +76,18 @@ def _stall() -> dict:
                 cell = {}
                 for kind in ("FAT", "baseline"):
                     names = [n for n in rows if n.startswith("FAT") == (kind == "FAT")]
-                    name = max(names, key=lambda n: rows[n][_worst_variant(rows[n], t1, tol)][t1]["fraction"][tol])
-                    variant = _worst_variant(rows[name], t1, tol)
+                    name = max(names, key=lambda n: rows[n][worst_variant(rows[n], t1, tol)][t1]["fraction"][tol])
+                    variant = worst_variant(rows[name], t1, tol)
                     cell[kind] = {"name": name, "variant": variant, "options": list(configurations[name][variant])}
                 best[f"{t1}/{tol}"] = cell
         # The 10,000-member checks, one study per (configuration, variant, t1).
         checked = {}
         for key, cell in best.items():
-            t1 = key.split("/")[0]
+            t1, tol = key.split("/")
             for entry in cell.values():
                 study = (entry["name"], entry["variant"], t1)
                 if study not in checked:
                     checked[study] = _study(system, t1, CHECK_N, tuple(entry["options"]))
-                tol = key.split("/")[1]
                 entry |= {k: checked[study][k][tol] for k in ("fraction", "ci95")}
                 entry["failed"] = checked[study]["failed"]
                 entry["options"] = [os.path.relpath(o, ROOT) if o.endswith(".json") else o for o in entry["options"]]
@@ -138,8 +129,7 @@ def _render(published) -> str:
                 cells.append(f"{100 * fractions[0]:.1f}{median} %")
             failed = max(v["20"]["failed"] for v in variants)
             lines.append(f"| {name} | {' | '.join(cells)} | {failed} |")
-        lines += ["", f"| t1, tol | best FAT (worst seed), {CHECK_N} starts | best baseline |"]
-        lines.append("| --- | --- | --- |")
+        lines += ["", f"| t1, tol | best FAT (worst seed), {CHECK_N} starts | best baseline |", "| --- | --- | --- |"]
         for key, cell in plant["best"].items():
             t1, tol = key.split("/")
             fat, base = cell["FAT"], cell["baseline"]

@@ -3,6 +3,7 @@ the loop under process noise, and how often a sequential study's interval covers
 
 from __future__ import annotations
 
+import functools
 import os
 
 import numpy as np
@@ -13,15 +14,9 @@ from ._core import ROOT, TOLERANCE, Claim, cli, close, fmt, interval, percent, w
 
 def _unicycle() -> dict:
     info = cli("montecarlo", "unicycle", "--n", "100000")
-    return {
-        "n": info["n"],
-        "n_failed": info["n_failed"],
-        "converged_fraction": info["converged_fraction"],
-        "converged_fraction_ci95": info["converged_fraction_ci95"],
-        "final_abs_quantiles": {
-            name: {q: info["final_abs_quantiles"][name][q] for q in ("p50", "p99")} for name in info["state_names"]
-        },
-    }
+    quantiles = {s: {q: info["final_abs_quantiles"][s][q] for q in ("p50", "p99")} for s in info["state_names"]}
+    keys = ("n", "n_failed", "converged_fraction", "converged_fraction_ci95")
+    return {key: info[key] for key in keys} | {"final_abs_quantiles": quantiles}
 
 
 def _unicycle_check(published, measured) -> list[str]:
@@ -32,18 +27,15 @@ def _unicycle_check(published, measured) -> list[str]:
 
 def _unicycle_render(published) -> str:
     q = published["final_abs_quantiles"]
-    return "\n".join(
-        [
-            "| starts | failed | every state within 1e-2 at t1 | 95 % interval | "
-            + " | ".join(f"\\|{name}(t1)\\| p50 / p99" for name in q)
-            + " |",
-            "| ---: | ---: | ---: | ---: | " + " | ".join("---:" for _ in q) + " |",
-            f"| {published['n']:,} | {published['n_failed']} | **{percent(published['converged_fraction'])}** | "
-            f"{interval(published['converged_fraction_ci95'])} | "
-            + " | ".join(f"{fmt(v['p50'])} / {fmt(v['p99'])}" for v in q.values())
-            + " |",
-        ]
+    states = " | ".join(f"\\|{name}(t1)\\| p50 / p99" for name in q)
+    quantiles = " | ".join(f"{fmt(v['p50'])} / {fmt(v['p99'])}" for v in q.values())
+    rows = [f"| starts | failed | every state within 1e-2 at t1 | 95 % interval | {states} |"]
+    rows.append("| ---: | ---: | ---: | ---: | " + " | ".join("---:" for _ in q) + " |")
+    rows.append(
+        f"| {published['n']:,} | {published['n_failed']} | **{percent(published['converged_fraction'])}** | "
+        f"{interval(published['converged_fraction_ci95'])} | {quantiles} |"
     )
+    return "\n".join(rows)
 
 
 COMPARED = {"unicycle": "unicycle", "chained": "chained (n = 4)"}
@@ -132,18 +124,11 @@ def _noise() -> dict:
     return rows
 
 
-def _noise_check(published, measured) -> list[str]:
-    return _converged_and(published, measured, ("failed",), rel=1e-3)
-
-
 def _noise_render(published) -> str:
     header = " | ".join(f"sigma = {sigma}" for sigma in NOISE_SIGMAS)
     rows = [f"| controller | {header} |", "| --- |" + " ---: |" * len(NOISE_SIGMAS)]
-    for name, points in published.items():
-        cells = " | ".join(
-            f"{percent(points[s]['converged'])} {interval(points[s]['converged_ci95'])}" for s in NOISE_SIGMAS
-        )
-        rows.append(f"| {name} | {cells} |")
+    cell = lambda point: f"{percent(point['converged'])} {interval(point['converged_ci95'])}"
+    rows += [f"| {name} | {' | '.join(cell(points[s]) for s in NOISE_SIGMAS)} |" for name, points in published.items()]
     return "\n".join(rows)
 
 
@@ -170,22 +155,10 @@ def _coverage() -> dict:
                     covered.append(low <= p <= high)
                     break
         median = int(np.median(stopped))
-        fixed = [
-            low <= p <= high
-            for low, high in (
-                wilson_interval(int(k), median) for k in rng.binomial(median, p, size=COVERAGE_REPLICATIONS)
-            )
-        ]
-        rows.append(
-            {
-                "p": p,
-                "half_width": h,
-                "look": look,
-                "median_n": median,
-                "sequential": float(np.mean(covered)),
-                "fixed": float(np.mean(fixed)),
-            }
-        )
+        draws = rng.binomial(median, p, size=COVERAGE_REPLICATIONS)
+        fixed = float(np.mean([low <= p <= high for low, high in (wilson_interval(int(k), median) for k in draws)]))
+        sequential = float(np.mean(covered))
+        rows.append(dict(p=p, half_width=h, look=look, median_n=median, sequential=sequential, fixed=fixed))
     return {"replications": COVERAGE_REPLICATIONS, "rows": rows}
 
 
@@ -216,7 +189,7 @@ CLAIMS = (
         "noise",
         f"fatjax montecarlo unicycle --n {NOISE_N} --tol 0.01 [--controller C | --params F] --noise SIGMA --json",
         _noise,
-        _noise_check,
+        functools.partial(_converged_and, keys=("failed",), rel=1e-3),
         _noise_render,
         after=(tuning.claim_name(tuning.HEADLINE),),  # it studies the headline row's seed-0 parameters
     ),

@@ -61,8 +61,7 @@ def params_name(row: str, seed: int) -> str:
 
 
 def _measure(row: str) -> dict:
-    """One row: for each seed its held-out report, and for the headline row a 10,000-member
-    study of each seed's parameters."""
+    """One row: each seed's held-out report, and for the headline row a 10,000-member study of its parameters."""
     system, setup, objective = ROWS[row]
     seeds = {}
     os.makedirs(params_folder, exist_ok=True)
@@ -80,8 +79,7 @@ def _measure(row: str) -> dict:
         }
         if row == HEADLINE:
             study = cli("montecarlo", system, "--n", "10000", "--params", out, "--tol", "0.01")
-            entry["study"] = study["converged_fraction"]
-            entry["study_ci95"] = study["converged_fraction_ci95"]
+            entry |= {"study": study["converged_fraction"], "study_ci95": study["converged_fraction_ci95"]}
         seeds[str(seed)] = entry
     return seeds
 
@@ -135,20 +133,12 @@ def _tuned_study(published: dict) -> str:
 
 # Each plant's controllers tuned on their defaults, one start each: a comparison of the
 # controllers under one optimisation budget (the tuning table's rows are what restarts add).
-GAIN_TUNING = (
-    ("unicycle", "fat"),
-    ("unicycle", "plain"),
-    ("unicycle", "polar"),
-    ("rolling-ball", "fat"),
-    ("chained", "fat"),
-    ("chained", "plain"),
-    ("chained", "samson"),
-)
+GAIN_TUNING = {"unicycle": ("fat", "plain", "polar"), "rolling-ball": ("fat",), "chained": ("fat", "plain", "samson")}
 
 
 def _gain_tuning() -> dict:
     rows = {}
-    for system, controller in GAIN_TUNING:
+    for system, controller in ((system, c) for system, controllers in GAIN_TUNING.items() for c in controllers):
         info = cli("tune", system, "--controller", controller, "--seed", "0", "--restarts", "1")
         start, tuned = info["heldout"]["start"], info["heldout"]["tuned_sign" if controller == "fat" else "tuned"]
         rows[f"{system}/{controller}"] = {

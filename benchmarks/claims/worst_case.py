@@ -27,8 +27,7 @@ def _unicycle() -> dict:
         rollout = fatjax.simulate(system, controller, x0, t1, n_points=2)
         return jnp.max(jnp.abs(system.error(rollout.final_state)))
 
-    # The worst starts lie at the box's corners (the heading free): a fine sweep there bounds
-    # what a search can find.
+    # The worst starts lie at the box's corners (the heading free): a fine sweep there bounds what a search can find.
     sweep = jax.jit(jax.vmap(final_error))
     corners = np.array([[sx * 5.0, sy * 5.0] for sx in (-1, 1) for sy in (-1, 1)])
     headings = np.linspace(-np.pi, np.pi, 1001)
