@@ -1,13 +1,14 @@
-"""Rare failures: the probability that a start drawn uniformly from a box ends with a final
-error `max_j |e_j(t1)|` above a threshold, when that probability is far too small for a
-plain study to see.
+"""Rare failures: the probability that a start drawn from a sampler (uniform on a box, or
+Gaussian) ends with a final error `max_j |e_j(t1)|` above a threshold, when that probability
+is far too small for a plain study to see.
 
 The estimator is subset simulation (S.-K. Au and J. L. Beck, "Estimation of small failure
 probabilities in high dimensions by subset simulation", Probabilistic Engineering Mechanics
 16(4), 2001) with adaptive conditional sampling (I. Papaioannou, W. Betz, K. Zwirglmaier and
 D. Straub, "MCMC algorithms for subset simulation", Probabilistic Engineering Mechanics 41,
-2015). The box is mapped to standard normal variables `u` (`x0 = low + Phi(u) (high -
-low)`), so that every level's samples keep the same prior:
+2015). The start is a function of standard normal variables `u` (`x0 = low + Phi(u) (high -
+low)` for a box, `x0 = mean + std u` for a Gaussian), so that every level's samples keep the
+same prior:
 
 1. `n` independent starts; their final errors.
 2. While fewer than a share `p0` of the level's samples end above the threshold: the level
@@ -52,6 +53,7 @@ from ._options import MONTECARLO_OPTIONS, SolveOptions
 from ._settings import Execution
 from ._worst_case import _Evaluator, _validated
 from .controller import AbstractController
+from .samplers import Box, Gaussian
 from .systems import AbstractSystem
 
 __all__ = ["Level", "RareEventResult", "rare_event", "subset_simulation"]
@@ -205,6 +207,20 @@ def _uniform(u: np.ndarray) -> np.ndarray:
     return 0.5 * np.vectorize(math.erfc, otypes=[float])(-u / math.sqrt(2))
 
 
+def _coordinates(sampler, system):
+    """The box the search problem decodes its `[0, 1]` coordinates into, and the map from
+    `u` to those coordinates: `Phi(u)` on a box; on a Gaussian the box `mean -+ std`, which
+    `(1 + u) / 2` maps to `mean + std u` (outside `[0, 1]` where `|u| > 1`, as it should)."""
+    if isinstance(sampler, Gaussian):
+        sampler.check(system)
+        mean = np.asarray(sampler.mean, dtype=float)
+        std = np.broadcast_to(np.asarray(sampler.std, dtype=float), mean.shape)
+        return (mean - std, mean + std), lambda u: (1 + u) / 2
+    if sampler is None or isinstance(sampler, Box | tuple | list):
+        return sampler, _uniform
+    raise TypeError(f"sampler must be a fatjax.Box, a pair (low, high) or a fatjax.Gaussian, got {sampler!r}")
+
+
 def rare_event(
     system: AbstractSystem,
     controller: AbstractController,
@@ -215,14 +231,16 @@ def rare_event(
     p0: float = _defaults.RARE_EVENT_P0,
     max_levels: int = _defaults.RARE_EVENT_MAX_LEVELS,
     t1=_defaults.T1,
-    box=None,
+    sampler=None,
     options: SolveOptions | None = None,
     execution: Execution | None = None,
 ) -> RareEventResult:
-    """The probability that a start drawn uniformly from `box` (default
-    `system.default_box()`; a `fatjax.Box` or `(low, high)`) ends with a final error
+    """The probability that a start drawn from `sampler` ends with a final error
     `max_j |e_j(t1)|` above `threshold` (a failed rollout counts as above), by subset
     simulation (see the module docstring for the method and its interval).
+
+    - `sampler`: a `fatjax.Box` or `(low, high)` (uniform; default the plant's default box)
+      or a `fatjax.Gaussian`.
 
     - `threshold`: the final error, in the states' units; a study's failure is `tol`.
     - `n` samples a level; a share `p0` of them seeds the next level's chains (`n p0` must
@@ -259,11 +277,13 @@ def rare_event(
     if not (p0 < 1 and seeds >= 1 and abs(seeds - p0 * n) < 1e-9 and n % seeds == 0):
         raise ValueError(f"p0 * n must be a whole number of seeds that divides n, with p0 < 1: got p0 {p0}, n {n}")
     check_int("max_levels", max_levels, minimum=0)
+    box, to_unit = _coordinates(sampler, system)
     problem, key = _validated(system, controller, key, t1, box, None, threshold, False, options)
     devices = len(jax.local_devices() if execution.devices is None else execution.devices)
     config = {
         "format": _FORMAT,
         "method": "subset simulation",
+        "sampler": "gaussian" if isinstance(sampler, Gaussian) else "box",
         "threshold": float(threshold),
         "n": n,
         "p0": float(p0),
@@ -280,14 +300,14 @@ def rare_event(
     rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
 
     def evaluate(u):
-        values, _ = evaluator(_uniform(u))
+        values, _ = evaluator(to_unit(u))
         return values
 
     probability, cov, levels, u, values, reached = subset_simulation(
         evaluate, problem.size, float(threshold), rng=rng, n=n, p0=p0, max_levels=max_levels
     )
     failing = values > threshold
-    x0s = np.asarray(problem.low) + _uniform(u[failing]) * (np.asarray(problem.high) - np.asarray(problem.low))
+    x0s = np.asarray(problem.low) + to_unit(u[failing]) * (np.asarray(problem.high) - np.asarray(problem.low))
     x0s, first = np.unique(x0s, axis=0, return_index=True)
     return RareEventResult(
         probability=probability,

@@ -5,6 +5,7 @@ before anything compiles, and the command line."""
 
 import json
 import math
+import statistics
 
 import jax
 import jax.numpy as jnp
@@ -110,7 +111,7 @@ def test_a_closed_loops_failure_probability_is_within_its_interval(loop, tmp_pat
     p = 1e-4
     threshold = abs(_phi(T1)) * (1 - p)
     execution = fatjax.Execution(out=tmp_path / "rare")
-    arguments = dict(key=jax.random.key(0), n=500, t1=T1, box=box, execution=execution)
+    arguments = dict(key=jax.random.key(0), n=500, t1=T1, sampler=box, execution=execution)
     rare = fatjax.rare_event(system, controller, threshold, **arguments)
     low, high = rare.probability_ci95
     assert rare.reached and low <= p <= high
@@ -122,13 +123,27 @@ def test_a_closed_loops_failure_probability_is_within_its_interval(loop, tmp_pat
     assert again.computed == 0 and again.probability == rare.probability
 
 
+def test_a_gaussian_start_fails_as_often_as_its_closed_form_says(loop):
+    """`x1(0) ~ N(0, 1)`: `|x1(T1)| = |phi x1(0)|` ends above `|phi| beta` with probability
+    `2 Phi(-beta) = 1e-4`, from both tails at once."""
+    system, controller, _ = loop
+    p = 1e-4
+    threshold = abs(_phi(T1)) * statistics.NormalDist().inv_cdf(1 - p / 2)
+    sampler = fatjax.Gaussian([0.0, 0.0], [1.0, 1e-6])
+    rare = fatjax.rare_event(system, controller, threshold, key=jax.random.key(2), n=500, t1=T1, sampler=sampler)
+    low, high = rare.probability_ci95
+    assert rare.reached and low <= p <= high
+    assert np.all(np.abs(rare.failing_x0[:, 0]) * abs(_phi(T1)) > threshold * (1 - 1e-6))
+    assert np.any(rare.failing_x0[:, 0] > 0) and np.any(rare.failing_x0[:, 0] < 0)
+
+
 def test_a_threshold_past_the_worst_start_reports_the_worst_final_error(loop):
     """`|x1(T1)| <= |phi|` on the whole box: the levels pile up under that supremum, and the
     largest final error found is it, to the share of the box the last level holds."""
     system, controller, box = loop
     worst = abs(_phi(T1))
     rare = fatjax.rare_event(
-        system, controller, 1.01 * worst, key=jax.random.key(1), n=200, max_levels=4, t1=T1, box=box
+        system, controller, 1.01 * worst, key=jax.random.key(1), n=200, max_levels=4, t1=T1, sampler=box
     )
     assert not rare.reached and rare.probability == 0 and len(rare.failing_x0) == 0
     assert worst * (1 - 1e-3) < rare.largest <= worst * (1 + 1e-9)
@@ -143,7 +158,9 @@ def test_a_threshold_past_the_worst_start_reports_the_worst_final_error(loop):
         (dict(n=1000, p0=0.3), "p0"),
         (dict(p0=1.5), "p0"),
         (dict(max_levels=-1), "max_levels"),
-        (dict(box=([0.0], [1.0])), "box"),
+        (dict(sampler=([0.0], [1.0])), "box"),
+        (dict(sampler=fatjax.Gaussian([0.0], [1.0])), "Gaussian"),
+        (dict(sampler="box"), "sampler"),
         (dict(t1=-1.0), "t1"),
     ],
 )
@@ -165,6 +182,16 @@ def test_cli_json(capsys):
     assert low <= info["probability"] <= high
     assert info["solves"] == 20 * len(info["levels"]) - 2 * (len(info["levels"]) - 1)
     assert {"probability", "probability_ci95", "solves", "levels", "failing_x0"} <= set(info)
+    assert info["sampler"] == "box"
+
+
+def test_cli_gaussian_starts_around_the_papers_start(capsys):
+    argv = ["rare", "unicycle", "--above", "3", "--n", "20", "--max-levels", "1", "--t1", "1", "--sampler", "gauss"]
+    assert main([*argv, "--std", "0.5", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    low, high = info["probability_ci95"]
+    assert info["sampler"] == "gauss" and low <= info["probability"] <= high
+    assert np.all(np.abs(np.asarray(info["failing_x0"]) - [5.0, 5.0, np.pi]) < 6 * 0.5)  # around (5, 5, pi)
 
 
 @pytest.mark.parametrize(
@@ -176,6 +203,8 @@ def test_cli_json(capsys):
         (["--p0", "0"], "--p0"),
         (["--max-levels", "-1"], "--max-levels"),
         (["--t1", "-1"], "--t1"),
+        (["--sampler", "grid"], "--sampler"),
+        (["--sampler", "gauss", "--std", "1", "2"], "--std"),
     ],
 )
 def test_cli_bad_input_exits_2(capsys, argv, word):

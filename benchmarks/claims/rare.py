@@ -18,10 +18,9 @@ PLAIN = 1_000_000
 # The reference's strata. The tail lies where the unicycle starts near |y| = 5 m heading
 # along x, which it cannot leave sideways: TAIL (|y0| > 4.85, |theta0| < 0.15) holds every
 # start of the million above 5.1 m, SHELL (|y0| > 4.5, |theta0| < 0.3, less TAIL) the rest
-# of those above 4.8 m; the rest of the box comes from the million, and the check fails if
-# any of it ends above 5.0 m.
+# of those above 4.8 m; the rest of the box must end below 5.0 m in the million (checked).
 TAIL, SHELL = (4.85, 0.15, 200_000), (4.5, 0.3, 100_000)
-CURVE = np.round(np.arange(3.0, 5.3, 0.05), 2)
+CURVE = np.round(np.arange(3.5, 5.3, 0.05), 2)
 
 
 def _in(x0, y: float, theta: float) -> np.ndarray:
@@ -51,22 +50,28 @@ def _share(y: float, theta: float) -> float:
 
 
 def _reference(plain_x0, plain_errors) -> dict:
-    """P(final error > E) by stratified sampling: TAIL, SHELL less TAIL, and the rest of the
-    box from the plain million; a normal interval on the strata's sum (each stratum's
-    variance from (k + 2) / (n + 4), which stays positive where it saw nothing)."""
+    """P(final error > E) by stratified sampling: TAIL and SHELL less TAIL, each with its
+    share of the box and its Wilson interval, the interval the sum of theirs. The rest of the
+    box adds nothing: none of its starts in the million ends above 5.0 m (the check fails
+    otherwise), 0.2 m and more below every threshold, and every worst start the worst-case
+    search finds lies in TAIL."""
+    from fatjax.statistics import wilson_interval
+
     _, tail = _sample(*TAIL, seed=1)
     shell_x0, shell = _sample(*SHELL, seed=3)
-    shell = shell[~_in(shell_x0, *TAIL[:2])]
-    rest = plain_errors[~_in(plain_x0, *SHELL[:2])]
-    weights = (_share(*TAIL[:2]), _share(*SHELL[:2]) - _share(*TAIL[:2]), 1 - _share(*SHELL[:2]))
+    strata = (tail, shell[~_in(shell_x0, *TAIL[:2])])
+    weights = (_share(*TAIL[:2]), _share(*SHELL[:2]) - _share(*TAIL[:2]))
     rows = {}
     for threshold in THRESHOLDS:
-        counts = [int(np.sum(s > threshold)) for s in (tail, shell, rest)]
-        sizes = [tail.size, shell.size, rest.size]
-        p = sum(w * k / n for w, k, n in zip(weights, counts, sizes))
-        var = sum(w**2 * (k + 2) / (n + 4) * (1 - (k + 2) / (n + 4)) / n for w, k, n in zip(weights, counts, sizes))
-        rows[str(threshold)] = {"p": p, "ci95": [max(0.0, p - 1.96 * var**0.5), p + 1.96 * var**0.5], "counts": counts}
-    return {"rows": rows, "sizes": [tail.size, shell.size, rest.size], "rest_largest": float(np.max(rest))}
+        counts = [int(np.sum(s > threshold)) for s in strata]
+        bounds = [wilson_interval(k, s.size) for k, s in zip(counts, strata)]
+        rows[str(threshold)] = {
+            "p": sum(w * k / s.size for w, k, s in zip(weights, counts, strata)),
+            "ci95": [sum(w * b[i] for w, b in zip(weights, bounds)) for i in (0, 1)],
+            "counts": counts,
+        }
+    rest = plain_errors[~_in(plain_x0, *SHELL[:2])]
+    return {"rows": rows, "sizes": [s.size for s in strata], "rest_largest": float(np.max(rest))}
 
 
 def _plain(x0, errors) -> dict:
@@ -167,10 +172,10 @@ def _draw(published, path: str) -> None:
     counts = np.asarray(plain["curve"], dtype=float)
     low, high = np.array([wilson_interval(int(k), plain["n"]) for k in counts]).T
     seen = counts > 0
-    axes.fill_between(CURVE[seen], low[seen], high[seen], alpha=0.3, label="plain, 1,000,000 starts (95 %)")
+    axes.fill_between(CURVE[seen], low[seen], high[seen], alpha=0.4, label="plain, 1,000,000 starts (95 %)")
     for seed, run in published["rare"][str(THRESHOLDS[-1])].items():
         levels = np.asarray(run["levels"])
-        axes.plot(levels[:-1, 0], np.cumprod(levels[:-1, 1]), ".-", lw=0.8, color="C1",
+        axes.plot(levels[:-1, 0], np.cumprod(levels[:-1, 1]), "o", ms=3, color="C1",
                   label="subset simulation's levels, seeds 0-4" if seed == "0" else None)  # fmt: skip
     for t in THRESHOLDS:
         ours, ref = published["rare"][str(t)]["0"], published["reference"]["rows"][str(t)]

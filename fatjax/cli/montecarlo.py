@@ -7,15 +7,15 @@ import argparse
 import math
 
 from .. import _defaults
-from .._defaults import GAUSS_SPREAD, GRID_STATES, SAMPLER, SEED
+from .._defaults import SEED
 from ._errors import UsageError
 from ._machine import add_machine_arguments
 from ._output import print_json
 from ._paths import output_dir, output_file
+from ._samplers import add_sampler_arguments, random_sampler
 from ._setup import add_setup_arguments, add_solve_arguments, setup_from_args, solve_options
 from ._types import finite_float, integer, nonnegative_float, nonnegative_int, positive_float, positive_int
 
-SAMPLERS = ("box", "gauss", "grid")
 TABLE_FORMATS = {"csv": (), "npz": (), "parquet": ("pandas", "pyarrow")}  # --table suffix -> packages it needs
 
 
@@ -99,28 +99,7 @@ def _add_solving_arguments(parser):
 
 def _add_sampling_arguments(parser):
     """Where the members start, and what perturbs their plants."""
-    parser.add_argument(
-        "--sampler",
-        choices=SAMPLERS,
-        default=SAMPLER,
-        help="box: uniform on the default box; gauss: normal around the paper's x0 (--std); "
-        "grid: a square grid over two states (--grid-states), the others at the paper's x0",
-    )
-    parser.add_argument(
-        "--std",
-        type=nonnegative_float,
-        nargs="+",
-        metavar="S",
-        help=f"--sampler gauss std, one or one per state (default {GAUSS_SPREAD:g} x the box width)",
-    )
-    parser.add_argument(
-        "--grid-states",
-        type=nonnegative_int,
-        nargs=2,
-        default=GRID_STATES,
-        metavar=("I", "J"),
-        help=f"--sampler grid: the two states spanned (default {GRID_STATES[0]} {GRID_STATES[1]})",
-    )
+    add_sampler_arguments(parser, grid=True)
     parser.add_argument(
         "--bias",
         type=nonnegative_float,
@@ -178,18 +157,11 @@ def _add_output_arguments(parser):
 
 
 def _sampler(args, setup):
-    import numpy as np
-
-    from ..samplers import Box, Gaussian, Grid, default_box
+    if args.sampler != "grid":
+        return random_sampler(args, setup)
+    from ..samplers import Grid
 
     m = setup.system.state_dim
-    if args.sampler == "box":
-        return Box.default(setup.system)
-    if args.sampler == "gauss":
-        std = GAUSS_SPREAD * np.subtract(*default_box(setup.system)[::-1]) if args.std is None else np.asarray(args.std)
-        if std.shape not in ((1,), (m,)):
-            raise UsageError(f"--std takes 1 or {m} numbers for {args.system}, got {std.size}")
-        return Gaussian(setup.x0, std)
     if args.until_ci is not None:
         raise UsageError("--until-ci needs a random --sampler (box or gauss): a grid's first members are not a sample")
     side = math.isqrt(args.n)

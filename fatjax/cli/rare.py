@@ -1,14 +1,15 @@
 """`fatjax rare SYSTEM --above E ...`: the probability that a start drawn uniformly from the
-plant's default box ends with a final error above E (default: the study's tolerance, the
-failure a study counts), by subset simulation, with its 95 % interval and the rollouts it
-took. With `--out DIR` every batch of rollouts is kept in DIR, and the same command run
-again resumes."""
+plant's default box (or, with `--sampler gauss`, normally around the paper's start) ends with
+a final error above E (default: the study's tolerance, the failure a study counts), by
+subset simulation, with its 95 % interval and the rollouts it took. With `--out DIR` every
+batch of rollouts is kept in DIR, and the same command run again resumes."""
 
 from __future__ import annotations
 
 from .. import _defaults
 from ._errors import UsageError
 from ._output import print_json
+from ._samplers import add_sampler_arguments, random_sampler
 from ._searches import add_search_arguments, search_arguments
 from ._setup import add_setup_arguments, add_solve_arguments, setup_from_args
 from ._types import nonnegative_int, positive_float, positive_int
@@ -20,6 +21,7 @@ def add_parser(subparsers):
     parser = subparsers.add_parser(NAME, help="the probability of a rare failure, far below what a study can see")
     add_setup_arguments(parser, x0=False)
     add_solve_arguments(parser)
+    add_sampler_arguments(parser, grid=False)
     parser.add_argument(
         "--above",
         type=positive_float,
@@ -76,6 +78,7 @@ def _info(args, setup, result) -> dict:
         "n": args.n,
         "p0": args.p0,
         "seed": args.seed,
+        "sampler": args.sampler,
         "t1": float(setup.t1),
         "state_names": list(setup.system.state_names),
         "computed": result.computed,
@@ -90,7 +93,7 @@ def _table(info: dict) -> str:
     low, high = info["probability_ci95"]
     lines = [
         f"{info['system']}: P(final error max_j |e_j(t1)| > {info['above']:g} at t1 = {info['t1']:g} s) "
-        f"over the default box, seed {info['seed']}",
+        f"over {'the default box' if info['sampler'] == 'box' else 'a Gaussian around the start'}, seed {info['seed']}",
         f"  {info['probability']:.3g}, 95 % interval [{low:.3g}, {high:.3g}], "
         f"from {info['solves']} rollouts in {len(info['levels'])} levels of {info['n']}",
         f"  plain sampling would need about {info['plain_solves']:.3g} for an interval as narrow",
@@ -115,6 +118,7 @@ def run(args):
         setup.system,
         setup.controller,
         args.above,
+        sampler=random_sampler(args, setup),
         n=args.n,
         p0=args.p0,
         max_levels=args.max_levels,
