@@ -88,6 +88,12 @@ class RareEventResult:
     failing_x0: np.ndarray  # the last level's starts that end above the threshold, distinct
     failing_final_error: np.ndarray  # their final errors (inf: the rollout failed)
     largest: float  # the largest final error of any rollout (where unreached levels pile up: the box's worst)
+    # Every level's samples, level after level (a chain's start is its level's sample too):
+    # their starts, final errors (inf: the rollout failed) and level (0: the uniform draws).
+    samples_x0: np.ndarray
+    samples_final_error: np.ndarray
+    samples_level: np.ndarray
+    state_names: tuple[str, ...]
     reached: bool  # False when the levels stopped climbing before the threshold (see `rare_event`)
     n: int
     p0: float
@@ -152,14 +158,16 @@ def subset_simulation(evaluate, size: int, threshold: float, *, rng, n: int, p0:
     dimensions (the module docstring). `evaluate` takes a `(count, size)` array and returns
     `count` values (nan counts above every threshold); `rng` a `numpy.random.Generator`.
 
-    Returns `(probability, cov, levels, samples, values, reached)`: the last level's samples
-    and values, and whether the levels reached the threshold (False when they stopped
-    climbing, or `max_levels` ran out, first)."""
+    Returns `(probability, cov, levels, samples, values, reached, drawn)`: the last level's
+    samples and values, whether the levels reached the threshold (False when they stopped
+    climbing, or `max_levels` ran out, first), and every level's samples and values in order
+    (`drawn`, a list of pairs)."""
     seeds = round(p0 * n)
     length = n // seeds
     chains = _Chains(evaluate, rng)
     u = rng.standard_normal((n, size))
     values = _ranked(evaluate(u))
+    drawn = [(u, values)]
     # Each sample's root: the first level's sample its chains descend from.
     roots, influence = np.arange(n), np.zeros(n)
     levels, conditioned, acceptance, solves = [], -math.inf, math.nan, n
@@ -180,6 +188,7 @@ def subset_simulation(evaluate, size: int, threshold: float, *, rng, n: int, p0:
         # Chain-major: row `c * length + t` is chain `c`'s sample `t`, its start first.
         u = np.concatenate([start[:, None], samples], axis=1).reshape(n, size)
         values = np.concatenate([start_values[:, None], sample_values], axis=1).reshape(n)
+        drawn.append((u, values))
         conditioned = level
     levels.append(_level(values, threshold, acceptance, solves))
     _influence(influence, roots, values > threshold)
@@ -188,7 +197,7 @@ def subset_simulation(evaluate, size: int, threshold: float, *, rng, n: int, p0:
     # later sample descends from one of them, so the estimate's error is a sum over those
     # roots of what their descendants contributed, at every level.
     cov = math.sqrt(math.expm1(np.sum(influence**2))) if probability > 0 else math.inf
-    return probability, cov, tuple(levels), u, values, reached
+    return probability, cov, tuple(levels), u, values, reached, drawn
 
 
 def _interval(probability: float, cov: float, levels: tuple[Level, ...], n: int) -> tuple[float, float]:
@@ -255,8 +264,8 @@ def rare_event(
       resumes. None of it changes the answer.
 
     Returns a `fatjax.RareEventResult` (`probability`, `probability_ci95`, `solves`,
-    `levels`, `failing_x0`, ...). Raises `TypeError`/`ValueError` naming the argument,
-    before anything compiles.
+    `levels`, `failing_x0`, every level's samples: `fatjax.export.table(result)`, ...).
+    Raises `TypeError`/`ValueError` naming the argument, before anything compiles.
 
     ```python
     setup = fatjax.paper.unicycle()
@@ -303,12 +312,12 @@ def rare_event(
         values, _ = evaluator(to_unit(u))
         return values
 
-    probability, cov, levels, u, values, reached = subset_simulation(
+    probability, cov, levels, u, values, reached, drawn = subset_simulation(
         evaluate, problem.size, float(threshold), rng=rng, n=n, p0=p0, max_levels=max_levels
     )
+    low, high = np.asarray(problem.low), np.asarray(problem.high)
     failing = values > threshold
-    x0s = np.asarray(problem.low) + to_unit(u[failing]) * (np.asarray(problem.high) - np.asarray(problem.low))
-    x0s, first = np.unique(x0s, axis=0, return_index=True)
+    x0s, first = np.unique(low + to_unit(u[failing]) * (high - low), axis=0, return_index=True)
     return RareEventResult(
         probability=probability,
         probability_ci95=_interval(probability, cov, levels, n),
@@ -319,6 +328,10 @@ def rare_event(
         failing_x0=x0s,
         failing_final_error=values[failing][first],
         largest=float(np.max(values)),
+        samples_x0=np.concatenate([low + to_unit(level_u) * (high - low) for level_u, _ in drawn]),
+        samples_final_error=np.concatenate([level_values for _, level_values in drawn]),
+        samples_level=np.repeat(np.arange(len(drawn)), n),
+        state_names=tuple(system.state_names),
         reached=reached,
         n=n,
         p0=float(p0),

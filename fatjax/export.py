@@ -1,8 +1,11 @@
-"""A Monte-Carlo study's members as a table: columns of numpy arrays, a pandas frame, or a
-file (CSV, numpy's `.npz`, Parquet). One row per member: index, `x0` and final state per
-named state, final error, converged, settling time, peak input and `dhat`, steps, result
-name, retried, and each perturbation's drawn parameters (`bias_x`, ...; numbered,
-`bias1_x`, when a kind appears twice)."""
+"""A Monte-Carlo study's members, or a rare-event estimate's samples, as a table: columns of
+numpy arrays, a pandas frame, or a file (CSV, numpy's `.npz`, Parquet). A study: one row per
+member, with index, `x0` and final state per named state, final error, converged, settling
+time, peak input and `dhat`, steps, result name, retried, and each perturbation's drawn
+parameters (`bias_x`, ...; numbered, `bias1_x`, when a kind appears twice). A rare-event
+estimate (`fatjax.rare_event`): one row per sample of every level, with its level, `x0` per
+named state, final error (inf where the rollout failed) and whether it ends above the
+threshold."""
 
 from __future__ import annotations
 
@@ -18,9 +21,18 @@ __all__ = ["table", "to_pandas", "write_table"]
 
 
 def table(result) -> dict[str, np.ndarray]:
-    """A `fatjax.MonteCarloResult`'s members as columns of plain numpy arrays (the module
-    docstring lists them)."""
+    """A `fatjax.MonteCarloResult`'s members, or a `fatjax.RareEventResult`'s samples, as
+    columns of plain numpy arrays (the module docstring lists them)."""
+    from ._rare_event import RareEventResult
     from ._results import result_name
+
+    if isinstance(result, RareEventResult):
+        columns = {"level": result.samples_level}
+        columns |= {f"x0_{name}": result.samples_x0[:, j] for j, name in enumerate(result.state_names)}
+        return columns | {
+            "final_error": result.samples_final_error,
+            "above": result.samples_final_error > result.threshold,
+        }
 
     columns = {"index": np.arange(result.n)}
     columns |= {f"x0_{name}": result.x0[:, j] for j, name in enumerate(result.state_names)}

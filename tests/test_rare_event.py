@@ -3,6 +3,7 @@ known in closed form, the coverage of its 95 % interval over many repetitions, a
 whose failure probability is known exactly, resuming from a study folder, bad input refused
 before anything compiles, and the command line."""
 
+import csv
 import json
 import math
 import statistics
@@ -45,9 +46,13 @@ def test_the_interval_covers_a_known_probability_at_its_nominal_rate(beta):
 
 def test_its_cost_grows_with_the_logarithm_of_the_probability():
     rng = np.random.default_rng(1)
-    *_, levels_shallow, _, _, reached = subset_simulation(_linear(2), 2, 2.0, rng=rng, n=500, p0=0.1, max_levels=10)
+    _, _, levels_shallow, _, _, reached, _ = subset_simulation(
+        _linear(2), 2, 2.0, rng=rng, n=500, p0=0.1, max_levels=10
+    )
     assert reached
-    _, _, levels_deep, _, values, reached = subset_simulation(_linear(2), 2, 5.0, rng=rng, n=500, p0=0.1, max_levels=10)
+    _, _, levels_deep, _, values, reached, _ = subset_simulation(
+        _linear(2), 2, 5.0, rng=rng, n=500, p0=0.1, max_levels=10
+    )
     assert reached and np.all(np.isfinite(values))
     # 2.3e-2 and 2.9e-7: a level a factor 10, the last one's share anywhere in (0.1, 1]
     assert len(levels_shallow) == 2 and len(levels_deep) in (7, 8)
@@ -58,7 +63,7 @@ def test_a_threshold_no_start_reaches_stops_the_levels_with_an_upper_bound():
     """`u` bounded by the tanh: no level can climb past 1, so the levels stop, the estimate is
     0, and the interval's upper end is what the last level can exclude."""
     rng = np.random.default_rng(2)
-    probability, cov, levels, _, _, reached = subset_simulation(
+    probability, cov, levels, _, _, reached, _ = subset_simulation(
         lambda u: np.tanh(u[:, 0]), 1, 1.5, rng=rng, n=200, p0=0.1, max_levels=20
     )
     assert not reached and probability == 0 and math.isinf(cov)
@@ -121,6 +126,16 @@ def test_a_closed_loops_failure_probability_is_within_its_interval(loop, tmp_pat
     assert np.all(rare.failing_final_error > threshold)
     again = fatjax.rare_event(system, controller, threshold, **arguments)
     assert again.computed == 0 and again.probability == rare.probability
+    # The samples table: every level's samples, the last level's above the threshold the failing starts.
+    columns = fatjax.export.table(rare)
+    first, second = (columns[f"x0_{name}"] for name in system.state_names)
+    assert len(columns["level"]) == 500 * len(rare.levels) and columns["level"].max() == len(rare.levels) - 1
+    final = np.maximum(np.abs(first) * abs(_phi(T1)), np.abs(second))  # x2 stays where it starts
+    np.testing.assert_allclose(final, columns["final_error"], rtol=1e-6)
+    last = columns["level"] == columns["level"].max()
+    assert np.isclose(np.mean(columns["above"][last]), rare.levels[-1].fraction)
+    failing = np.stack([first, second], axis=1)[last & columns["above"]]
+    assert set(map(tuple, rare.failing_x0)) == set(map(tuple, failing))
 
 
 def test_a_gaussian_start_fails_as_often_as_its_closed_form_says(loop):
@@ -183,6 +198,18 @@ def test_cli_json(capsys):
     assert info["solves"] == 20 * len(info["levels"]) - 2 * (len(info["levels"]) - 1)
     assert {"probability", "probability_ci95", "solves", "levels", "failing_x0"} <= set(info)
     assert info["sampler"] == "box"
+
+
+def test_cli_table_has_every_levels_samples(tmp_path, capsys):
+    table = tmp_path / "samples.csv"
+    argv = ["rare", "unicycle", "--above", "3", "--n", "20", "--max-levels", "1", "--t1", "1", "--table", str(table)]
+    assert main([*argv, "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    rows = list(csv.DictReader(table.open()))
+    assert len(rows) == 20 * len(info["levels"])
+    assert sum(row["above"] == "1" and row["level"] == str(len(info["levels"]) - 1) for row in rows) >= len(
+        info["failing_x0"]
+    )
 
 
 def test_cli_gaussian_starts_around_the_papers_start(capsys):

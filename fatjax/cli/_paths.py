@@ -10,6 +10,8 @@ import tempfile
 
 from ._errors import os_reason
 
+TABLE_FORMATS = {"csv": (), "npz": (), "parquet": ("pandas", "pyarrow")}  # --table suffix -> packages it needs
+
 
 def _nearest_existing(path: str) -> str:
     """`path` or its nearest ancestor that exists."""

@@ -11,12 +11,10 @@ from .._defaults import SEED
 from ._errors import UsageError
 from ._machine import add_machine_arguments
 from ._output import print_json
-from ._paths import output_dir, output_file
+from ._paths import TABLE_FORMATS, output_dir, output_file
 from ._samplers import add_sampler_arguments, random_sampler
 from ._setup import add_setup_arguments, add_solve_arguments, setup_from_args, solve_options
 from ._types import finite_float, integer, nonnegative_float, nonnegative_int, positive_float, positive_int
-
-TABLE_FORMATS = {"csv": (), "npz": (), "parquet": ("pandas", "pyarrow")}  # --table suffix -> packages it needs
 
 
 def half_width(text: str) -> float:

@@ -9,6 +9,7 @@ from __future__ import annotations
 from .. import _defaults
 from ._errors import UsageError
 from ._output import print_json
+from ._paths import TABLE_FORMATS, output_file
 from ._samplers import add_sampler_arguments, random_sampler
 from ._searches import add_search_arguments, search_arguments
 from ._setup import add_setup_arguments, add_solve_arguments, setup_from_args
@@ -43,6 +44,13 @@ def add_parser(subparsers):
         type=nonnegative_int,
         default=_defaults.RARE_EVENT_MAX_LEVELS,
         help="at most this many levels: probabilities down to about p0^levels (default %(default)s)",
+    )
+    parser.add_argument(
+        "--table",
+        type=output_file(formats=TABLE_FORMATS),
+        metavar="FILE",
+        help="write one row per sample of every level (level, x0, final error, above E) to FILE.csv, FILE.npz "
+        '(numpy\'s, one array a column), or FILE.parquet (needs pandas and pyarrow: pip install "fatjax[tables]")',
     )
     add_search_arguments(parser, "a run")
 
@@ -125,6 +133,10 @@ def run(args):
         **search_arguments(args, setup),
     )
     info = _info(args, setup, result)
+    if args.table:
+        from ..export import write_table
+
+        write_table(result, args.table)
     if args.json:
         print_json(info)
     else:
