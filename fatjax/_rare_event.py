@@ -158,10 +158,9 @@ def subset_simulation(evaluate, size: int, threshold: float, *, rng, n: int, p0:
     dimensions (the module docstring). `evaluate` takes a `(count, size)` array and returns
     `count` values (nan counts above every threshold); `rng` a `numpy.random.Generator`.
 
-    Returns `(probability, cov, levels, samples, values, reached, drawn)`: the last level's
-    samples and values, whether the levels reached the threshold (False when they stopped
-    climbing, or `max_levels` ran out, first), and every level's samples and values in order
-    (`drawn`, a list of pairs)."""
+    Returns `(probability, cov, levels, drawn, reached)`: every level's samples and values in
+    order (`drawn`, a list of pairs; the last is the last level's), and whether the levels
+    reached the threshold (False when they stopped climbing, or `max_levels` ran out, first)."""
     seeds = round(p0 * n)
     length = n // seeds
     chains = _Chains(evaluate, rng)
@@ -197,7 +196,7 @@ def subset_simulation(evaluate, size: int, threshold: float, *, rng, n: int, p0:
     # later sample descends from one of them, so the estimate's error is a sum over those
     # roots of what their descendants contributed, at every level.
     cov = math.sqrt(math.expm1(np.sum(influence**2))) if probability > 0 else math.inf
-    return probability, cov, tuple(levels), u, values, reached, drawn
+    return probability, cov, tuple(levels), drawn, reached
 
 
 def _interval(probability: float, cov: float, levels: tuple[Level, ...], n: int) -> tuple[float, float]:
@@ -312,10 +311,11 @@ def rare_event(
         values, _ = evaluator(to_unit(u))
         return values
 
-    probability, cov, levels, u, values, reached, drawn = subset_simulation(
+    probability, cov, levels, drawn, reached = subset_simulation(
         evaluate, problem.size, float(threshold), rng=rng, n=n, p0=p0, max_levels=max_levels
     )
     low, high = np.asarray(problem.low), np.asarray(problem.high)
+    u, values = drawn[-1]
     failing = values > threshold
     x0s, first = np.unique(low + to_unit(u[failing]) * (high - low), axis=0, return_index=True)
     return RareEventResult(

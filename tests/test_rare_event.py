@@ -46,14 +46,10 @@ def test_the_interval_covers_a_known_probability_at_its_nominal_rate(beta):
 
 def test_its_cost_grows_with_the_logarithm_of_the_probability():
     rng = np.random.default_rng(1)
-    _, _, levels_shallow, _, _, reached, _ = subset_simulation(
-        _linear(2), 2, 2.0, rng=rng, n=500, p0=0.1, max_levels=10
-    )
+    _, _, levels_shallow, _, reached = subset_simulation(_linear(2), 2, 2.0, rng=rng, n=500, p0=0.1, max_levels=10)
     assert reached
-    _, _, levels_deep, _, values, reached, _ = subset_simulation(
-        _linear(2), 2, 5.0, rng=rng, n=500, p0=0.1, max_levels=10
-    )
-    assert reached and np.all(np.isfinite(values))
+    _, _, levels_deep, drawn, reached = subset_simulation(_linear(2), 2, 5.0, rng=rng, n=500, p0=0.1, max_levels=10)
+    assert reached and np.all(np.isfinite(drawn[-1][1]))
     # 2.3e-2 and 2.9e-7: a level a factor 10, the last one's share anywhere in (0.1, 1]
     assert len(levels_shallow) == 2 and len(levels_deep) in (7, 8)
     assert sum(level.solves for level in levels_deep) == 500 + (len(levels_deep) - 1) * 450
@@ -63,7 +59,7 @@ def test_a_threshold_no_start_reaches_stops_the_levels_with_an_upper_bound():
     """`u` bounded by the tanh: no level can climb past 1, so the levels stop, the estimate is
     0, and the interval's upper end is what the last level can exclude."""
     rng = np.random.default_rng(2)
-    probability, cov, levels, _, _, reached, _ = subset_simulation(
+    probability, cov, levels, _, reached = subset_simulation(
         lambda u: np.tanh(u[:, 0]), 1, 1.5, rng=rng, n=200, p0=0.1, max_levels=20
     )
     assert not reached and probability == 0 and math.isinf(cov)
